@@ -1,0 +1,1 @@
+"""The car: onboard runtime and the contracts shared with hil and training."""

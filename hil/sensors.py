@@ -1,0 +1,155 @@
+"""Sensors: ground truth -> what the car receives.
+
+- `StereoRig`: projects cones into both images of the profile's calibrated stereo pair with
+  OpenCV (`cv2.projectPoints`), adds pixel noise, keeps what is in both fields of view and range,
+  misses more cones the further away they are, adds false positives and colour confusion, and
+  emits `edge.detections.DetectionFrame`s stamped with the capture time (delivery after the
+  profile's latency is the world's job).
+- `WheelSensors`: per-wheel speed (rpm, quantised to 1 rpm as on CAN) and 16-bit wrapping encoder
+  pulse counts, measured steering angle, an optional IMU yaw rate with bias, and the seed's noisy
+  odometry (speed, yaw rate). Vectorised over N cars.
+
+All noise comes from the one seeded `numpy.random.Generator` the caller passes in.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from edge.detections import COLOUR_CODE, DetectionFrame
+from edge.profile import Profile
+
+BLUE, YELLOW, ORANGE, UNKNOWN = (COLOUR_CODE[c] for c in ("blue", "yellow", "orange", "unknown"))
+
+
+class StereoRig:
+    def __init__(self, profile: Profile, rng: np.random.Generator):
+        self.p = profile
+        self.rng = rng
+        cal = profile.stereo
+        self.cal = cal
+        r_cl, t_cl = cal.car_to_left_camera()
+        self.r_cl, self.t_cl = r_cl, t_cl
+        self.r_cr = cal.R @ r_cl
+        self.t_cr = cal.R @ t_cl + cal.T
+        self.rvec_l = cv2.Rodrigues(r_cl)[0]
+        self.rvec_r = cv2.Rodrigues(self.r_cr)[0]
+        self.size = cal.image_size
+        self.seq = 0
+        self.period_s = 1.0 / profile.sensors.camera_rate_hz
+
+    def _project(self, pts_car: np.ndarray):
+        """Pixels in both images and left-camera depth for car-frame 3D points (M, 3)."""
+        if len(pts_car) == 0:
+            e = np.zeros((0, 2))
+            return e, e, np.zeros(0), np.zeros(0)
+        pl = cv2.projectPoints(pts_car, self.rvec_l, self.t_cl, self.cal.K1, self.cal.D1)[0].reshape(-1, 2)
+        pr = cv2.projectPoints(pts_car, self.rvec_r, self.t_cr, self.cal.K2, self.cal.D2)[0].reshape(-1, 2)
+        zl = pts_car @ self.r_cl[2] + self.t_cl[2]
+        zr = pts_car @ self.r_cr[2] + self.t_cr[2]
+        return pl, pr, zl, zr
+
+    def _in_view(self, pl, pr, zl, zr):
+        w, h = self.size
+        ok = (zl > 0.1) & (zr > 0.1)
+        for p in (pl, pr):
+            ok &= (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
+        return ok
+
+    def capture(self, pose: np.ndarray, cones_xy: np.ndarray, colours: np.ndarray, stamp_s: float,
+                pixel_noise_scale: float = 1.0) -> DetectionFrame:
+        """One stereo frame seen from `pose` (x, y, yaw of the CG) of cones (M, 2) with colour codes."""
+        s = self.p.sensors
+        rng = self.rng
+        x, y, yaw = pose
+        c, sn = math.cos(yaw), math.sin(yaw)
+        d = cones_xy - (x, y)
+        fwd = d[:, 0] * c + d[:, 1] * sn
+        left = -d[:, 0] * sn + d[:, 1] * c
+        rng_m = np.hypot(fwd, left)
+        near = (rng_m <= s.max_range_m) & (fwd > 0.0)
+        idx = np.flatnonzero(near)
+        pts = np.column_stack([fwd[idx], left[idx], np.full(len(idx), self.p.track.cone_height_m / 2.0)])
+        pl, pr, zl, zr = self._project(pts)
+        seen = self._in_view(pl, pr, zl, zr)
+        frac = rng_m[idx] / s.max_range_m
+        p_detect = s.detect_prob_near + (s.detect_prob_far - s.detect_prob_near) * frac**2
+        seen &= rng.random(len(idx)) < p_detect
+        pl, pr, idx, frac = pl[seen], pr[seen], idx[seen], frac[seen]
+        col = colours[idx].astype(np.int8).copy()
+        conf = np.clip(1.0 - 0.4 * frac + rng.normal(0.0, 0.03, len(idx)), 0.05, 1.0)
+        # false positives: plausible cones on the ground inside the view
+        n_fp = int(rng.poisson(s.false_positive_rate))
+        if n_fp:
+            r = rng.uniform(0.1 * s.max_range_m, s.max_range_m, n_fp)
+            a = rng.uniform(-0.6, 0.6, n_fp)
+            fpts = np.column_stack([r * np.cos(a), r * np.sin(a), np.full(n_fp, self.p.track.cone_height_m / 2.0)])
+            fl, fr, fzl, fzr = self._project(fpts)
+            keep = self._in_view(fl, fr, fzl, fzr)
+            pl, pr = np.vstack([pl, fl[keep]]), np.vstack([pr, fr[keep]])
+            k = int(keep.sum())
+            col = np.concatenate([col, rng.choice([BLUE, YELLOW, UNKNOWN], k).astype(np.int8)])
+            conf = np.concatenate([conf, rng.uniform(0.2, 0.6, k)])
+        # colour confusion: blue <-> yellow swapped, or reported unknown
+        u = rng.random(len(col))
+        swap = (u < s.colour_confusion) & ((col == BLUE) | (col == YELLOW))
+        col[swap] = np.where(col[swap] == BLUE, YELLOW, BLUE)
+        col[(u >= s.colour_confusion) & (u < s.colour_confusion + s.colour_unknown)] = UNKNOWN
+        sigma = s.pixel_noise_px * pixel_noise_scale
+        pl = pl + rng.normal(0.0, sigma, pl.shape)
+        pr = pr + rng.normal(0.0, sigma, pr.shape)
+        order = rng.permutation(len(col))  # detectors do not report cones in track order
+        frame = DetectionFrame(seq=self.seq, stamp_s=stamp_s, image_size=self.size,
+                               u_left=pl[order, 0], v_left=pl[order, 1], u_right=pr[order, 0],
+                               v_right=pr[order, 1], colour=col[order], confidence=conf[order])
+        self.seq += 1
+        return frame
+
+
+class WheelSensors:
+    """Wheel speeds, encoder counts, steering angle, IMU and odometry for N cars (arrays)."""
+
+    WHEELS = ("fl", "fr", "rl", "rr")
+
+    def __init__(self, profile: Profile, n: int, rng: np.random.Generator):
+        self.p = profile
+        self.rng = rng
+        v = profile.vehicle
+        tw = v.track_width_m / 2.0
+        self.pos = np.array([[v.cg_to_front_m, tw], [v.cg_to_front_m, -tw], [-v.cg_to_rear_m, tw], [-v.cg_to_rear_m, -tw]])
+        self.angle = np.zeros((n, 4))  # true wheel rotation, rad
+        self.bias = rng.normal(0.0, profile.sensors.yaw_rate_bias_radps, n)
+
+    def true_wheel_speed(self, state) -> np.ndarray:
+        """(N, 4) wheel rolling speeds, m/s (fl, fr, rl, rr)."""
+        vx = state.vx[:, None] - state.r[:, None] * self.pos[None, :, 1]
+        vy = state.vy[:, None] + state.r[:, None] * self.pos[None, :, 0]
+        d = np.zeros((state.n, 4))
+        d[:, :2] = state.steer[:, None]
+        return np.maximum(vx * np.cos(d) + vy * np.sin(d), 0.0)
+
+    def advance(self, state, dt: float, slip: np.ndarray | float = 0.0) -> None:
+        """Integrate wheel rotation over one step (slip adds spin, e.g. a wheel-slip fault)."""
+        w = self.true_wheel_speed(state) * (1.0 + np.asarray(slip)) / self.p.vehicle.wheel_radius_m
+        self.angle += w * dt
+
+    def read(self, state, slip: np.ndarray | float = 0.0) -> dict[str, np.ndarray]:
+        s = self.p.sensors
+        rng = self.rng
+        n = state.n
+        rpm_true = self.true_wheel_speed(state) * (1.0 + np.asarray(slip)) / self.p.vehicle.wheel_radius_m * 60.0 / (2 * math.pi)
+        rpm = np.maximum(np.round(rpm_true + rng.normal(0.0, s.wheel_speed_noise_rpm, (n, 4))), 0.0)
+        pulses = np.floor(self.angle / (2 * math.pi) * self.p.encoder.pulses_per_rev).astype(np.int64) % 65536
+        out = {
+            "wheel_rpm": rpm,
+            "wheel_pulses": pulses,
+            "steer_rad": state.steer + rng.normal(0.0, s.steer_noise_rad, n),
+            "odom_speed_mps": state.vx * (1.0 + rng.normal(0.0, s.odom_speed_noise_frac, n)),
+            "odom_yaw_rate_radps": state.r + rng.normal(0.0, s.odom_yaw_rate_noise_radps, n),
+        }
+        if s.imu:
+            out["yaw_rate_radps"] = state.r + self.bias + rng.normal(0.0, s.yaw_rate_noise_radps, n)
+        return out

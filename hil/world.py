@@ -1,0 +1,84 @@
+"""The world: a track, N cars with their dynamics and sensors, and race control, stepped in lock.
+
+`World` is a deterministic core: `step(command)` advances simulated time by one world step
+(`profile.sim.dt_s`) and returns the sensor outputs due by then. It never reads the wall clock,
+and all randomness comes from one generator seeded at construction, so a seed replays exactly.
+Camera frames are captured at the profile's camera rate and delivered after its latency.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.detections import COLOUR_CODE, DetectionFrame
+from edge.profile import Profile
+from hil.race import RaceControl
+from hil.sensors import StereoRig, WheelSensors
+from hil.track import Track
+from hil.vehicle import CarState, Command, VehicleModel
+
+
+@dataclass
+class StepOutput:
+    t: float
+    wheels: dict[str, np.ndarray]  # wheel sensor readings of every car at t
+    detections: list[tuple[int, DetectionFrame]]  # (car, frame) delivered during this step
+    race: dict  # race-control events of this step
+
+
+def default_time_limit(track: Track, profile: Profile, laps: int) -> float:
+    """Generous: every lap at a tenth of the profile's top speed, plus a minute."""
+    return laps * track.geometry().length_m / (0.1 * profile.max_speed_mps) + 60.0
+
+
+class World:
+    def __init__(self, track: Track, profile: Profile, *, n: int = 1, laps: int = 1, seed: int = 0,
+                 model: str = "dynamic", stereo: bool = True, max_time_s: float | None = None):
+        self.track = track
+        self.profile = profile
+        self.n = n
+        self.rng = np.random.default_rng(seed)
+        self.geometry = track.geometry()
+        self.vehicle = VehicleModel(profile, model)
+        self.state = CarState.at(np.repeat(self.geometry.start_pose[None, :], n, axis=0))
+        self.wheels = WheelSensors(profile, n, self.rng)
+        self.stereo = [StereoRig(profile, self.rng) for _ in range(n)] if stereo else []
+        v = profile.vehicle
+        self.race = RaceControl(track, n, laps, (v.length_m, v.width_m), self.wheels.pos, profile.track.cone_radius_m,
+                                max_time_s=default_time_limit(track, profile, laps) if max_time_s is None else max_time_s)
+        self.race.reset(self.state.x, self.state.y)
+        self.cones = np.vstack([track.blue, track.yellow, track.orange])
+        self.cone_colour = np.concatenate([
+            np.full(len(track.blue), COLOUR_CODE["blue"]), np.full(len(track.yellow), COLOUR_CODE["yellow"]),
+            np.full(len(track.orange), COLOUR_CODE["orange"])]).astype(np.int8)
+        self.dt = profile.sim.dt_s
+        self.steps = 0
+        self.t = 0.0
+        self.next_frame_t = 0.0
+        self._in_flight: list[tuple[float, int, DetectionFrame]] = []
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.race.race.finished | self.race.race.dnf
+
+    def step(self, cmd: Command) -> StepOutput:
+        self.vehicle.step(self.state, cmd)
+        self.wheels.advance(self.state, self.dt)
+        self.steps += 1
+        self.t = self.steps * self.dt
+        race = self.race.update(self.t, self.state)
+        delivered = []
+        if self.stereo:
+            while self.next_frame_t <= self.t + 1e-9:
+                pose = self.state.pose()
+                for i, rig in enumerate(self.stereo):
+                    frame = rig.capture(pose[i], self.cones, self.cone_colour, self.t)  # stamped at capture
+                    self._in_flight.append((self.t + self.profile.sensors.latency_s, i, frame))
+                self.next_frame_t += self.stereo[0].period_s
+            due = [f for f in self._in_flight if f[0] <= self.t + 1e-9]
+            if due:
+                self._in_flight = [f for f in self._in_flight if f[0] > self.t + 1e-9]
+                delivered = [(i, frame) for _, i, frame in due]
+        return StepOutput(t=self.t, wheels=self.wheels.read(self.state), detections=delivered, race=race)
