@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from edge.errors import ConeracerError
+
 SCHEMA = "coneracer/detections"
 VERSION = 1
 COLOURS = ("blue", "yellow", "orange", "unknown")
@@ -35,7 +37,7 @@ COLOUR_CODE = {c: i for i, c in enumerate(COLOURS)}
 FIELDS = ("u_left", "v_left", "u_right", "v_right", "confidence")
 
 
-class PayloadError(ValueError):
+class PayloadError(ConeracerError):
     """A message that does not follow its schema; the text names what is wrong."""
 
 

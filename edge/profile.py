@@ -17,10 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.errors import ConeracerError
+
 PROFILE_DIR = Path(__file__).parent / "profiles"
 
 
-class ProfileError(ValueError):
+class ProfileError(ConeracerError):
     """A profile file is missing, unreadable or has a wrong or missing value."""
 
 

@@ -30,7 +30,7 @@ class PursuitParams:
     speed_gain: float = 2.0  # 1/s, acceleration per m/s of speed error
 
     @classmethod
-    def for_profile(cls, profile, aggressiveness: float = 0.6) -> "PursuitParams":
+    def for_profile(cls, profile, aggressiveness: float = 0.5) -> "PursuitParams":
         """Defaults from a vehicle profile: a share of the friction limit, lookahead in wheelbases."""
         v = profile.vehicle
         mu_g = profile.tyre.mu * 9.81
@@ -43,7 +43,7 @@ class PursuitParams:
             a_accel_mps2=0.8 * profile.max_accel_mps2,
             a_brake_mps2=min(0.5 * mu_g, 0.8 * profile.drive.max_brake_decel_mps2),
             lookahead_min_m=1.5 * v.wheelbase_m,
-            lookahead_gain_s=0.2,
+            lookahead_gain_s=0.12,
             steer_rate_radps=profile.steering.rate_radps,
         )
 

@@ -22,13 +22,14 @@ import numpy as np
 import shapely
 import shapely.geometry
 
+from edge.errors import ConeracerError
 from hil.track import Track, resample_closed
 from hil.validate import FsRules, check_fs_rules, validate_track
 
 MAX_ATTEMPTS = 400
 
 
-class GenerationError(RuntimeError):
+class GenerationError(ConeracerError):
     pass
 
 

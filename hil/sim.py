@@ -14,17 +14,22 @@ import numpy as np
 
 from edge.profile import Profile
 from edge.pure_pursuit import PurePursuit, PursuitParams
+from edge.racing_line import racing_line
 from hil.track import Track
 from hil.vehicle import Command
 from hil.world import World
 
 
 class TruthDriver:
-    """Pure pursuit on the ground-truth centreline (the classical baseline's truth twin)."""
+    """Pure pursuit on a racing line inside the ground-truth corridor (the baseline's truth twin)."""
 
     def __init__(self, track: Track, profile: Profile, params: PursuitParams | None = None):
         self.params = params or PursuitParams.for_profile(profile)
-        self.pp = PurePursuit(track.geometry().centreline, self.params)
+        g = track.geometry()
+        # keep the body (plus a cone's radius and a tracking allowance) inside the cone lines
+        margin = 0.5 * profile.vehicle.width_m + profile.track.cone_radius_m + 0.1 * profile.vehicle.wheelbase_m
+        self.line = racing_line(g.centreline, g.width_left, g.width_right, margin_m=margin)
+        self.pp = PurePursuit(self.line, self.params)
 
     def __call__(self, pose: np.ndarray, speed: float) -> tuple[float, float]:
         return self.pp.command(pose, speed)

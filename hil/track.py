@@ -16,10 +16,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import shapely
 
+from edge.errors import ConeracerError
+
 MIN_CONES_PER_SIDE = 4
 
 
-class TrackError(ValueError):
+class TrackError(ConeracerError):
     """A track that cannot be used: the message names the problem and where it is."""
 
 

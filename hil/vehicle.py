@@ -6,21 +6,33 @@ Two models share one state and one step:
 - `dynamic` (default): a single-track model with linear tyres normalised by axle load, a friction
   circle per axle (lateral force limited by what longitudinal force leaves of mu * Fz), drag and
   rolling resistance, a motor speed limit, brakes that stop the car but never reverse it. Below
-  `sim.kinematic_below_mps` it is the kinematic model and it blends linearly into the dynamic one
-  up to `sim.dynamic_above_mps`, where the slip-angle equations are well conditioned.
+  `sim.kinematic_below_mps` (speed over ground) it is the kinematic model and it blends linearly
+  into the dynamic one up to `sim.dynamic_above_mps`, where the slip-angle equations are well
+  conditioned.
 
 Both steer through an actuator with first-order lag, a rate limit and the steering limit. The
 world steps at `sim.dt_s` (100 Hz) with `sim.substeps` semi-implicit Euler substeps. The car never
 drives backwards (ADS-DV requests are forward torque only), so vx >= 0.
+
+The step runs in a numba-compiled per-car kernel (`_kernel`); `VehicleModel(..., backend="numpy")`
+runs the same equations vectorised in numpy (the fallback without numba, and the reference the
+tests and `bench/world.py` hold the kernel against).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
 
 import numpy as np
 
 from edge.profile import Profile
+
+try:  # numba compiles the per-car kernel; without it the same equations run vectorised in numpy
+    import numba
+except ImportError:  # pragma: no cover - numba is part of the hil extra
+    numba = None
 
 G = 9.81
 
@@ -76,11 +88,16 @@ class Command:
 
 
 class VehicleModel:
-    def __init__(self, profile: Profile, model: str = "dynamic"):
+    def __init__(self, profile: Profile, model: str = "dynamic", backend: str = "auto"):
         if model not in ("dynamic", "kinematic"):
             raise ValueError(f"unknown vehicle model {model!r}: use dynamic or kinematic")
+        if backend == "auto":
+            backend = "numba" if numba is not None else "numpy"
+        if backend not in ("numba", "numpy"):
+            raise ValueError(f"unknown backend {backend!r}: use numba or numpy")
         self.profile = profile
         self.model = model
+        self.backend = backend
         p = profile
         self.L = p.vehicle.wheelbase_m
         self.lf = p.vehicle.cg_to_front_m
@@ -107,6 +124,8 @@ class VehicleModel:
         self.steer_max = p.steering.max_rad
         self.steer_rate = p.steering.rate_radps
         self.steer_lag = p.steering.lag_s
+        # yaw acceleration per unit lateral acceleration when one axle's full grip acts at its arm
+        self.yaw_k = self.m * max(self.lf, self.lr) / self.iz
 
     def step(self, s: CarState, cmd: Command, dt: float | None = None) -> CarState:
         """Advance every car by one world step (in place; returns the state)."""
@@ -119,9 +138,23 @@ class VehicleModel:
         ebs = np.broadcast_to(np.asarray(cmd.ebs, bool), (n,))
         f_drive_cmd = torque / self.rw
         f_stop = brake * self.brake_f + np.where(ebs, self.ebs_f, 0.0)
+        if self.backend == "numba":
+            _step_numba(s.x, s.y, s.yaw, s.vx, s.vy, s.r, s.steer, s.ax, np.ascontiguousarray(steer_cmd),
+                        np.ascontiguousarray(f_drive_cmd), np.ascontiguousarray(f_stop), self._params(), n_sub, h)
+            return s
         for _ in range(n_sub):
             self._substep(s, steer_cmd, f_drive_cmd, f_stop, h)
         return s
+
+    def _params(self) -> np.ndarray:
+        p = getattr(self, "_kparams", None)
+        if p is None:
+            p = self._kparams = np.array([
+                self.L, self.lf, self.lr, self.m, self.iz, self.fz_f, self.fz_r, self.mu, self.cf, self.cr,
+                self.share_f, self.vmax, self.drag_k, self.roll_f, self.v_lo, self.v_hi, self.steer_max,
+                self.steer_rate, self.steer_lag, 1.0 if self.model == "kinematic" else 0.0, self.yaw_k,
+            ])
+        return p
 
     def _substep(self, s: CarState, steer_cmd, f_drive_cmd, f_stop, h: float) -> None:
         # steering actuator: first-order lag, rate limit, saturation
@@ -144,7 +177,8 @@ class VehicleModel:
         if self.model == "kinematic":
             vx_n, vy_n, r_n = vx_k, vx_k * self.lr * tan_d / self.L, vx_k * tan_d / self.L
         else:
-            w = np.clip((vx - self.v_lo) / (self.v_hi - self.v_lo), 0.0, 1.0)
+            # blend on the speed over ground, so a car sliding sideways stays on its tyres
+            w = np.clip((np.hypot(vx, s.vy) - self.v_lo) / (self.v_hi - self.v_lo), 0.0, 1.0)
             vxs = np.maximum(vx, self.v_lo)
             alpha_f = d - np.arctan2(s.vy + self.lf * s.r, vxs)
             alpha_r = -np.arctan2(s.vy - self.lr * s.r, vxs)
@@ -162,6 +196,10 @@ class VehicleModel:
             vx_n = w * vx_d + (1.0 - w) * vx_k
             vy_n = w * vy_d + (1.0 - w) * vx_k * self.lr * tan_d / self.L
             r_n = w * r_d + (1.0 - w) * vx_k * tan_d / self.L
+            # the kinematic share must not change velocities faster than the tyres could
+            dvy_max = self.mu * G * h
+            vy_n = s.vy + np.clip(vy_n - s.vy, -dvy_max, dvy_max)
+            r_n = s.r + np.clip(r_n - s.r, -dvy_max * self.yaw_k, dvy_max * self.yaw_k)
         s.ax = (vx_n - vx) / h
         s.vx, s.vy, s.r = vx_n, vy_n, r_n
         # semi-implicit: the pose moves with the new velocities
@@ -194,3 +232,56 @@ def footprint(s: CarState, length_m: float, width_m: float) -> np.ndarray:
     xs = s.x[:, None] + local[None, :, 0] * c - local[None, :, 1] * sn
     ys = s.y[:, None] + local[None, :, 0] * sn + local[None, :, 1] * c
     return np.stack([xs, ys], axis=-1)
+
+
+def _kernel(x, y, yaw, vx, vy, r, steer, ax, steer_cmd, f_drive_cmd, f_stop, p, n_sub, h):  # pragma: no cover
+    """The substep equations of `VehicleModel._substep`, per car, in place (compiled by numba)."""
+    L, lf, lr, m, iz, fz_f, fz_r, mu, cf, cr = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9]
+    share_f, vmax, drag_k, roll_f, v_lo, v_hi = p[10], p[11], p[12], p[13], p[14], p[15]
+    steer_max, steer_rate, steer_lag, kinematic, yaw_k = p[16], p[17], p[18], p[19] > 0.5, p[20]
+    lag = max(steer_lag, h)
+    for i in range(x.shape[0]):
+        for _ in range(n_sub):
+            rate = min(max((steer_cmd[i] - steer[i]) / lag, -steer_rate), steer_rate)
+            d = min(max(steer[i] + rate * h, -steer_max), steer_max)
+            steer[i] = d
+            v = vx[i]
+            fade = min(max((vmax - v) / (0.02 * vmax), 0.0), 1.0)
+            f_drive = f_drive_cmd[i] * fade
+            fxf = min(f_drive * share_f, mu * fz_f)
+            fxr = min(f_drive * (1.0 - share_f), mu * fz_r)
+            f_resist = drag_k * v * v + (roll_f if v > 1e-3 else 0.0) + f_stop[i]
+            f_resist = min(f_resist, mu * (fz_f + fz_r))
+            tan_d = math.tan(d)
+            cd, sd = math.cos(d), math.sin(d)
+            vx_k = max(v + (fxf * cd + fxr - f_resist) / m * h, 0.0)
+            if kinematic:
+                vx_n, vy_n, r_n = vx_k, vx_k * lr * tan_d / L, vx_k * tan_d / L
+            else:
+                w = min(max((math.hypot(v, vy[i]) - v_lo) / (v_hi - v_lo), 0.0), 1.0)
+                vxs = max(v, v_lo)
+                alpha_f = d - math.atan2(vy[i] + lf * r[i], vxs)
+                alpha_r = -math.atan2(vy[i] - lr * r[i], vxs)
+                lim_f = math.sqrt(max((mu * fz_f) ** 2 - fxf * fxf, 0.0))
+                lim_r = math.sqrt(max((mu * fz_r) ** 2 - fxr * fxr, 0.0))
+                fyf = min(max(cf * alpha_f, -lim_f), lim_f)
+                fyr = min(max(cr * alpha_r, -lim_r), lim_r)
+                a_x = (fxr + fxf * cd - fyf * sd - f_resist) / m + vy[i] * r[i]
+                a_y = (fyr + fyf * cd + fxf * sd) / m - v * r[i]
+                rdot = (lf * (fyf * cd + fxf * sd) - lr * fyr) / iz
+                vx_d = max(v + a_x * h, 0.0)
+                vx_n = w * vx_d + (1.0 - w) * vx_k
+                vy_n = w * (vy[i] + a_y * h) + (1.0 - w) * vx_k * lr * tan_d / L
+                r_n = w * (r[i] + rdot * h) + (1.0 - w) * vx_k * tan_d / L
+                dvy_max = mu * G * h
+                vy_n = vy[i] + min(max(vy_n - vy[i], -dvy_max), dvy_max)
+                r_n = r[i] + min(max(r_n - r[i], -dvy_max * yaw_k), dvy_max * yaw_k)
+            ax[i] = (vx_n - v) / h
+            vx[i], vy[i], r[i] = vx_n, vy_n, r_n
+            yaw[i] = yaw[i] + r_n * h
+            c, sn = math.cos(yaw[i]), math.sin(yaw[i])
+            x[i] = x[i] + (vx_n * c - vy_n * sn) * h
+            y[i] = y[i] + (vx_n * sn + vy_n * c) * h
+
+
+_step_numba = numba.njit(cache=True, fastmath=False)(_kernel) if numba is not None else None

@@ -1,0 +1,202 @@
+"""Command line of the world: `coneracer sim` and `coneracer track {show,generate}`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from edge.errors import ConeracerError
+
+GENERATORS = ("seed", "seed-simple", "hard")
+DEFAULT_TRACK = Path(__file__).parent / "tracks" / "FSG.yaml"
+
+
+def _add_track_source(p: argparse.ArgumentParser, required: bool = True) -> None:
+    src = p.add_mutually_exclusive_group(required=required)
+    if not required:
+        p.set_defaults(default_track=DEFAULT_TRACK)
+    src.add_argument("track", nargs="?", metavar="FILE", help="track file: EUFS .csv or fssim .yaml")
+    src.add_argument("--track", dest="track_opt", metavar="FILE", help="track file (same as the positional FILE)")
+    src.add_argument("--generate", choices=GENERATORS, help="a random track from a generator instead of a file")
+    p.add_argument("--seed", type=int, default=0, help="generator seed, and the simulation's noise seed (default 0)")
+
+
+def _load_source(args) -> "Track":  # noqa: F821
+    from hil.generate import generate
+    from hil.trackio import load_track
+
+    path = args.track or getattr(args, "track_opt", None)
+    if path:
+        return load_track(path)
+    if args.generate:
+        return generate(args.generate, args.seed)
+    if getattr(args, "default_track", None):
+        return load_track(args.default_track)
+    raise ConeracerError("give a track FILE or --generate KIND")
+
+
+def _profile(args):
+    from edge.profile import load_profile
+
+    return load_profile(args.profile)
+
+
+def _emit(obj: dict) -> None:
+    json.dump(obj, sys.stdout, indent=None, default=float)
+    sys.stdout.write("\n")
+
+
+# -- coneracer sim ------------------------------------------------------------------------------
+
+
+def register_sim(sub) -> None:
+    p = sub.add_parser(
+        "sim",
+        help="drive K laps with the ground-truth pure-pursuit driver (no CAN)",
+        description="Closed loop without CAN: pure pursuit on the true centreline drives the world "
+        "(vehicle model, sensors, race control) for K laps and reports lap times and incidents. "
+        "Without a track it drives the built-in FSG layout.",
+    )
+    _add_track_source(p, required=False)
+    p.add_argument("--profile", default="ads-dv", help="vehicle profile name or .toml path (default ads-dv)")
+    p.add_argument("--laps", type=int, default=2, help="laps to drive (default 2)")
+    p.add_argument("--model", choices=("dynamic", "kinematic"), default="dynamic", help="vehicle model (default dynamic)")
+    p.add_argument("--no-stereo", action="store_true", help="skip the stereo camera model (faster)")
+    p.add_argument("--max-time", type=float, default=None, help="DNF after this many simulated seconds")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--plot", metavar="PNG", help="draw cones, boundaries and the driven path to this file")
+    p.set_defaults(func=cmd_sim)
+
+
+def cmd_sim(args) -> int:
+    from hil.sim import run_sim
+    from hil.validate import validate_track
+
+    if args.laps < 1:
+        raise ConeracerError("--laps must be at least 1")
+    profile = _profile(args)
+    track = _load_source(args).scaled(profile.track.scale)
+    errors = validate_track(track, profile.track.min_width_m)
+    if errors:
+        raise ConeracerError(f"track {track.name} is not drivable: {errors[0]}")
+    run = run_sim(track, profile, laps=args.laps, seed=args.seed, model=args.model,
+                  stereo=not args.no_stereo, max_time_s=args.max_time)
+    res = run.result
+    if args.plot:
+        from hil.plot import plot_drive
+
+        w = run.world
+        plot_drive(track, run.path, args.plot, title=f"{track.name} ({profile.name})", hits=w.cones[w.race.hit_by[0]])
+        res["plot"] = str(args.plot)
+    if args.json:
+        _emit(res)
+    else:
+        print(f"track {res['track']}  profile {res['profile']}  length {res['track_length_m']} m")
+        for i, t in enumerate(res["lap_times_s"], 1):
+            pen = res["lap_penalties_s"][i - 1]
+            print(f"  lap {i}: {t:8.3f} s" + (f"  (+{pen:.0f} s cones)" if pen else ""))
+        status = "finished" if res["finished"] else f"DNF ({res['dnf_reason']})"
+        print(f"{status}: {res['laps_completed']}/{args.laps} laps, off-track {res['off_track']}, "
+              f"cones hit {res['cones_hit']}, {res['sim_steps_per_s']:.0f} steps/s ({res['x_realtime']}x real time)")
+    return 0 if res["finished"] else 1
+
+
+# -- coneracer track ----------------------------------------------------------------------------
+
+
+def register_track(sub) -> None:
+    p = sub.add_parser("track", help="inspect, validate and generate tracks",
+                       description="Inspect, validate and generate tracks.")
+    tsub = p.add_subparsers(dest="track_command", metavar="ACTION", required=True)
+    show = tsub.add_parser("show", help="load or generate a track, validate it and print its figures",
+                           description="Load (EUFS .csv, fssim .yaml) or generate a track, validate it "
+                           "and print its figures. Exit 0 when valid, 1 when not, 2 when unreadable.")
+    _add_track_source(show)
+    show.add_argument("--profile", default=None, help="scale and minimum width from this profile (default: full size, FS rules)")
+    show.add_argument("--json", action="store_true", help="print one JSON object")
+    show.add_argument("--plot", metavar="PNG", help="draw the track to this file")
+    show.set_defaults(func=cmd_track_show)
+    gen = tsub.add_parser("generate", help="write a generated track as EUFS CSV",
+                          description="Write a generated track (full size) as EUFS CSV.")
+    gen.add_argument("kind", choices=GENERATORS)
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--out", required=True, metavar="CSV", help="output file")
+    gen.set_defaults(func=cmd_track_generate)
+
+
+def track_summary(track, min_width_m: float | None) -> dict:
+    import numpy as np
+
+    from hil.validate import validate_track
+
+    errors = validate_track(track, min_width_m)
+    out = {
+        "name": track.name,
+        "valid": not errors,
+        "errors": errors,
+        "n_blue": int(len(track.blue)),
+        "n_yellow": int(len(track.yellow)),
+        "n_orange": int(len(track.orange)),
+        "length_m": None,
+        "min_width_m": None,
+        "max_width_m": None,
+        "max_curvature_per_m": None,
+        "start_pose": None,
+        "min_width_required_m": min_width_m,
+    }
+    try:
+        g = track.geometry()
+    except ConeracerError:
+        return out  # no geometry: the error is in `errors`
+    out.update(
+        length_m=round(g.length_m, 3),
+        min_width_m=round(float(g.width.min()), 3),
+        max_width_m=round(float(g.width.max()), 3),
+        max_curvature_per_m=round(float(np.abs(g.curvature).max()), 4),
+        start_pose=[round(float(v), 4) for v in g.start_pose],
+    )
+    return out
+
+
+def cmd_track_show(args) -> int:
+    from hil.validate import FsRules
+
+    track = _load_source(args)
+    if args.profile:
+        profile = _profile(args)
+        track = track.scaled(profile.track.scale)
+        min_w = profile.track.min_width_m
+    else:
+        min_w = FsRules().min_width_m if args.generate else None
+    summary = track_summary(track, min_w)
+    if args.plot:
+        from hil.plot import plot_track
+
+        plot_track(track, args.plot)
+        summary["plot"] = str(args.plot)
+    if args.json:
+        _emit(summary)
+    else:
+        state = "valid" if summary["valid"] else "INVALID"
+        print(f"{summary['name']}: {state}; {summary['n_blue']} blue, {summary['n_yellow']} yellow, "
+              f"{summary['n_orange']} orange cones")
+        if summary["length_m"] is not None:
+            print(f"  length {summary['length_m']:.1f} m, width {summary['min_width_m']:.2f}-{summary['max_width_m']:.2f} m, "
+                  f"max curvature {summary['max_curvature_per_m']:.3f} 1/m")
+        for e in summary["errors"]:
+            print(f"  error: {e}")
+    return 0 if summary["valid"] else 1
+
+
+def cmd_track_generate(args) -> int:
+    from hil.generate import generate
+    from hil.trackio import write_eufs_csv
+
+    track = generate(args.kind, args.seed)
+    out = Path(args.out)
+    write_eufs_csv(track, out)
+    print(f"wrote {out} ({track.name}: {len(track.blue)} blue, {len(track.yellow)} yellow, "
+          f"{track.geometry().length_m:.1f} m)")
+    return 0
