@@ -53,6 +53,10 @@ def _seed_candidate(rng: np.random.Generator, simple: bool, size_m: tuple[float,
             t = rng.uniform(0.0, 1.0)
             out.append(a + t * seg + normal * rng.uniform(0.0, 0.15 * length) * rng.choice([-1.0, 1.0]))
         ring = np.array(out)
+    # start (cone 0, hence the car) in the middle of the longest edge rather than on a corner
+    edges = np.linalg.norm(np.roll(ring, -1, axis=0) - ring, axis=1)
+    k = int(np.argmax(edges))
+    ring = np.vstack([0.5 * (ring[k] + ring[(k + 1) % len(ring)]), np.roll(ring, -(k + 1), axis=0)])
     outer = resample_closed(ring, spacing_m)
     centre = np.asarray(shapely.Polygon(outer).centroid.coords)[0]
     inner = 0.75 * (outer - centre) + centre
@@ -170,12 +174,33 @@ def _place_cones(boundary: np.ndarray, max_spacing: float, min_spacing: float) -
     return boundary[cones]
 
 
+def _straight_runs(straight: np.ndarray) -> list[tuple[int, int]]:
+    """(start index, length) of each cyclic run of True, longest first."""
+    n = len(straight)
+    if straight.all():
+        return [(0, n)]
+    k0 = int(np.argmin(straight))  # start scanning at a bend so no run wraps unseen
+    runs, start, length = [], None, 0
+    for step in range(1, n + 1):
+        i = (k0 + step) % n
+        if straight[i]:
+            if start is None:
+                start, length = i, 0
+            length += 1
+        elif start is not None:
+            runs.append((start, length))
+            start = None
+    if start is not None:
+        runs.append((start, length))
+    return sorted(runs, key=lambda r: -r[1])
+
+
 def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5):
     w_min = rules.min_width_m + 0.3
     w_max = w_min + rng.uniform(0.5, 2.0)
     r_min = max(rules.min_outer_radius_m - w_min / 2.0, w_max / 2.0 + 2.0) + 0.5
-    nv = int(rng.integers(5, 10))
-    R = rng.uniform(55.0, 75.0)
+    nv = int(rng.integers(5, 9))
+    R = rng.uniform(60.0, 80.0)
     ang = (np.arange(nv) + rng.uniform(-0.3, 0.3, nv)) * 2 * np.pi / nv + rng.uniform(0, 2 * np.pi)
     rad = R * rng.uniform(0.45, 1.0, nv)
     # one forced hairpin: a far vertex with its neighbours pulled in and close by in angle
@@ -188,7 +213,7 @@ def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5):
     ang, rad = ang[order] % (2 * np.pi), rad[order]
     h = int(np.flatnonzero(order == h)[0])
     verts = np.column_stack([rad * np.cos(ang), rad * np.sin(ang)])
-    radii = r_min * rng.uniform(1.0, 3.0, nv)
+    radii = r_min * rng.uniform(1.0, 2.2, nv)
     radii[h] = r_min
     radii = _fit_radii(verts, radii)
     if radii is None or np.any(radii < r_min):
@@ -204,26 +229,23 @@ def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5):
     heading = np.arctan2(tangent[:, 1], tangent[:, 0])
     turnrate = np.abs((np.roll(heading, -1) - heading + np.pi) % (2 * np.pi) - np.pi) / ds
     straight = turnrate < 1e-3
-    # longest straight run (cyclic)
-    runs, best, cur, start_best, start_cur = straight, 0, 0, 0, 0
-    for i in range(2 * len(runs)):
-        if runs[i % len(runs)]:
-            if cur == 0:
-                start_cur = i
-            cur += 1
-            if cur > best and cur <= len(runs):
-                best, start_best = cur, start_cur
-        else:
-            cur = 0
+    runs = _straight_runs(turnrate < 1e-3)
+    if not runs:
+        return None
+    (start_best, best), rest = runs[0], runs[1:]
     s_idx = np.arange(len(centre))
     offset = np.zeros(len(centre))
-    if best * ds > 60.0 and rng.uniform() < 0.85:  # a chicane in the first part of the longest straight
+    # a chicane on the second-longest straight if it is long enough, else early on the longest
+    host = next(((a, n) for a, n in rest if n * ds > 45.0), None)
+    if host is None and best * ds > 60.0:
+        host = (start_best, best)
+    if host is not None and rng.uniform() < 0.9:
         Lc = rng.uniform(28.0, 40.0)
         A = rng.uniform(2.0, 3.5)
-        a0 = start_best + int(5.0 / ds)
+        a0 = host[0] + int(5.0 / ds)
         u = ((s_idx - a0) % len(centre)) * ds / Lc
-        inside = u < 1.0
-        offset = np.where(inside, A * np.sin(2 * np.pi * u) * np.sin(np.pi * u) ** 2, 0.0)
+        offset = np.where(u < 1.0, A * np.sin(2 * np.pi * u) * np.sin(np.pi * u) ** 2, 0.0)
+    if host is not None and host[0] == start_best:
         start_k = (a0 + int((Lc + 0.6 * (best * ds - Lc - 5.0)) / ds)) % len(centre)
     else:
         start_k = (start_best + best // 2) % len(centre)

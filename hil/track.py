@@ -242,6 +242,8 @@ def _crossing(a: np.ndarray, b: np.ndarray | None = None) -> tuple[int, int, np.
     # intersection point of segment i of a with segment j of the other
     d1, d2 = p2[i] - p1[i], q2[j] - q1[j]
     den = d1[0] * d2[1] - d1[1] * d2[0]
+    if den == 0.0:  # strictly crossing segments are never parallel, but guard the division
+        return int(i), int(j), p1[i]
     t = ((q1[j, 0] - p1[i, 0]) * d2[1] - (q1[j, 1] - p1[i, 1]) * d2[0]) / den
     return int(i), int(j), p1[i] + t * d1
 

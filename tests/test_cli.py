@@ -1,0 +1,99 @@
+"""The command line as a user meets it: help everywhere, JSON contracts, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO
+
+
+def run(*args, check=None):
+    p = subprocess.run([sys.executable, "-m", *args], cwd=REPO, capture_output=True, text=True, timeout=300)
+    if check is not None:
+        assert p.returncode == check, p.stderr
+    return p
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("edge", "--help"),
+        ("edge", "sim", "--help"),
+        ("edge", "track", "--help"),
+        ("edge", "track", "show", "--help"),
+        ("edge", "track", "generate", "--help"),
+        ("hil", "--help"),
+        ("hil", "sim", "--help"),
+        ("training", "--help"),
+    ],
+)
+def test_every_command_has_help(args):
+    p = run(*args, check=0)
+    assert "usage:" in p.stdout
+
+
+def test_console_script_is_installed():
+    import shutil
+
+    exe = shutil.which("coneracer") or str(REPO / ".venv" / "bin" / "coneracer")
+    p = subprocess.run([exe, "--help"], capture_output=True, text=True)
+    assert p.returncode == 0 and "sim" in p.stdout and "track" in p.stdout
+
+
+def test_sim_json_contract():
+    p = run("edge", "sim", "--generate", "hard", "--seed", "1", "--profile", "rc-1-10", "--laps", "1", "--json", check=0)
+    res = json.loads(p.stdout)
+    for key in ("laps_completed", "lap_times_s", "off_track", "cones_hit", "sim_steps_per_s"):
+        assert key in res
+    assert res["laps_completed"] == 1 and len(res["lap_times_s"]) == 1 and res["lap_times_s"][0] > 0
+    assert res["sim_steps_per_s"] > 0
+
+
+def test_sim_plot(tmp_path):
+    out = tmp_path / "drive.png"
+    run("edge", "sim", "--generate", "seed", "--seed", "2", "--profile", "rc-1-10", "--laps", "1", "--no-stereo",
+        "--plot", str(out), check=0)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_track_show_json_contract(tmp_path):
+    p = run("edge", "track", "show", "--generate", "hard", "--seed", "3", "--json", check=0)
+    res = json.loads(p.stdout)
+    for key in ("valid", "n_blue", "n_yellow", "length_m", "min_width_m", "errors"):
+        assert key in res
+    assert res["valid"] is True and res["errors"] == [] and res["min_width_m"] >= 3.0
+    out = tmp_path / "t.csv"
+    run("edge", "track", "generate", "hard", "--seed", "3", "--out", str(out), check=0)
+    again = json.loads(run("edge", "track", "show", str(out), "--json", check=0).stdout)
+    assert again["length_m"] == pytest.approx(res["length_m"], rel=1e-6)
+
+
+def test_invalid_track_reports_errors_and_exits_1(tmp_path):
+    bad = tmp_path / "open.csv"
+    rows = ["tag,x,y,direction,x_variance,y_variance,xy_covariance"]
+    rows += [f"blue,{x},2,0,0,0,0" for x in range(0, 60, 4)] + [f"yellow,{x},-2,0,0,0,0" for x in range(0, 60, 4)]
+    bad.write_text("\n".join(rows) + "\n")
+    p = run("edge", "track", "show", str(bad), "--json", check=1)
+    res = json.loads(p.stdout)
+    assert res["valid"] is False and "unclosed loop" in res["errors"][0]
+
+
+@pytest.mark.parametrize("content", [b"\x00\x01\x02garbage", b"tag,x\nblue,1\n", b"cones_left: [[1, 2]\n"])
+@pytest.mark.parametrize("command", ["sim", "track show"])
+def test_corrupt_file_one_line_error_no_traceback(tmp_path, content, command):
+    suffix = ".yaml" if content.startswith(b"cones") else ".csv"
+    path = tmp_path / f"corrupt{suffix}"
+    path.write_bytes(content)
+    p = run("edge", *command.split(), str(path), check=2)
+    assert "Traceback" not in p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(path.stem) in lines[0] and "error" in lines[0]
+
+
+def test_unknown_profile_is_a_clear_error():
+    p = run("edge", "sim", "--profile", "go-kart", check=2)
+    assert "unknown profile 'go-kart'" in p.stderr and "ads-dv" in p.stderr

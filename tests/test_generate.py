@@ -1,0 +1,89 @@
+"""Generators: seeded, reproducible, always valid; the hard one inside FS rules with its features."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hil.generate import generate, hard_track, seed_track
+from hil.validate import FsRules, check_fs_rules, validate_track
+
+SEEDS = range(100)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard"])
+def test_hundred_seeded_tracks_validate(kind):
+    for seed in SEEDS:
+        t = generate(kind, seed)
+        assert validate_track(t, FsRules().min_width_m) == [], (kind, seed)
+        if kind == "hard":
+            assert check_fs_rules(t) == [], seed
+
+
+@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard"])
+def test_same_seed_same_track_other_seed_other_track(kind):
+    a, b, c = generate(kind, 11), generate(kind, 11), generate(kind, 12)
+    np.testing.assert_array_equal(a.blue, b.blue)
+    np.testing.assert_array_equal(a.yellow, b.yellow)
+    assert a.blue.shape != c.blue.shape or not np.allclose(a.blue, c.blue)
+
+
+def test_seed_generator_follows_the_report():
+    for seed in range(10):
+        t = seed_track(seed)
+        g = t.geometry()
+        # inner boundary = outer scaled by 0.75 towards the centre: one inner cone per outer cone
+        assert len(t.blue) == len(t.yellow)
+        centre_guess = 4.0 * t.blue - 3.0 * t.yellow  # c from inner = 0.75 (outer - c) + c
+        assert np.allclose(centre_guess, centre_guess[0], atol=1e-9)
+        # checkpoints halfway between each outer cone and its inner copy
+        np.testing.assert_allclose(t.checkpoints, 0.5 * (t.blue + t.yellow), atol=1e-9)
+        # the car starts at the origin, as in the report
+        assert np.allclose(t.start_pose[:2], 0.0)
+        # outer cones at the fixed spacing
+        spacing = np.linalg.norm(np.diff(t.yellow[g.yellow_order], axis=0), axis=1)
+        assert np.median(spacing) == pytest.approx(4.0, rel=0.05)
+
+
+def test_simple_seed_tracks_skip_the_perturbation():
+    """Without midpoint perturbation the outer boundary is the concave hull itself: fewer corners."""
+    def corners(t):
+        g = t.geometry()
+        ring = t.yellow[g.yellow_order]
+        d = np.roll(ring, -1, axis=0) - ring
+        h = np.arctan2(d[:, 1], d[:, 0])
+        turn = np.abs((np.roll(h, -1) - h + np.pi) % (2 * np.pi) - np.pi)
+        return int((turn > 0.05).sum())
+
+    simple = np.mean([corners(seed_track(s, simple=True)) for s in range(10)])
+    full = np.mean([corners(seed_track(s)) for s in range(10)])
+    assert simple < full
+
+
+def test_hard_tracks_have_hairpins_chicanes_straights_and_varying_width():
+    n, hairpins, chicanes, straights, width_span = 30, 0, 0, 0, []
+    for seed in range(n):
+        t = hard_track(seed)
+        g = t.geometry()
+        ds = float(np.mean(np.diff(g.s)))
+        h = np.unwrap(g.heading)
+        total = h[-1] - h[0] + (h[1] - h[0])
+        hh = np.concatenate([h, h + total])
+        w = int(40.0 / ds)
+        hairpins += np.abs(hh[w:w + len(h)] - hh[: len(h)]).max() > np.radians(150)  # 150 deg in 40 m
+        k = g.curvature
+        sign = np.sign(k) * (np.abs(k) > 0.03)
+        nz = np.flatnonzero(sign)
+        chicanes += bool(np.any((sign[nz[1:]] != sign[nz[:-1]]) & (np.diff(nz) * ds < 20.0)))
+        flat = np.concatenate([np.abs(k) < 0.01] * 2)
+        run = best = 0
+        for v in flat:
+            run = run + 1 if v else 0
+            best = max(best, run)
+        straights += best * ds >= 30.0
+        width_span.append(g.width.max() - g.width.min())
+    assert hairpins >= 0.8 * n
+    assert chicanes >= 0.6 * n
+    assert straights >= 0.8 * n
+    assert np.median(width_span) > 0.5
