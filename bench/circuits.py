@@ -13,7 +13,7 @@ from pathlib import Path
 
 from edge.profile import load_profile
 from hil.sim import run_sim
-from hil.trackio import closed_track_files, load_track
+from hil.trackio import track_files, load_track
 from hil.validate import validate_track
 
 
@@ -27,7 +27,7 @@ def main() -> None:
     rows = []
     for name in args.profiles:
         profile = load_profile(name)
-        for path in closed_track_files(args.tracks):
+        for path in track_files(args.tracks):
             track = load_track(path).scaled(profile.track.scale)
             errors = validate_track(track, profile.track.min_width_m)
             if errors:

@@ -14,20 +14,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
 
-
-def _resample(path: np.ndarray, ds: float) -> np.ndarray:
-    closed = np.vstack([path, path[:1]])
-    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(int(round(s[-1] / ds)), 16)
-    t = np.linspace(0.0, s[-1], n, endpoint=False)
-    return np.column_stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])])
-
-
-def _normals(path: np.ndarray) -> np.ndarray:
-    t = np.roll(path, -1, axis=0) - np.roll(path, 1, axis=0)
-    t /= np.maximum(np.linalg.norm(t, axis=1), 1e-12)[:, None]
-    return np.column_stack([-t[:, 1], t[:, 0]])
+from edge.polyline import normals, resample_closed
 
 
 def racing_line(centre: np.ndarray, width_left: np.ndarray, width_right: np.ndarray, margin_m: float,
@@ -43,13 +30,13 @@ def racing_line(centre: np.ndarray, width_left: np.ndarray, width_right: np.ndar
     length = float(seg.sum())
     if ds is None:
         ds = max(float(np.median(width_left + width_right)) / 6.0, 1e-3)
-    c = _resample(centre, ds)
+    c = resample_closed(centre, ds, min_points=16)
     # widths at the resampled points (interpolated along arc length, periodic)
     sc = np.linspace(0.0, length, len(c), endpoint=False)
     wl = np.interp(sc, s, width_left, period=length) - margin_m
     wr = np.interp(sc, s, width_right, period=length) - margin_m
     lo, hi = np.minimum(-wr, 0.0), np.maximum(wl, 0.0)
-    n = _normals(c)
+    n = normals(c)
     m = len(c)
     # periodic second difference operator
     d2 = sparse.diags([np.ones(m), -2.0 * np.ones(m), np.ones(m)], [-1, 0, 1], shape=(m, m), format="lil")

@@ -23,7 +23,8 @@ import shapely
 import shapely.geometry
 
 from edge.errors import ConeracerError
-from hil.track import Track, resample_closed
+from edge.polyline import resample_closed
+from hil.track import Track
 from hil.validate import FsRules, check_fs_rules, validate_track
 
 MAX_ATTEMPTS = 400

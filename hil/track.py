@@ -17,6 +17,7 @@ import numpy as np
 import shapely
 
 from edge.errors import ConeracerError
+from edge.polyline import resample_closed
 
 MIN_CONES_PER_SIDE = 4
 
@@ -103,16 +104,6 @@ def order_loop(points: np.ndarray, other: np.ndarray | None = None) -> np.ndarra
         if not improved:
             break
     return tour
-
-
-def resample_closed(points: np.ndarray, ds: float) -> np.ndarray:
-    """Points at (about) equal arc-length spacing `ds` along a closed polyline."""
-    closed = np.vstack([points, points[:1]])
-    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(int(round(s[-1] / ds)), 8)
-    t = np.linspace(0.0, s[-1], n, endpoint=False)
-    return np.column_stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])])
 
 
 def _smooth_closed(points: np.ndarray, window: int) -> np.ndarray:

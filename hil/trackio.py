@@ -125,8 +125,9 @@ def write_eufs_csv(track: Track, path: str | Path | None = None) -> str:
     return text
 
 
-def closed_track_files(folder: str | Path) -> list[Path]:
+def track_files(folder: str | Path) -> list[Path]:
+    """Every track file (.csv, .yaml, .yml) in a folder, sorted by name."""
     return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in (".csv", ".yaml", ".yml"))
 
 
-__all__ = ["load_track", "read_eufs_csv", "read_fssim_yaml", "write_eufs_csv", "closed_track_files"]
+__all__ = ["load_track", "read_eufs_csv", "read_fssim_yaml", "write_eufs_csv", "track_files"]

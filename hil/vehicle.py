@@ -224,16 +224,6 @@ class VehicleModel:
         return s.x - self.lr * np.cos(s.yaw), s.y - self.lr * np.sin(s.yaw)
 
 
-def footprint(s: CarState, length_m: float, width_m: float) -> np.ndarray:
-    """(N, 4, 2) corners of each car's rectangle (length x width centred on the CG)."""
-    half_l, half_w = length_m / 2.0, width_m / 2.0
-    local = np.array([[half_l, half_w], [half_l, -half_w], [-half_l, -half_w], [-half_l, half_w]])
-    c, sn = np.cos(s.yaw)[:, None], np.sin(s.yaw)[:, None]
-    xs = s.x[:, None] + local[None, :, 0] * c - local[None, :, 1] * sn
-    ys = s.y[:, None] + local[None, :, 0] * sn + local[None, :, 1] * c
-    return np.stack([xs, ys], axis=-1)
-
-
 def _kernel(x, y, yaw, vx, vy, r, steer, ax, steer_cmd, f_drive_cmd, f_stop, p, n_sub, h):  # pragma: no cover
     """The substep equations of `VehicleModel._substep`, per car, in place (compiled by numba)."""
     L, lf, lr, m, iz, fz_f, fz_r, mu, cf, cr = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9]
