@@ -194,7 +194,8 @@ def check_cones(track: Track) -> None:
             raise TrackError(f"too few {colour} cones: {len(pts)}, need at least {MIN_CONES_PER_SIDE}")
 
 
-def _ordered_boundary(pts: np.ndarray, other: np.ndarray, colour: str) -> np.ndarray:
+def _ordered_boundary(pts: np.ndarray, other: np.ndarray, colour: str, labels: np.ndarray) -> np.ndarray:
+    """Driving-order indices into `pts`; error messages name cones by `labels` (file indices)."""
     order = order_loop(pts, other)
     ring = pts[order]
     edges = np.linalg.norm(np.roll(ring, -1, axis=0) - ring, axis=1)
@@ -204,7 +205,7 @@ def _ordered_boundary(pts: np.ndarray, other: np.ndarray, colour: str) -> np.nda
         a, b = order[worst], order[(worst + 1) % len(order)]
         raise TrackError(
             f"unclosed loop: the {colour} boundary has a {edges[worst]:.1f} m gap between {colour} cones "
-            f"{a} at ({pts[a, 0]:.2f}, {pts[a, 1]:.2f}) and {b} at ({pts[b, 0]:.2f}, {pts[b, 1]:.2f}) "
+            f"{labels[a]} at ({pts[a, 0]:.2f}, {pts[a, 1]:.2f}) and {labels[b]} at ({pts[b, 0]:.2f}, {pts[b, 1]:.2f}) "
             f"(median spacing {med:.1f} m); is this a closed circuit?"
         )
     return order
@@ -244,10 +245,23 @@ def _signed_area(ring: np.ndarray) -> float:
     return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
+def _first_of_each_position(pts: np.ndarray) -> np.ndarray:
+    """Indices of the cones left once duplicates (a cone listed twice, within 1 mm) are dropped."""
+    _, first = np.unique(np.round(pts / 1e-3), axis=0, return_index=True)
+    return np.sort(first)
+
+
+def _ordered_unique(pts: np.ndarray, other: np.ndarray, colour: str) -> np.ndarray:
+    keep = _first_of_each_position(pts)
+    if len(keep) < MIN_CONES_PER_SIDE:
+        raise TrackError(f"too few distinct {colour} cones: {len(keep)}, need at least {MIN_CONES_PER_SIDE}")
+    return keep[_ordered_boundary(pts[keep], other, colour, keep)]
+
+
 def _build_geometry(track: Track) -> Geometry:
     check_cones(track)
-    bo = _ordered_boundary(track.blue, track.yellow, "blue")
-    yo = _ordered_boundary(track.yellow, track.blue, "yellow")
+    bo = _ordered_unique(track.blue, track.yellow, "blue")
+    yo = _ordered_unique(track.yellow, track.blue, "yellow")
     blue, yellow = track.blue[bo], track.yellow[yo]
     for colour, ring, order in (("blue", blue, bo), ("yellow", yellow, yo)):
         hit = _crossing(ring)
