@@ -1,0 +1,156 @@
+"""The ADS-DV AI<->VCU CAN codec: cantools over the project's DBC, SI units at its edges.
+
+`ads_dv.dbc` (beside this file) holds the twelve AI2VCU/VCU2AI messages of the FS-AI ADS-DV
+interface with the reference DBC's bit layout (held to it signal by signal by the tests); the
+steering signals carry the 2026 car's +-30 deg range (the 2021 DBC says +-21; see PROTOCOL.md).
+
+Signal values cross this module in SI, named from the DBC signal with the unit as a suffix:
+deg -> `_rad` (radians), km/h -> `_mps`, Nm -> `_nm`, rpm -> `_rpm`, % -> `_pct`; unit-less
+signals keep their name, lower case (`STEER_REQUEST` -> `steer_request_rad`,
+`HYD_PRESS_F_REQ_pct` -> `hyd_press_f_req_pct`, `HANDSHAKE` -> `handshake`).
+
+Decoding never raises: unknown identifiers, extended frames, a wrong DLC, undecodable payloads and
+values outside a signal's range are counted in `CodecStats` and the frame is dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import can
+import cantools
+
+DBC_PATH = Path(__file__).with_name("ads_dv.dbc")
+
+AI2VCU = ("AI2VCU_Status", "AI2VCU_Drive_F", "AI2VCU_Drive_R", "AI2VCU_Steer", "AI2VCU_Brake")
+VCU2AI = ("VCU2AI_Status", "VCU2AI_Drive_F", "VCU2AI_Drive_R", "VCU2AI_Steer", "VCU2AI_Brake",
+          "VCU2AI_Speeds", "VCU2AI_Wheel_counts")
+
+# identifiers the AI must never transmit (PROTOCOL.md)
+RESERVED_IDS = ({0x000} | set(range(0x080, 0x085)) | set(range(0x120, 0x125)) | set(range(0x181, 0x185))
+                | set(range(0x600, 0x641)) | set(range(0x700, 0x706)))
+
+_UNITS = {"deg": ("_rad", math.pi / 180.0), "km/h": ("_mps", 1.0 / 3.6), "Nm": ("_nm", 1.0),
+          "rpm": ("_rpm", 1.0), "%": ("_pct", 1.0)}
+
+
+class CodecError(ValueError):
+    """An outgoing value the protocol cannot carry (a caller's bug: clamp before encoding)."""
+
+
+@dataclass
+class CodecStats:
+    decoded: int = 0
+    unknown_id: int = 0
+    bad_dlc: int = 0
+    malformed: int = 0
+    out_of_range: int = 0
+    by_reason: dict = field(default_factory=dict)
+
+    @property
+    def rejected(self) -> int:
+        return self.unknown_id + self.bad_dlc + self.malformed + self.out_of_range
+
+    def as_dict(self) -> dict:
+        return {"decoded": self.decoded, "unknown_id": self.unknown_id, "bad_dlc": self.bad_dlc,
+                "malformed": self.malformed, "out_of_range": self.out_of_range}
+
+
+@dataclass(frozen=True)
+class _Sig:
+    dbc: str  # DBC signal name
+    si: str  # SI name
+    factor: float  # SI = DBC value * factor
+    minimum: float | None
+    maximum: float | None
+    scale: float
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A decoded frame: message name, SI values, receive timestamp (the bus's, seconds)."""
+
+    name: str
+    values: dict
+    timestamp: float = 0.0
+
+
+def si_name(signal_name: str, unit: str | None) -> str:
+    base = signal_name.lower()
+    suffix, _ = _UNITS.get(unit or "", ("", 1.0))
+    if suffix and base.endswith(suffix):
+        return base
+    return base + suffix
+
+
+@lru_cache(maxsize=4)
+def load_database(path: str | Path = DBC_PATH) -> cantools.database.can.Database:
+    return cantools.database.load_file(str(path))
+
+
+class Codec:
+    def __init__(self, dbc: str | Path = DBC_PATH):
+        self.db = load_database(str(dbc))
+        self.stats = CodecStats()
+        self._by_id = {m.frame_id: m for m in self.db.messages}
+        self._by_name = {m.name: m for m in self.db.messages}
+        self._sigs: dict[str, list[_Sig]] = {}
+        for m in self.db.messages:
+            self._sigs[m.name] = [
+                _Sig(s.name, si_name(s.name, s.unit), _UNITS.get(s.unit or "", ("", 1.0))[1],
+                     s.minimum, s.maximum, s.scale)
+                for s in m.signals
+            ]
+
+    def frame_id(self, name: str) -> int:
+        return self._by_name[name].frame_id
+
+    def signal_names(self, name: str) -> list[str]:
+        return [s.si for s in self._sigs[name]]
+
+    def encode(self, name: str, values: dict, timestamp: float = 0.0) -> can.Message:
+        """SI values -> can.Message. Missing signals are 0; a value out of range raises CodecError."""
+        msg = self._by_name[name]
+        raw = {}
+        for s in self._sigs[name]:
+            v = values.get(s.si, 0)
+            if isinstance(v, bool):
+                v = int(v)
+            x = v / s.factor
+            if not math.isfinite(x):
+                raise CodecError(f"{name}.{s.si} = {v!r} is not finite")
+            # quantise to the signal's resolution first, so a value a hair past a limit is clamped
+            x = round(x / s.scale) * s.scale
+            if (s.minimum is not None and x < s.minimum - 1e-9) or (s.maximum is not None and x > s.maximum + 1e-9):
+                raise CodecError(f"{name}.{s.si} = {v!r} outside [{s.minimum}, {s.maximum}] (DBC units)")
+            raw[s.dbc] = min(max(x, s.minimum), s.maximum) if s.minimum is not None else x
+        data = msg.encode(raw, scaling=True, strict=True)
+        return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, dlc=msg.length,
+                           timestamp=timestamp)
+
+    def decode(self, m: can.Message) -> Frame | None:
+        """can.Message -> Frame with SI values, or None (counted) for anything not a valid ADS-DV frame."""
+        msg = self._by_id.get(m.arbitration_id) if not m.is_extended_id else None
+        if msg is None or m.is_remote_frame or m.is_error_frame:
+            self.stats.unknown_id += 1
+            return None
+        if len(m.data) != msg.length or m.dlc != msg.length:
+            self.stats.bad_dlc += 1
+            return None
+        try:
+            raw = msg.decode(bytes(m.data), decode_choices=False, scaling=True)
+        except Exception:  # cantools raises several types on corrupt payloads  # noqa: BLE001
+            self.stats.malformed += 1
+            return None
+        out = {}
+        for s in self._sigs[msg.name]:
+            x = raw[s.dbc]
+            if (s.minimum is not None and x < s.minimum - 1e-9) or (s.maximum is not None and x > s.maximum + 1e-9):
+                self.stats.out_of_range += 1
+                return None
+            out[s.si] = x * s.factor if s.factor != 1.0 else x
+        self.stats.decoded += 1
+        return Frame(msg.name, out, m.timestamp)

@@ -1,0 +1,148 @@
+"""The HIL in lock-step: the world, the virtual VCU and an AI, talking ADS-DV over a real bus.
+
+Every 10 ms of simulated time: the VCU sends its VCU2AI frames on the bus, the AI side reads
+them, decides and answers with its AI2VCU frames, the VCU reads those, and only then does the
+world advance (with the command the VCU applied from the previous answers). Nothing waits on the
+wall clock, so a run is deterministic and as fast as the CPU allows.
+
+The built-in AI (`--driver truth`) is `edge.can.ai_half.AiHalf` driven by pure pursuit on the
+ground truth, so the whole protocol is exercised before the edge daemon exists. A scripted
+operator selects the mission, switches AS/TS on, arms the EBS and gives GO 5 s after READY.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS, AiHalf, Request
+from edge.can.codec import Codec
+from edge.errors import ConeracerError
+from edge.profile import Profile
+from hil.sim import TruthDriver
+from hil.track import Track
+from hil.vcu import PROTOCOL_TRQ_MAX_NM, Vcu
+from hil.world import World
+
+GO_DELAY_S = 5.2  # after entering READY (the VCU needs >= 5 s)
+
+
+def open_bus(spec: str) -> can.BusABC:
+    """`virtual:NAME` (in-process) or `socketcan:CHANNEL` (vcan0, can0)."""
+    kind, _, channel = spec.partition(":")
+    if kind == "virtual":
+        return can.Bus(interface="virtual", channel=channel or "coneracer", receive_own_messages=False)
+    if kind == "socketcan":
+        import socket
+
+        if not hasattr(socket, "AF_CAN"):
+            raise ConeracerError("socketcan is not available on this system (no AF_CAN): use --can virtual:NAME")
+        try:
+            return can.Bus(interface="socketcan", channel=channel or "vcan0")
+        except (OSError, can.CanError) as e:
+            raise ConeracerError(f"cannot open socketcan channel {channel or 'vcan0'!r} ({e}); "
+                                 "create it with: modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0") from None
+    raise ConeracerError(f"unknown CAN spec {spec!r}: use virtual:NAME or socketcan:CHANNEL")
+
+
+class TruthAi:
+    """The AI half driven by ground-truth pure pursuit: the HIL's built-in test driver."""
+
+    def __init__(self, track: Track, profile: Profile, world: World):
+        self.world = world
+        self.profile = profile
+        self.ai = AiHalf(Codec())
+        self.driver = TruthDriver(track, profile)
+        self.protocol_nm_per_nm = PROTOCOL_TRQ_MAX_NM / profile.drive.max_axle_torque_nm
+        self.alive = True
+
+    def step(self, t: float) -> Request:
+        w = self.world
+        st = w.state
+        done = bool(w.race.race.finished[0] or w.race.race.dnf[0])
+        if done:
+            return Request(brake_pct=60.0, mission_done=True, lap_counter=int(w.race.race.laps[0]))
+        steer, accel = self.driver(st.pose()[0], float(st.vx[0]))
+        torque, brake = w.vehicle.accel_to_command(np.array([accel]), st.vx)
+        share = self.profile.drive.front_torque_share
+        total = float(torque[0]) * self.protocol_nm_per_nm / (2.0 if 0.0 < share < 1.0 else 1.0)
+        return Request(steer_rad=steer, torque_front_nm=total if share > 0 else 0.0,
+                       torque_rear_nm=total if share < 1 else 0.0, brake_pct=float(brake[0]) * 100.0,
+                       lap_counter=int(w.race.race.laps[0]), speed_actual_mps=float(st.vx[0]))
+
+
+@dataclass
+class HilResult:
+    result: dict
+    path: np.ndarray
+    world: World
+
+
+def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:coneracer-hil", laps: int = 2,
+                 mission: str = "trackdrive", seed: int = 0, max_time_s: float | None = None,
+                 res_at_s: float | None = None, ai_stop_at_s: float | None = None, stereo: bool = False) -> HilResult:
+    if mission not in MISSIONS:
+        raise ConeracerError(f"unknown mission {mission!r}: use one of {', '.join(MISSIONS)}")
+    world = World(track, profile, n=1, laps=laps, seed=seed, stereo=stereo, max_time_s=max_time_s)
+    vcu = Vcu(profile)
+    ai = TruthAi(track, profile, world)
+    vcu_bus, ai_bus = open_bus(can_spec), open_bus(can_spec)
+    op = vcu.operator
+    op.as_switch = op.ts_switch = op.ebs_armed = True
+    op.mission = MISSIONS[mission]
+    limit = world.race.max_time_s + 30.0
+    sent = received = 0
+    trace = []
+    t0 = time.perf_counter()
+    try:
+        while True:
+            t = world.t
+            wheels = world.wheels.read(world.state)
+            out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
+            for m in out.frames:
+                vcu_bus.send(m)
+                sent += 1
+            # the AI side: read, decide, answer (unless it has been stopped)
+            while (m := ai_bus.recv(timeout=0.0)) is not None:
+                received += 1
+                if ai.alive and (f := ai.ai.codec.decode(m)) is not None:
+                    ai.ai.on_frame(f, t)
+            if ai_stop_at_s is not None and t >= ai_stop_at_s:
+                ai.alive = False
+            if ai.alive:
+                ai.ai.set_request(ai.step(t))
+                for m in ai.ai.tick(t):
+                    ai_bus.send(m)
+                    sent += 1
+            while (m := vcu_bus.recv(timeout=0.0)) is not None:
+                received += 1
+                if (f := vcu.codec.decode(m)) is not None:
+                    vcu.on_frame(f, t)
+            # the operator: GO once READY has lasted long enough; the remote e-stop if asked
+            if vcu.ready_since is not None and t >= vcu.ready_since + GO_DELAY_S:
+                op.go = True
+            if res_at_s is not None and t >= res_at_s:
+                op.res_pressed = True
+            if out.state in (AS_FINISHED,) or (out.state == AS_EMERGENCY and world.state.vx[0] <= 0.0):
+                break
+            if t > limit:
+                break
+            world.step(out.command)
+            trace.append((world.t, world.state.x[0], world.state.y[0], world.state.vx[0]))
+    finally:
+        vcu_bus.shutdown()
+        ai_bus.shutdown()
+    wall = time.perf_counter() - t0
+    res = world.race.result(0)
+    res.update(
+        track=track.name, profile=profile.name, mission=mission, can=can_spec, laps_target=laps,
+        final_state=AS_NAMES[vcu.state], state_log=[list(e) for e in vcu.log], faults=sorted(vcu.faults),
+        sim_time_s=round(world.t, 3), x_realtime=round(world.t / max(wall, 1e-9), 1),
+        frames_sent=sent, frames_received=received,
+        codec_vcu=vcu.codec.stats.as_dict(), codec_ai=ai.ai.codec.stats.as_dict(),
+        reached_driving=any(AS_NAMES[AS_DRIVING] in s for _, s in vcu.log),
+    )
+    return HilResult(result=res, path=np.array(trace).reshape(-1, 4), world=world)
