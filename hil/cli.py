@@ -200,3 +200,55 @@ def cmd_track_generate(args) -> int:
     print(f"wrote {out} ({track.name}: {len(track.blue)} blue, {len(track.yellow)} yellow, "
           f"{track.geometry().length_m:.1f} m)")
     return 0
+
+
+# -- coneracer hil run --------------------------------------------------------------------------
+
+
+def register_hil(sub) -> None:
+    p = sub.add_parser("hil", help="the HIL simulator: the virtual car on a CAN bus",
+                       description="The HIL simulator: the world and a virtual VCU speaking ADS-DV on CAN.")
+    hsub = p.add_subparsers(dest="hil_command", metavar="ACTION", required=True)
+    run = hsub.add_parser("run", help="run a mission in lock-step with the built-in AI on the bus",
+                          description="Run a mission in lock-step: every 10 ms the VCU sends VCU2AI frames, the "
+                          "AI answers with AI2VCU frames, then the world advances. Deterministic, as fast as the CPU "
+                          "allows. Without a track it drives the built-in FSG layout.")
+    _add_track_source(run, required=False)
+    run.add_argument("--can", default="virtual:coneracer-hil", metavar="SPEC",
+                     help="virtual:NAME (in-process, default) or socketcan:CHANNEL (vcan0, can0)")
+    run.add_argument("--profile", default="ads-dv", help="vehicle profile (default ads-dv)")
+    run.add_argument("--mission", default="trackdrive", help="mission selected by the operator (default trackdrive)")
+    run.add_argument("--laps", type=int, default=2, help="laps of the mission (default 2)")
+    run.add_argument("--driver", choices=("truth",), default="truth",
+                     help="the AI on the bus: truth = pure pursuit on ground truth through the AI half of the protocol")
+    run.add_argument("--res-at", type=float, default=None, metavar="S", help="press the remote emergency stop at S seconds")
+    run.add_argument("--ai-stop-at", type=float, default=None, metavar="S", help="stop the AI at S seconds (comms loss)")
+    run.add_argument("--max-time", type=float, default=None, help="DNF after this many simulated seconds")
+    run.add_argument("--json", action="store_true", help="print one JSON object")
+    run.set_defaults(func=cmd_hil_run)
+
+
+def cmd_hil_run(args) -> int:
+    from hil.lockstep import run_lockstep
+
+    profile = _profile(args)
+    track = _load_source(args).scaled(profile.track.scale)
+    from hil.validate import validate_track
+
+    errors = validate_track(track, profile.track.min_width_m)
+    if errors:
+        raise ConeracerError(f"track {track.name} is not drivable: {errors[0]}")
+    run = run_lockstep(track, profile, can_spec=args.can, laps=args.laps, mission=args.mission, seed=args.seed,
+                       max_time_s=args.max_time, res_at_s=args.res_at, ai_stop_at_s=args.ai_stop_at)
+    res = run.result
+    if args.json:
+        _emit(res)
+    else:
+        print(f"track {res['track']}  profile {res['profile']}  mission {res['mission']}  bus {res['can']}")
+        for t, state in res["state_log"]:
+            print(f"  {t:8.2f} s  {state}")
+        for i, t in enumerate(res["lap_times_s"], 1):
+            print(f"  lap {i}: {t:8.3f} s")
+        print(f"{res['final_state']}: {res['laps_completed']}/{args.laps} laps, off-track {res['off_track']}, "
+              f"cones hit {res['cones_hit']}, faults {res['faults'] or 'none'}, {res['x_realtime']}x real time")
+    return 0 if res["final_state"] == "AS_FINISHED" else 1

@@ -1,0 +1,165 @@
+"""The CAN protocol: DBC conformance, codec round trips, fuzzed frames, the AI half's rules."""
+
+from __future__ import annotations
+
+import math
+
+import can
+import cantools
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from edge.can.ai_half import AS_DRIVING, AS_READY, FINISHED, FORWARD, NEUTRAL, NOT_SELECTED, RUNNING, SELECTED, AiHalf, Request
+from edge.can.codec import AI2VCU, DBC_PATH, RESERVED_IDS, VCU2AI, Codec, CodecError, Frame
+
+from conftest import REPO
+
+REFERENCE = REPO.parent / "shared" / "reference" / "ads-dv" / "ADSDV_2021_VCU_AI_interface_v2.dbc"
+# the project's DBC carries the 2026 car's steering range; everything else is the reference's
+WIDENED = {("VCU2AI_Steer", "ANGLE"): (-30, 30), ("VCU2AI_Steer", "ANGLE_MAX"): (0, 30),
+           ("VCU2AI_Steer", "ANGLE_REQUEST"): (-30, 30), ("AI2VCU_Steer", "STEER_REQUEST"): (-30, 30)}
+
+
+@pytest.mark.skipif(not REFERENCE.exists(), reason=f"reference DBC not found at {REFERENCE}")
+def test_dbc_matches_the_reference_message_by_message_signal_by_signal():
+    ours = cantools.database.load_file(str(DBC_PATH))
+    ref = cantools.database.load_file(str(REFERENCE))
+    assert sorted(m.name for m in ours.messages) == sorted(AI2VCU + VCU2AI)
+    for m in ours.messages:
+        r = ref.get_message_by_name(m.name)
+        assert (m.frame_id, m.length, m.is_extended_frame, m.senders) == (r.frame_id, r.length, r.is_extended_frame, r.senders)
+        assert sorted(s.name for s in m.signals) == sorted(s.name for s in r.signals), m.name
+        for s in m.signals:
+            rs = r.get_signal_by_name(s.name)
+            for attr in ("start", "length", "byte_order", "is_signed", "scale", "offset", "unit"):
+                assert getattr(s, attr) == getattr(rs, attr), (m.name, s.name, attr)
+            expected = WIDENED.get((m.name, s.name), (rs.minimum, rs.maximum))
+            assert (s.minimum, s.maximum) == expected, (m.name, s.name)
+
+
+def _random_values(codec: Codec, name: str, draw) -> dict:
+    msg = codec._by_name[name]
+    out = {}
+    for s, sig in zip(codec._sigs[name], msg.signals):
+        lo = sig.minimum if sig.minimum is not None else (-(2 ** (sig.length - 1)) if sig.is_signed else 0) * sig.scale
+        hi = sig.maximum if sig.maximum is not None else ((2 ** (sig.length - 1) - 1) if sig.is_signed else 2**sig.length - 1) * sig.scale
+        steps = int(round((hi - lo) / sig.scale))
+        out[s.si] = (lo + draw(st.integers(0, steps)) * sig.scale) * s.factor
+    return out
+
+
+@pytest.mark.parametrize("name", AI2VCU + VCU2AI)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_round_trip_every_message(name, data):
+    codec = Codec()
+    values = _random_values(codec, name, data.draw)
+    frame = codec.decode(codec.encode(name, values))
+    assert frame is not None and frame.name == name
+    for k, v in values.items():
+        sig = next(s for s in codec._sigs[name] if s.si == k)
+        assert frame.values[k] == pytest.approx(v, abs=sig.scale * sig.factor * 0.51), k
+
+
+def test_encode_refuses_what_the_protocol_cannot_carry():
+    codec = Codec()
+    with pytest.raises(CodecError, match="steer_request_rad"):
+        codec.encode("AI2VCU_Steer", {"steer_request_rad": math.radians(45)})
+    with pytest.raises(CodecError, match="not finite"):
+        codec.encode("AI2VCU_Steer", {"steer_request_rad": float("nan")})
+    # degrees and km/h exist only inside the codec
+    m = codec.encode("AI2VCU_Steer", {"steer_request_rad": math.radians(10.0)})
+    assert int.from_bytes(m.data[:2], "little", signed=True) == 100
+
+
+def test_fuzzed_frames_never_raise_and_counters_add_up():
+    codec = Codec()
+    ai, rng = AiHalf(Codec()), np.random.default_rng(0)
+    from edge.profile import load_profile
+    from hil.vcu import Vcu
+
+    vcu = Vcu(load_profile("ads-dv"))
+    n = 100_000
+    valid = np.array([codec.frame_id(x) for x in AI2VCU + VCU2AI])
+    lengths = {codec.frame_id(x): codec._by_name[x].length for x in AI2VCU + VCU2AI}
+    # half on the protocol's identifiers (mostly with the right DLC), the rest in and around its range
+    u = rng.random(n)
+    ids = np.where(u < 0.5, rng.choice(valid, n), np.where(u < 0.8, rng.integers(0x4F0, 0x540, n), rng.integers(0, 0x800, n)))
+    dlcs = np.array([lengths.get(int(i), 8) if rng.random() < 0.7 else int(rng.integers(0, 9)) for i in ids])
+    payload = rng.integers(0, 256, (n, 8), dtype=np.uint8)
+    decoded = 0
+    for i in range(n):
+        m = can.Message(arbitration_id=int(ids[i]), data=bytes(payload[i, : dlcs[i]]), is_extended_id=bool(i % 97 == 0))
+        f = codec.decode(m)
+        if f is not None:
+            decoded += 1
+            ai.on_frame(f, i * 1e-3)
+            vcu.on_frame(f, i * 1e-3)
+    s = codec.stats
+    assert s.decoded == decoded and s.decoded + s.rejected == n
+    assert s.unknown_id > 0 and s.bad_dlc > 0 and s.out_of_range > 0 and s.decoded > 1000
+
+
+# -- the AI half ----------------------------------------------------------------------------
+
+
+def vcu_frame(codec, name, **values):
+    return codec.decode(codec.encode(name, values))
+
+
+def test_ai_sends_zero_until_driving_and_clamps_to_what_the_vcu_allows():
+    c = Codec()
+    ai = AiHalf(c)
+    ai.set_request(Request(steer_rad=0.5, torque_front_nm=150, torque_rear_nm=150))
+    out = {f.name: f.values for f in (c.decode(m) for m in ai.tick(0.0))}
+    assert set(out) == set(AI2VCU)
+    assert out["AI2VCU_Steer"]["steer_request_rad"] == 0 and out["AI2VCU_Drive_F"]["front_axle_trq_request_nm"] == 0
+    assert out["AI2VCU_Status"]["mission_status"] == NOT_SELECTED
+    # DRIVING, but no VCU2AI_Steer / Drive frames yet: limits are 0
+    ai.on_frame(vcu_frame(c, "VCU2AI_Status", as_state=AS_DRIVING, ami_state=4, handshake=1))
+    out = {f.name: f.values for f in (c.decode(m) for m in ai.tick(0.01))}
+    assert out["AI2VCU_Steer"]["steer_request_rad"] == 0 and out["AI2VCU_Drive_R"]["rear_axle_trq_request_nm"] == 0
+    assert out["AI2VCU_Status"]["handshake"] == 1 and out["AI2VCU_Status"]["mission_status"] == RUNNING
+    assert out["AI2VCU_Status"]["direction_request"] == FORWARD
+    ai.on_frame(vcu_frame(c, "VCU2AI_Steer", angle_max_rad=math.radians(21)))
+    ai.on_frame(vcu_frame(c, "VCU2AI_Drive_F", front_axle_trq_max_nm=100))
+    ai.on_frame(vcu_frame(c, "VCU2AI_Drive_R", rear_axle_trq_max_nm=195))
+    out = {f.name: f.values for f in (c.decode(m) for m in ai.tick(0.02))}
+    assert out["AI2VCU_Steer"]["steer_request_rad"] == pytest.approx(math.radians(21), abs=1e-3)
+    assert out["AI2VCU_Drive_F"]["front_axle_trq_request_nm"] == pytest.approx(100)
+    assert out["AI2VCU_Drive_R"]["rear_axle_trq_request_nm"] == pytest.approx(150)
+    # any brake zeroes torque
+    ai.set_request(Request(torque_front_nm=50, torque_rear_nm=50, brake_pct=20))
+    out = {f.name: f.values for f in (c.decode(m) for m in ai.tick(0.03))}
+    assert out["AI2VCU_Drive_F"]["front_axle_trq_request_nm"] == 0 and out["AI2VCU_Brake"]["hyd_press_f_req_pct"] == 20
+
+
+def test_mission_status_progression_and_finish_only_at_standstill():
+    c = Codec()
+    ai = AiHalf(c)
+    status = lambda: next(f.values for f in (c.decode(m) for m in ai.tick(0.0)) if f.name == "AI2VCU_Status")  # noqa: E731
+    ai.on_frame(vcu_frame(c, "VCU2AI_Status", as_state=AS_READY, ami_state=4))
+    assert status()["mission_status"] == SELECTED and status()["direction_request"] == NEUTRAL
+    ai.on_frame(vcu_frame(c, "VCU2AI_Status", as_state=AS_DRIVING, ami_state=4))
+    assert status()["mission_status"] == RUNNING
+    ai.set_request(Request(mission_done=True, brake_pct=50))
+    ai.on_frame(vcu_frame(c, "VCU2AI_Speeds", fl_wheel_speed_rpm=100, fr_wheel_speed_rpm=100, rl_wheel_speed_rpm=100, rr_wheel_speed_rpm=100))
+    s = status()
+    assert s["mission_status"] == RUNNING and s["direction_request"] == FORWARD  # still rolling
+    ai.on_frame(vcu_frame(c, "VCU2AI_Speeds", fl_wheel_speed_rpm=0, fr_wheel_speed_rpm=0, rl_wheel_speed_rpm=0, rr_wheel_speed_rpm=3))
+    s = status()
+    assert s["mission_status"] == FINISHED and s["direction_request"] == NEUTRAL
+
+
+def test_ai_never_sends_a_reserved_identifier():
+    c = Codec()
+    ids = {m.arbitration_id for m in AiHalf(c).tick(0.0)}
+    assert ids == {c.frame_id(n) for n in AI2VCU} and not ids & RESERVED_IDS
+
+
+def test_frame_dataclass_keeps_the_timestamp():
+    c = Codec()
+    m = c.encode("VCU2AI_Speeds", {}, timestamp=1.25)
+    assert isinstance(c.decode(m), Frame) and c.decode(m).timestamp == 1.25

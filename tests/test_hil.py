@@ -1,0 +1,67 @@
+"""The HIL through a real python-can bus (virtual interface, lock-step): whole missions."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+
+from hil.generate import hard_track
+from hil.lockstep import open_bus, run_lockstep
+from hil.trackio import load_track
+from hil.cli import DEFAULT_TRACK
+from edge.errors import ConeracerError
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("profile_name", ["ads-dv", "rc-1-10"])
+def test_truth_driver_completes_a_two_lap_trackdrive_on_fsg(profile_name):
+    from edge.profile import load_profile
+
+    p = load_profile(profile_name)
+    res = run_lockstep(load_track(DEFAULT_TRACK).scaled(p.track.scale), p, laps=2,
+                       can_spec=f"virtual:fsg-{profile_name}").result
+    states = [s for _, s in res["state_log"]]
+    assert states == ["AS_OFF", "AS_READY", "AS_DRIVING", "AS_FINISHED"], res["state_log"]
+    assert res["laps_completed"] == 2 and res["off_track"] == 0 and res["faults"] == []
+    ready, driving = res["state_log"][1][0], res["state_log"][2][0]
+    assert driving - ready >= 5.0
+    for side in ("codec_vcu", "codec_ai"):
+        assert res[side]["decoded"] > 0 and res[side]["unknown_id"] == 0 and res[side]["bad_dlc"] == 0
+
+
+def test_remote_emergency_stop_brakes_at_the_ebs_rate(rc):
+    track = hard_track(0).scaled(rc.track.scale)
+    run = run_lockstep(track, rc, laps=1, res_at_s=9.0, can_spec="virtual:res")
+    res = run.result
+    assert res["final_state"] == "AS_EMERGENCY_BRAKE" and res["faults"] == ["RES"]
+    # the car stopped; over the braking the deceleration is the EBS rate (minus nothing: EBS alone)
+    path = run.path
+    t_brake = float(res["state_log"][-1][0])
+    k = np.searchsorted(path[:, 0], t_brake + 0.05)
+    v0, t0 = path[k, 3], path[k, 0]
+    moving = path[k:][path[k:, 3] > 0.05]
+    decel = (v0 - moving[-1, 3]) / (moving[-1, 0] - t0)
+    assert path[-1, 3] == 0.0
+    assert decel == pytest.approx(rc.drive.ebs_decel_mps2, rel=0.15)
+
+
+def test_killed_ai_means_comms_lost_and_emergency_brake(ads_dv):
+    track = hard_track(1)
+    res = run_lockstep(track, ads_dv, laps=1, ai_stop_at_s=8.0, can_spec="virtual:kill").result
+    assert res["final_state"] == "AS_EMERGENCY_BRAKE"
+    assert any(f.startswith("AI_COMMS_LOST") for f in res["faults"])
+    t = float(res["state_log"][-1][0])
+    assert 8.0 + 0.09 <= t <= 8.0 + 0.12
+
+
+def test_socketcan_without_the_kernel_is_a_clear_error():
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.close()
+        pytest.skip("this kernel has SocketCAN: the error path is not reachable")
+    except (OSError, AttributeError):
+        pass
+    with pytest.raises(ConeracerError, match="modprobe vcan"):
+        open_bus("socketcan:vcan0")
