@@ -7,6 +7,7 @@ Prints a markdown table: lap times, off-track excursions, cones hit, simulation 
 
 from __future__ import annotations
 
+import _path  # noqa: F401  (first: import path and one-core pinning)
 import argparse
 import json
 from pathlib import Path

@@ -10,14 +10,7 @@ built-in FSG layout (one core) and reports the median over repeats.
 
 from __future__ import annotations
 
-import os
-import sys
-
-# this file is named like the package it measures: keep its folder off the import path
-sys.path[:] = [x for x in sys.path if os.path.abspath(x or ".") != os.path.dirname(os.path.abspath(__file__))]
-
-for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ.setdefault(var, "1")
+import _path  # noqa: F401  (first: import path and one-core pinning)
 
 import argparse  # noqa: E402
 import json  # noqa: E402

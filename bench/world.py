@@ -12,10 +12,7 @@ reference implementation of the same equations run in the same process, with the
 
 from __future__ import annotations
 
-import os
-
-for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ.setdefault(var, "1")
+import _path  # noqa: F401  (first: import path and one-core pinning)
 
 import argparse  # noqa: E402
 import json  # noqa: E402
