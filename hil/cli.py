@@ -223,6 +223,10 @@ def register_hil(sub) -> None:
                      help="the AI on the bus: truth = pure pursuit on ground truth through the AI half of the protocol")
     run.add_argument("--res-at", type=float, default=None, metavar="S", help="press the remote emergency stop at S seconds")
     run.add_argument("--ai-stop-at", type=float, default=None, metavar="S", help="stop the AI at S seconds (comms loss)")
+    run.add_argument("--faults", metavar="FILE", help="fault plan: TOML [[fault]] tables or a JSON list (see hil/faults.py)")
+    run.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                     help="one fault, KIND:key=value:..., e.g. drop:ids=0x513:start=10:duration=0.2 (repeatable)")
+    run.add_argument("--stereo", action="store_true", help="run the stereo camera model too (detection faults act on it)")
     run.add_argument("--max-time", type=float, default=None, help="DNF after this many simulated seconds")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.set_defaults(func=cmd_hil_run)
@@ -238,8 +242,13 @@ def cmd_hil_run(args) -> int:
     errors = validate_track(track, profile.track.min_width_m)
     if errors:
         raise ConeracerError(f"track {track.name} is not drivable: {errors[0]}")
+    from hil.faults import FaultPlan, parse_spec
+
+    plan = FaultPlan.load(args.faults) if args.faults else FaultPlan()
+    plan.faults.extend(parse_spec(spec) for spec in args.fault)
     run = run_lockstep(track, profile, can_spec=args.can, laps=args.laps, mission=args.mission, seed=args.seed,
-                       max_time_s=args.max_time, res_at_s=args.res_at, ai_stop_at_s=args.ai_stop_at)
+                       max_time_s=args.max_time, res_at_s=args.res_at, ai_stop_at_s=args.ai_stop_at,
+                       stereo=args.stereo, faults=plan)
     res = run.result
     if args.json:
         _emit(res)

@@ -22,6 +22,7 @@ from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MI
 from edge.can.codec import Codec
 from edge.errors import ConeracerError
 from edge.profile import Profile
+from hil.faults import CanFaults, FaultPlan
 from hil.sim import TruthDriver
 from hil.track import Track
 from hil.vcu import PROTOCOL_TRQ_MAX_NM, Vcu
@@ -83,10 +84,13 @@ class HilResult:
 
 def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:coneracer-hil", laps: int = 2,
                  mission: str = "trackdrive", seed: int = 0, max_time_s: float | None = None,
-                 res_at_s: float | None = None, ai_stop_at_s: float | None = None, stereo: bool = False) -> HilResult:
+                 res_at_s: float | None = None, ai_stop_at_s: float | None = None, stereo: bool = False,
+                 faults: FaultPlan | None = None) -> HilResult:
     if mission not in MISSIONS:
         raise ConeracerError(f"unknown mission {mission!r}: use one of {', '.join(MISSIONS)}")
-    world = World(track, profile, n=1, laps=laps, seed=seed, stereo=stereo, max_time_s=max_time_s)
+    plan = faults or FaultPlan()
+    world = World(track, profile, n=1, laps=laps, seed=seed, stereo=stereo, max_time_s=max_time_s, faults=plan)
+    can_faults = CanFaults(plan, np.random.default_rng([seed, 0xCA4]))
     vcu = Vcu(profile)
     ai = TruthAi(track, profile, world)
     vcu_bus, ai_bus = open_bus(can_spec), open_bus(can_spec)
@@ -100,9 +104,9 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
     try:
         while True:
             t = world.t
-            wheels = world.wheels.read(world.state)
+            wheels = world.read_wheels()
             out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
-            for m in out.frames:
+            for m in can_faults.pass_frames(t, "vcu2ai", out.frames):
                 vcu_bus.send(m)
                 sent += 1
             # the AI side: read, decide, answer (unless it has been stopped)
@@ -112,11 +116,18 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                     ai.ai.on_frame(f, t)
             if ai_stop_at_s is not None and t >= ai_stop_at_s:
                 ai.alive = False
+            answer = []
             if ai.alive:
                 ai.ai.set_request(ai.step(t))
-                for m in ai.ai.tick(t):
-                    ai_bus.send(m)
-                    sent += 1
+                answer = ai.ai.tick(t)
+                stuck = can_faults.stuck_handshake(t)
+                if stuck is not None:
+                    codec = ai.ai.codec
+                    answer = [codec.encode("AI2VCU_Status", {**codec.decode(m).values, "handshake": stuck}, t)
+                              if m.arbitration_id == codec.frame_id("AI2VCU_Status") else m for m in answer]
+            for m in can_faults.pass_frames(t, "ai2vcu", answer):
+                ai_bus.send(m)
+                sent += 1
             while (m := vcu_bus.recv(timeout=0.0)) is not None:
                 received += 1
                 if (f := vcu.codec.decode(m)) is not None:
@@ -144,5 +155,6 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
         frames_sent=sent, frames_received=received,
         codec_vcu=vcu.codec.stats.as_dict(), codec_ai=ai.ai.codec.stats.as_dict(),
         reached_driving=any(AS_NAMES[AS_DRIVING] in s for _, s in vcu.log),
+        injected=plan.describe(), injected_counts=can_faults.counts,
     )
     return HilResult(result=res, path=np.array(trace).reshape(-1, 4), world=world)

@@ -60,7 +60,7 @@ class StereoRig:
         return ok
 
     def capture(self, pose: np.ndarray, cones_xy: np.ndarray, colours: np.ndarray, stamp_s: float,
-                pixel_noise_scale: float = 1.0) -> DetectionFrame:
+                pixel_noise_scale: float = 1.0, extra_false_positives: float = 0.0) -> DetectionFrame:
         """One stereo frame seen from `pose` (x, y, yaw of the CG) of cones (M, 2) with colour codes."""
         s = self.p.sensors
         rng = self.rng
@@ -82,7 +82,7 @@ class StereoRig:
         col = colours[idx].astype(np.int8).copy()
         conf = np.clip(1.0 - 0.4 * frac + rng.normal(0.0, 0.03, len(idx)), 0.05, 1.0)
         # false positives: plausible cones on the ground inside the view
-        n_fp = int(rng.poisson(s.false_positive_rate))
+        n_fp = int(rng.poisson(s.false_positive_rate + extra_false_positives))
         if n_fp:
             r = rng.uniform(0.1 * s.max_range_m, s.max_range_m, n_fp)
             a = rng.uniform(-0.6, 0.6, n_fp)

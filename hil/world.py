@@ -14,6 +14,7 @@ import numpy as np
 
 from edge.detections import COLOUR_CODE, DetectionFrame
 from edge.profile import Profile
+from hil.faults import FaultPlan
 from hil.race import RaceControl
 from hil.sensors import StereoRig, WheelSensors
 from hil.track import Track
@@ -35,7 +36,8 @@ def default_time_limit(track: Track, profile: Profile, laps: int) -> float:
 
 class World:
     def __init__(self, track: Track, profile: Profile, *, n: int = 1, laps: int = 1, seed: int = 0,
-                 model: str = "dynamic", stereo: bool = True, max_time_s: float | None = None):
+                 model: str = "dynamic", stereo: bool = True, max_time_s: float | None = None,
+                 faults: FaultPlan | None = None):
         self.track = track
         self.profile = profile
         self.n = n
@@ -53,6 +55,7 @@ class World:
         self.cone_colour = np.concatenate([
             np.full(len(track.blue), COLOUR_CODE["blue"]), np.full(len(track.yellow), COLOUR_CODE["yellow"]),
             np.full(len(track.orange), COLOUR_CODE["orange"])]).astype(np.int8)
+        self.faults = faults or FaultPlan()
         self.dt = profile.sim.dt_s
         self.steps = 0
         self.t = 0.0
@@ -63,22 +66,48 @@ class World:
     def done(self) -> np.ndarray:
         return self.race.race.finished | self.race.race.dnf
 
+    def _fault(self, kind: str):
+        return next(iter(self.faults.active(self.t, {kind})), None)
+
     def step(self, cmd: Command) -> StepOutput:
+        sat = self._fault("steering_saturation")
+        if sat is not None:
+            lim = sat.p("limit_rad", 0.0)
+            cmd = Command(steer_rad=np.clip(cmd.steer_rad, -lim, lim), torque_nm=cmd.torque_nm, brake=cmd.brake, ebs=cmd.ebs)
         self.vehicle.step(self.state, cmd)
-        self.wheels.advance(self.state, self.dt)
+        slip_f = self._fault("wheel_slip")
+        slip = slip_f.p("slip", 0.0) if slip_f is not None else 0.0
+        self.wheels.advance(self.state, self.dt, slip)
         self.steps += 1
         self.t = self.steps * self.dt
         race = self.race.update(self.t, self.state)
         delivered = []
         if self.stereo:
             while self.next_frame_t <= self.t + 1e-9:
-                pose = self.state.pose()
-                for i, rig in enumerate(self.stereo):
-                    frame = rig.capture(pose[i], self.cones, self.cone_colour, self.t)  # stamped at capture
-                    self._in_flight.append((self.t + self.profile.sensors.latency_s, i, frame))
+                if self._fault("detection_dropout") is None:
+                    noise = self._fault("pixel_noise")
+                    fp = self._fault("false_positives")
+                    pose = self.state.pose()
+                    for i, rig in enumerate(self.stereo):
+                        frame = rig.capture(pose[i], self.cones, self.cone_colour, self.t,  # stamped at capture
+                                            pixel_noise_scale=noise.p("scale", 1.0) if noise else 1.0,
+                                            extra_false_positives=fp.p("rate", 0.0) if fp else 0.0)
+                        self._in_flight.append((self.t + self.profile.sensors.latency_s, i, frame))
                 self.next_frame_t += self.stereo[0].period_s
             due = [f for f in self._in_flight if f[0] <= self.t + 1e-9]
             if due:
                 self._in_flight = [f for f in self._in_flight if f[0] > self.t + 1e-9]
                 delivered = [(i, frame) for _, i, frame in due]
-        return StepOutput(t=self.t, wheels=self.wheels.read(self.state), detections=delivered, race=race)
+        return StepOutput(t=self.t, wheels=self.read_wheels(), detections=delivered, race=race)
+
+    def read_wheels(self) -> dict[str, np.ndarray]:
+        """Wheel sensor readings now, with any active slip and bias faults."""
+        slip_f = self._fault("wheel_slip")
+        out = self.wheels.read(self.state, slip_f.p("slip", 0.0) if slip_f is not None else 0.0)
+        bias = self._fault("sensor_bias")
+        if bias is not None:
+            out["wheel_rpm"] = np.maximum(out["wheel_rpm"] + np.round(bias.p("wheel_rpm", 0.0)), 0.0)
+            out["steer_rad"] = out["steer_rad"] + bias.p("steer_rad", 0.0)
+            if "yaw_rate_radps" in out:
+                out["yaw_rate_radps"] = out["yaw_rate_radps"] + bias.p("yaw_rate_radps", 0.0)
+        return out

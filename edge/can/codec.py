@@ -16,6 +16,7 @@ values outside a signal's range are counted in `CodecStats` and the frame is dro
 from __future__ import annotations
 
 import math
+from math import isfinite
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -115,21 +116,27 @@ class Codec:
         """SI values -> can.Message. Missing signals are 0; a value out of range raises CodecError."""
         msg = self._by_name[name]
         raw = {}
+        get = values.get
         for s in self._sigs[name]:
-            v = values.get(s.si, 0)
-            if isinstance(v, bool):
-                v = int(v)
-            x = v / s.factor
-            if not math.isfinite(x):
+            v = get(s.si, 0)
+            x = v / s.factor if s.factor != 1.0 else v
+            if not isfinite(x):
                 raise CodecError(f"{name}.{s.si} = {v!r} is not finite")
             # quantise to the signal's resolution first, so a value a hair past a limit is clamped
             x = round(x / s.scale) * s.scale
-            if (s.minimum is not None and x < s.minimum - 1e-9) or (s.maximum is not None and x > s.maximum + 1e-9):
-                raise CodecError(f"{name}.{s.si} = {v!r} outside [{s.minimum}, {s.maximum}] (DBC units)")
-            raw[s.dbc] = min(max(x, s.minimum), s.maximum) if s.minimum is not None else x
-        data = msg.encode(raw, scaling=True, strict=True)
+            lo, hi = s.minimum, s.maximum
+            if lo is not None:
+                if not (lo - 1e-9 <= x <= hi + 1e-9):
+                    raise CodecError(f"{name}.{s.si} = {v!r} outside [{lo}, {hi}] (DBC units)")
+                x = lo if x < lo else (hi if x > hi else x)
+            raw[s.dbc] = x
+        # ranges are checked above; cantools still refuses what the bits cannot hold
+        try:
+            data = msg.encode(raw, scaling=True, strict=False)
+        except Exception as e:  # noqa: BLE001 - cantools raises several types
+            raise CodecError(f"{name}: cannot encode ({e})") from None
         return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, dlc=msg.length,
-                           timestamp=timestamp)
+                           timestamp=timestamp, check=False)
 
     def decode(self, m: can.Message) -> Frame | None:
         """can.Message -> Frame with SI values, or None (counted) for anything not a valid ADS-DV frame."""
@@ -148,7 +155,7 @@ class Codec:
         out = {}
         for s in self._sigs[msg.name]:
             x = raw[s.dbc]
-            if (s.minimum is not None and x < s.minimum - 1e-9) or (s.maximum is not None and x > s.maximum + 1e-9):
+            if s.minimum is not None and not (s.minimum - 1e-9 <= x <= s.maximum + 1e-9):
                 self.stats.out_of_range += 1
                 return None
             out[s.si] = x * s.factor if s.factor != 1.0 else x
