@@ -227,9 +227,41 @@ def register_hil(sub) -> None:
     run.add_argument("--fault", action="append", default=[], metavar="SPEC",
                      help="one fault, KIND:key=value:..., e.g. drop:ids=0x513:start=10:duration=0.2 (repeatable)")
     run.add_argument("--stereo", action="store_true", help="run the stereo camera model too (detection faults act on it)")
+    run.add_argument("--zenoh", metavar="ENDPOINT", default=None,
+                     help="listen on this zenoh endpoint (tcp/127.0.0.1:PORT): publish detections at the camera rate "
+                     "on car/<car>/perception/cones, take a remote e-stop on car/<car>/control/estop")
+    run.add_argument("--car", default="sim", help="car name in the zenoh keys (default sim)")
     run.add_argument("--max-time", type=float, default=None, help="DNF after this many simulated seconds")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.set_defaults(func=cmd_hil_run)
+    est = hsub.add_parser("estop", help="press the remote emergency stop of a running HIL over zenoh",
+                          description="Press the remote emergency stop (RES) of a HIL run started with --zenoh.")
+    est.add_argument("--zenoh", required=True, metavar="ENDPOINT", help="the HIL's zenoh endpoint, tcp/127.0.0.1:PORT")
+    est.add_argument("--car", default="sim", help="car name (default sim)")
+    est.add_argument("--repeat", type=int, default=3, help="send the press this many times (default 3)")
+    est.add_argument("--settle", type=float, default=0.5, help="seconds to wait for the session to connect (default 0.5)")
+    est.set_defaults(func=cmd_hil_estop)
+
+
+def cmd_hil_estop(args) -> int:
+    import time
+
+    import zenoh
+
+    from edge.zenoh_io import Keys, encode_estop, make_config
+
+    session = zenoh.open(make_config(connect=[args.zenoh]))
+    try:
+        key = Keys(args.car).estop
+        pub = session.declare_publisher(key)
+        time.sleep(args.settle)  # let the peers match before the one sample goes out
+        for _ in range(args.repeat):
+            pub.put(encode_estop(True, "coneracer hil estop"))
+            time.sleep(0.05)
+        print(f"e-stop sent on {key} via {args.zenoh}")
+    finally:
+        session.close()
+    return 0
 
 
 def cmd_hil_run(args) -> int:
@@ -248,7 +280,7 @@ def cmd_hil_run(args) -> int:
     plan.faults.extend(parse_spec(spec) for spec in args.fault)
     run = run_lockstep(track, profile, can_spec=args.can, laps=args.laps, mission=args.mission, seed=args.seed,
                        max_time_s=args.max_time, res_at_s=args.res_at, ai_stop_at_s=args.ai_stop_at,
-                       stereo=args.stereo, faults=plan)
+                       stereo=args.stereo, faults=plan, zenoh_listen=args.zenoh, car=args.car)
     res = run.result
     if args.json:
         _emit(res)

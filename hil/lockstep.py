@@ -22,6 +22,7 @@ from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MI
 from edge.can.codec import Codec
 from edge.errors import ConeracerError
 from edge.profile import Profile
+from edge.zenoh_io import Keys, decode_estop, make_config
 from hil.faults import CanFaults, FaultPlan
 from hil.sim import TruthDriver
 from hil.track import Track
@@ -75,6 +76,42 @@ class TruthAi:
                        lap_counter=int(w.race.race.laps[0]), speed_actual_mps=float(st.vx[0]))
 
 
+class ZenohLink:
+    """The HIL's zenoh side: publishes detections, listens for a remote e-stop (peer, loopback)."""
+
+    def __init__(self, listen: str, car: str):
+        import threading
+
+        import zenoh
+
+        self.keys = Keys(car)
+        self.session = zenoh.open(make_config(listen=[listen]))
+        self.pub = self.session.declare_publisher(self.keys.cones)
+        self.estop = threading.Event()
+        self.published = 0
+        self.bad_estop = 0
+
+        def on_estop(sample) -> None:
+            try:
+                if decode_estop(sample.payload.to_bytes()):
+                    self.estop.set()
+            except ConeracerError:
+                self.bad_estop += 1  # counted and dropped, never fatal
+
+        self.sub = self.session.declare_subscriber(self.keys.estop, on_estop)
+
+    def publish(self, frame) -> None:
+        self.pub.put(frame.encode())
+        self.published += 1
+
+    def stats(self) -> dict:
+        return {"detections_published": self.published, "estop_received": self.estop.is_set(),
+                "bad_estop_payloads": self.bad_estop, "cones_key": self.keys.cones, "estop_key": self.keys.estop}
+
+    def close(self) -> None:
+        self.session.close()
+
+
 @dataclass
 class HilResult:
     result: dict
@@ -85,11 +122,13 @@ class HilResult:
 def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:coneracer-hil", laps: int = 2,
                  mission: str = "trackdrive", seed: int = 0, max_time_s: float | None = None,
                  res_at_s: float | None = None, ai_stop_at_s: float | None = None, stereo: bool = False,
-                 faults: FaultPlan | None = None) -> HilResult:
+                 faults: FaultPlan | None = None, zenoh_listen: str | None = None, car: str = "sim") -> HilResult:
     if mission not in MISSIONS:
         raise ConeracerError(f"unknown mission {mission!r}: use one of {', '.join(MISSIONS)}")
     plan = faults or FaultPlan()
-    world = World(track, profile, n=1, laps=laps, seed=seed, stereo=stereo, max_time_s=max_time_s, faults=plan)
+    world = World(track, profile, n=1, laps=laps, seed=seed, stereo=stereo or zenoh_listen is not None,
+                  max_time_s=max_time_s, faults=plan)
+    link = ZenohLink(zenoh_listen, car) if zenoh_listen else None
     can_faults = CanFaults(plan, np.random.default_rng([seed, 0xCA4]))
     vcu = Vcu(profile)
     ai = TruthAi(track, profile, world)
@@ -135,17 +174,22 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
             # the operator: GO once READY has lasted long enough; the remote e-stop if asked
             if vcu.ready_since is not None and t >= vcu.ready_since + GO_DELAY_S:
                 op.go = True
-            if res_at_s is not None and t >= res_at_s:
+            if (res_at_s is not None and t >= res_at_s) or (link is not None and link.estop.is_set()):
                 op.res_pressed = True
             if out.state in (AS_FINISHED,) or (out.state == AS_EMERGENCY and world.state.vx[0] <= 0.0):
                 break
             if t > limit:
                 break
-            world.step(out.command)
+            step = world.step(out.command)
+            if link is not None:
+                for _, frame in step.detections:
+                    link.publish(frame)
             trace.append((world.t, world.state.x[0], world.state.y[0], world.state.vx[0]))
     finally:
         vcu_bus.shutdown()
         ai_bus.shutdown()
+        if link is not None:
+            link.close()
     wall = time.perf_counter() - t0
     res = world.race.result(0)
     res.update(
@@ -156,5 +200,6 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
         codec_vcu=vcu.codec.stats.as_dict(), codec_ai=ai.ai.codec.stats.as_dict(),
         reached_driving=any(AS_NAMES[AS_DRIVING] in s for _, s in vcu.log),
         injected=plan.describe(), injected_counts=can_faults.counts,
+        zenoh=link.stats() if link is not None else None,
     )
     return HilResult(result=res, path=np.array(trace).reshape(-1, 4), world=world)
