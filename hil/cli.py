@@ -219,8 +219,12 @@ def register_hil(sub) -> None:
     run.add_argument("--profile", default="ads-dv", help="vehicle profile (default ads-dv)")
     run.add_argument("--mission", default="trackdrive", help="mission selected by the operator (default trackdrive)")
     run.add_argument("--laps", type=int, default=2, help="laps of the mission (default 2)")
-    run.add_argument("--driver", choices=("truth",), default="truth",
-                     help="the AI on the bus: truth = pure pursuit on ground truth through the AI half of the protocol")
+    run.add_argument("--driver", choices=("truth", "external"), default="truth",
+                     help="the AI on the bus: truth = pure pursuit on ground truth through the AI half of the protocol, "
+                     "in this process; external = another process on the bus (the edge daemon, coneracer hil ai)")
+    run.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                     help="lockstep: the world waits for the AI's answer each 10 ms period (deterministic, fast); "
+                     "realtime: 10 ms periods on the wall clock")
     run.add_argument("--res-at", type=float, default=None, metavar="S", help="press the remote emergency stop at S seconds")
     run.add_argument("--ai-stop-at", type=float, default=None, metavar="S", help="stop the AI at S seconds (comms loss)")
     run.add_argument("--faults", metavar="FILE", help="fault plan: TOML [[fault]] tables or a JSON list (see hil/faults.py)")
@@ -234,6 +238,13 @@ def register_hil(sub) -> None:
     run.add_argument("--max-time", type=float, default=None, help="DNF after this many simulated seconds")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.set_defaults(func=cmd_hil_run)
+    peer = hsub.add_parser("ai", help="a minimal AI peer on the bus (holds the car still), for bench tests",
+                           description="Run the AI half of the protocol as its own process: answers every VCU period "
+                           "with the five AI2VCU frames, zero requests. Killing it must make the VCU brake.")
+    peer.add_argument("--can", default="socketcan:vcan0", metavar="SPEC", help="socketcan:CHANNEL (default vcan0)")
+    peer.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: run until killed)")
+    peer.add_argument("--json", action="store_true", help="print a JSON summary on exit")
+    peer.set_defaults(func=cmd_hil_ai)
     est = hsub.add_parser("estop", help="press the remote emergency stop of a running HIL over zenoh",
                           description="Press the remote emergency stop (RES) of a HIL run started with --zenoh.")
     est.add_argument("--zenoh", required=True, metavar="ENDPOINT", help="the HIL's zenoh endpoint, tcp/127.0.0.1:PORT")
@@ -241,6 +252,22 @@ def register_hil(sub) -> None:
     est.add_argument("--repeat", type=int, default=3, help="send the press this many times (default 3)")
     est.add_argument("--settle", type=float, default=0.5, help="seconds to wait for the session to connect (default 0.5)")
     est.set_defaults(func=cmd_hil_estop)
+
+
+def cmd_hil_ai(args) -> int:
+    from hil.ai_peer import run_ai_peer
+    from hil.lockstep import open_bus
+
+    bus = open_bus(args.can)
+    try:
+        summary = run_ai_peer(bus, args.duration)
+    finally:
+        bus.shutdown()
+    if args.json:
+        _emit(summary)
+    else:
+        print(f"answered {summary['answered']} VCU periods; last AS_STATE {summary['as_state']}")
+    return 0
 
 
 def cmd_hil_estop(args) -> int:
@@ -280,7 +307,8 @@ def cmd_hil_run(args) -> int:
     plan.faults.extend(parse_spec(spec) for spec in args.fault)
     run = run_lockstep(track, profile, can_spec=args.can, laps=args.laps, mission=args.mission, seed=args.seed,
                        max_time_s=args.max_time, res_at_s=args.res_at, ai_stop_at_s=args.ai_stop_at,
-                       stereo=args.stereo, faults=plan, zenoh_listen=args.zenoh, car=args.car)
+                       stereo=args.stereo, faults=plan, zenoh_listen=args.zenoh, car=args.car,
+                       driver=args.driver, clock=args.clock)
     res = run.result
     if args.json:
         _emit(res)

@@ -19,7 +19,7 @@ import can
 import numpy as np
 
 from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS, AiHalf, Request
-from edge.can.codec import Codec
+from edge.can.codec import AI2VCU, Codec
 from edge.errors import ConeracerError
 from edge.profile import Profile
 from edge.zenoh_io import Keys, decode_estop, make_config
@@ -76,6 +76,25 @@ class TruthAi:
                        lap_counter=int(w.race.race.laps[0]), speed_actual_mps=float(st.vx[0]))
 
 
+def _drain(bus: can.BusABC, vcu: Vcu, t: float, until: float | None = None) -> int:
+    """Feed the VCU what is on the bus. With `until`, keep waiting (wall clock) for the AI's full
+    answer to this period: every AI2VCU message once, the status carrying the current handshake."""
+    n = 0
+    seen: set[str] = set()
+    while True:
+        timeout = 0.0 if until is None else max(until - time.monotonic(), 0.0)
+        m = bus.recv(timeout=timeout)
+        if m is None:
+            return n
+        n += 1
+        f = vcu.codec.decode(m)
+        if f is not None:
+            vcu.on_frame(f, t)
+            seen.add(f.name)
+        if until is not None and len(seen) == len(AI2VCU):
+            return n
+
+
 class ZenohLink:
     """The HIL's zenoh side: publishes detections, listens for a remote e-stop (peer, loopback)."""
 
@@ -122,17 +141,25 @@ class HilResult:
 def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:coneracer-hil", laps: int = 2,
                  mission: str = "trackdrive", seed: int = 0, max_time_s: float | None = None,
                  res_at_s: float | None = None, ai_stop_at_s: float | None = None, stereo: bool = False,
-                 faults: FaultPlan | None = None, zenoh_listen: str | None = None, car: str = "sim") -> HilResult:
+                 faults: FaultPlan | None = None, zenoh_listen: str | None = None, car: str = "sim",
+                 driver: str = "truth", clock: str = "lockstep", answer_timeout_s: float = 0.2) -> HilResult:
+    """Run a mission. `driver`: `truth` (the built-in AI, in this process) or `external` (an AI
+    process on the bus, e.g. the edge daemon or `coneracer hil ai`). `clock`: `lockstep` (the world
+    waits for the AI's answer each period; with an external AI up to `answer_timeout_s` of wall
+    time, after which the period passes unanswered) or `realtime` (10 ms periods on the wall clock)."""
     if mission not in MISSIONS:
         raise ConeracerError(f"unknown mission {mission!r}: use one of {', '.join(MISSIONS)}")
+    if driver not in ("truth", "external") or clock not in ("lockstep", "realtime"):
+        raise ConeracerError(f"driver must be truth or external, clock lockstep or realtime (got {driver}, {clock})")
     plan = faults or FaultPlan()
     world = World(track, profile, n=1, laps=laps, seed=seed, stereo=stereo or zenoh_listen is not None,
                   max_time_s=max_time_s, faults=plan)
     link = ZenohLink(zenoh_listen, car) if zenoh_listen else None
     can_faults = CanFaults(plan, np.random.default_rng([seed, 0xCA4]))
     vcu = Vcu(profile)
-    ai = TruthAi(track, profile, world)
-    vcu_bus, ai_bus = open_bus(can_spec), open_bus(can_spec)
+    ai = TruthAi(track, profile, world) if driver == "truth" else None
+    vcu_bus = open_bus(can_spec)
+    ai_bus = open_bus(can_spec) if ai is not None else None
     op = vcu.operator
     op.as_switch = op.ts_switch = op.ebs_armed = True
     op.mission = MISSIONS[mission]
@@ -140,37 +167,44 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
     sent = received = 0
     trace = []
     t0 = time.perf_counter()
+    wall0 = time.monotonic()
     try:
         while True:
             t = world.t
+            if clock == "realtime":
+                delay = wall0 + t - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
             wheels = world.read_wheels()
             out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
             for m in can_faults.pass_frames(t, "vcu2ai", out.frames):
                 vcu_bus.send(m)
                 sent += 1
-            # the AI side: read, decide, answer (unless it has been stopped)
-            while (m := ai_bus.recv(timeout=0.0)) is not None:
-                received += 1
-                if ai.alive and (f := ai.ai.codec.decode(m)) is not None:
-                    ai.ai.on_frame(f, t)
-            if ai_stop_at_s is not None and t >= ai_stop_at_s:
-                ai.alive = False
-            answer = []
-            if ai.alive:
-                ai.ai.set_request(ai.step(t))
-                answer = ai.ai.tick(t)
-                stuck = can_faults.stuck_handshake(t)
-                if stuck is not None:
-                    codec = ai.ai.codec
-                    answer = [codec.encode("AI2VCU_Status", {**codec.decode(m).values, "handshake": stuck}, t)
-                              if m.arbitration_id == codec.frame_id("AI2VCU_Status") else m for m in answer]
-            for m in can_faults.pass_frames(t, "ai2vcu", answer):
-                ai_bus.send(m)
-                sent += 1
-            while (m := vcu_bus.recv(timeout=0.0)) is not None:
-                received += 1
-                if (f := vcu.codec.decode(m)) is not None:
-                    vcu.on_frame(f, t)
+            if ai is not None:
+                # the built-in AI: read, decide, answer (unless it has been stopped)
+                while (m := ai_bus.recv(timeout=0.0)) is not None:
+                    received += 1
+                    if ai.alive and (f := ai.ai.codec.decode(m)) is not None:
+                        ai.ai.on_frame(f, t)
+                if ai_stop_at_s is not None and t >= ai_stop_at_s:
+                    ai.alive = False
+                answer = []
+                if ai.alive:
+                    ai.ai.set_request(ai.step(t))
+                    answer = ai.ai.tick(t)
+                    stuck = can_faults.stuck_handshake(t)
+                    if stuck is not None:
+                        codec = ai.ai.codec
+                        answer = [codec.encode("AI2VCU_Status", {**codec.decode(m).values, "handshake": stuck}, t)
+                                  if m.arbitration_id == codec.frame_id("AI2VCU_Status") else m for m in answer]
+                for m in can_faults.pass_frames(t, "ai2vcu", answer):
+                    ai_bus.send(m)
+                    sent += 1
+                received += _drain(vcu_bus, vcu, t)
+            else:
+                # an external AI: in lock-step wait (bounded) for its answer to this period
+                deadline = time.monotonic() + (answer_timeout_s if clock == "lockstep" else 0.0)
+                received += _drain(vcu_bus, vcu, t, until=deadline if clock == "lockstep" else None)
             # the operator: GO once READY has lasted long enough; the remote e-stop if asked
             if vcu.ready_since is not None and t >= vcu.ready_since + GO_DELAY_S:
                 op.go = True
@@ -187,7 +221,8 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
             trace.append((world.t, world.state.x[0], world.state.y[0], world.state.vx[0]))
     finally:
         vcu_bus.shutdown()
-        ai_bus.shutdown()
+        if ai_bus is not None:
+            ai_bus.shutdown()
         if link is not None:
             link.close()
     wall = time.perf_counter() - t0
@@ -197,7 +232,8 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
         final_state=AS_NAMES[vcu.state], state_log=[list(e) for e in vcu.log], faults=sorted(vcu.faults),
         sim_time_s=round(world.t, 3), x_realtime=round(world.t / max(wall, 1e-9), 1),
         frames_sent=sent, frames_received=received,
-        codec_vcu=vcu.codec.stats.as_dict(), codec_ai=ai.ai.codec.stats.as_dict(),
+        codec_vcu=vcu.codec.stats.as_dict(), codec_ai=ai.ai.codec.stats.as_dict() if ai is not None else None,
+        driver=driver, clock=clock,
         reached_driving=any(AS_NAMES[AS_DRIVING] in s for _, s in vcu.log),
         injected=plan.describe(), injected_counts=can_faults.counts,
         zenoh=link.stats() if link is not None else None,

@@ -65,3 +65,34 @@ def test_socketcan_without_the_kernel_is_a_clear_error():
         pass
     with pytest.raises(ConeracerError, match="modprobe vcan"):
         open_bus("socketcan:vcan0")
+
+
+def test_external_ai_in_lockstep_drives_then_brakes_when_it_stops(ads_dv):
+    """The AI as a separate peer on the bus (a thread here; a process on vcan0): the VCU reaches
+    AS_DRIVING with it and brakes when it goes silent."""
+    import threading
+
+    from hil.ai_peer import run_ai_peer
+
+    bus = open_bus("virtual:external1")
+    result = {}
+    peer = threading.Thread(target=lambda: result.update(run_ai_peer(bus, duration_s=4.0)))
+    peer.start()
+    try:
+        res = run_lockstep(hard_track(2), ads_dv, laps=1, can_spec="virtual:external1", driver="external",
+                           max_time_s=60.0, answer_timeout_s=0.5).result
+    finally:
+        peer.join()
+        bus.shutdown()
+    states = [s for _, s in res["state_log"]]
+    assert states[:3] == ["AS_OFF", "AS_READY", "AS_DRIVING"]
+    assert states[-1].startswith("AS_EMERGENCY_BRAKE") and any(f.startswith("AI_COMMS_LOST") for f in res["faults"])
+    assert result["answered"] > 500 and result["codec"]["decoded"] > 0
+
+
+@pytest.mark.slow
+def test_realtime_clock_runs_at_wall_speed(rc):
+    res = run_lockstep(hard_track(0).scaled(rc.track.scale), rc, laps=1, can_spec="virtual:rt", clock="realtime",
+                       res_at_s=6.0).result
+    assert res["reached_driving"] and res["final_state"] == "AS_EMERGENCY_BRAKE"
+    assert 0.85 <= res["x_realtime"] <= 1.05
