@@ -14,7 +14,11 @@ from edge.can.ai_half import AiHalf, Request
 from edge.can.codec import Codec
 
 
-def run_ai_peer(bus, duration_s: float | None = None, brake_pct: float = 0.0) -> dict:
+def run_ai_peer(bus, duration_s: float | None = None, brake_pct: float = 0.0, announce=None) -> dict:
+    """Answer the VCU until `duration_s` (wall) passes; `announce(state_name)` on each AS_STATE change."""
+    from edge.can.ai_half import AS_NAMES
+
+    last_state = None
     ai = AiHalf(Codec())
     ai.set_request(Request(brake_pct=brake_pct))
     start = time.monotonic()
@@ -28,6 +32,9 @@ def run_ai_peer(bus, duration_s: float | None = None, brake_pct: float = 0.0) ->
         if f is None:
             continue
         ai.on_frame(f, time.monotonic() - start)
+        if announce is not None and ai.as_state != last_state:
+            last_state = ai.as_state
+            announce(AS_NAMES.get(ai.as_state, str(ai.as_state)))
         if m.arbitration_id == status_id:  # one answer per VCU period
             for out in ai.tick(time.monotonic() - start):
                 bus.send(out)

@@ -260,7 +260,7 @@ def cmd_hil_ai(args) -> int:
 
     bus = open_bus(args.can)
     try:
-        summary = run_ai_peer(bus, args.duration)
+        summary = run_ai_peer(bus, args.duration, announce=lambda state: print(f"AS_STATE {state}", flush=True))
     finally:
         bus.shutdown()
     if args.json:
