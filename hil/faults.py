@@ -145,9 +145,12 @@ class CanFaults:
         self.rng = rng
         self.held: list[tuple[float, str, can.Message]] = []
         self.counts = {k: 0 for k in sorted(CAN_KINDS)}
+        self._can_faults = [f for f in plan.faults if f.kind in CAN_KINDS]
 
     def pass_frames(self, t: float, direction: str, frames: list[can.Message]) -> list[can.Message]:
         """The frames to put on the bus now (including delayed ones whose time has come)."""
+        if not self.held and not self._can_faults:
+            return frames
         active = self.plan.active(t, CAN_KINDS)
         out = []
         for m in frames:
@@ -182,6 +185,8 @@ class CanFaults:
         return out
 
     def stuck_handshake(self, t: float) -> int | None:
+        if not self._can_faults:
+            return None
         f = next(iter(self.plan.active(t, {"stuck_handshake"})), None)
         if f is not None:
             self.counts["stuck_handshake"] += 1

@@ -168,6 +168,7 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
     trace = []
     t0 = time.perf_counter()
     wall0 = time.monotonic()
+    last_wheels = None
     try:
         while True:
             t = world.t
@@ -175,7 +176,7 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                 delay = wall0 + t - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            wheels = world.read_wheels()
+            wheels = last_wheels if last_wheels is not None else world.read_wheels()
             out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
             for m in can_faults.pass_frames(t, "vcu2ai", out.frames):
                 vcu_bus.send(m)
@@ -215,6 +216,7 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
             if t > limit:
                 break
             step = world.step(out.command)
+            last_wheels = step.wheels
             if link is not None:
                 for _, frame in step.detections:
                     link.publish(frame)

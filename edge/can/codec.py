@@ -99,6 +99,10 @@ class Codec:
         self._by_id = {m.frame_id: m for m in self.db.messages}
         self._by_name = {m.name: m for m in self.db.messages}
         self._sigs: dict[str, list[_Sig]] = {}
+        # frames repeat (status bits, limits, a car standing still): remember recent encodings and
+        # decodings, keyed by the quantised values / the payload, so cantools runs once per variant
+        self._enc_cache: dict[tuple, bytes] = {}
+        self._dec_cache: dict[tuple, dict] = {}
         for m in self.db.messages:
             self._sigs[m.name] = [
                 _Sig(s.name, si_name(s.name, s.unit), _UNITS.get(s.unit or "", ("", 1.0))[1],
@@ -115,9 +119,15 @@ class Codec:
     def encode(self, name: str, values: dict, timestamp: float = 0.0) -> can.Message:
         """SI values -> can.Message. Missing signals are 0; a value out of range raises CodecError."""
         msg = self._by_name[name]
-        raw = {}
         get = values.get
-        for s in self._sigs[name]:
+        sigs = self._sigs[name]
+        si_key = (name, *[get(s.si, 0) for s in sigs])
+        data = self._enc_cache.get(si_key)
+        if data is not None:
+            return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, dlc=msg.length,
+                               timestamp=timestamp, check=False)
+        raw = {}
+        for s in sigs:
             v = get(s.si, 0)
             x = v / s.factor if s.factor != 1.0 else v
             if not isfinite(x):
@@ -130,11 +140,18 @@ class Codec:
                     raise CodecError(f"{name}.{s.si} = {v!r} outside [{lo}, {hi}] (DBC units)")
                 x = lo if x < lo else (hi if x > hi else x)
             raw[s.dbc] = x
-        # ranges are checked above; cantools still refuses what the bits cannot hold
-        try:
-            data = msg.encode(raw, scaling=True, strict=False)
-        except Exception as e:  # noqa: BLE001 - cantools raises several types
-            raise CodecError(f"{name}: cannot encode ({e})") from None
+        key = (name, *raw.values())
+        data = self._enc_cache.get(key)
+        if data is None:
+            # ranges are checked above; cantools still refuses what the bits cannot hold
+            try:
+                data = msg.encode(raw, scaling=True, strict=False)
+            except Exception as e:  # noqa: BLE001 - cantools raises several types
+                raise CodecError(f"{name}: cannot encode ({e})") from None
+            if len(self._enc_cache) > 8192:
+                self._enc_cache.clear()
+            self._enc_cache[key] = data
+        self._enc_cache[si_key] = data
         return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, dlc=msg.length,
                            timestamp=timestamp, check=False)
 
@@ -147,6 +164,11 @@ class Codec:
         if len(m.data) != msg.length or m.dlc != msg.length:
             self.stats.bad_dlc += 1
             return None
+        key = (m.arbitration_id, bytes(m.data))
+        hit = self._dec_cache.get(key)
+        if hit is not None:
+            self.stats.decoded += 1
+            return Frame(msg.name, dict(hit), m.timestamp)
         try:
             raw = msg.decode(bytes(m.data), decode_choices=False, scaling=True)
         except Exception:  # cantools raises several types on corrupt payloads  # noqa: BLE001
@@ -160,4 +182,7 @@ class Codec:
                 return None
             out[s.si] = x * s.factor if s.factor != 1.0 else x
         self.stats.decoded += 1
-        return Frame(msg.name, out, m.timestamp)
+        if len(self._dec_cache) > 8192:
+            self._dec_cache.clear()
+        self._dec_cache[key] = out
+        return Frame(msg.name, dict(out), m.timestamp)
