@@ -5,7 +5,8 @@
   edge normal with a random sign (skipped for `simple`), cones at a fixed spacing along that outer
   boundary, the inner boundary by scaling 0.75 towards the centre (eq. 13/14), checkpoints halfway
   between each outer cone and its inner copy. Blue is the inner boundary (the car drives
-  counter-clockwise); the layout is shifted so the car starts at the origin, as in the seed.
+  counter-clockwise); the layout is shifted so the car starts at the origin, as in the seed (cone
+  0, and so the start, in the middle of the longest edge rather than on a corner).
 - `hard_track`: a star polygon whose corners are filleted with arcs (long straights, corners of
   every radius, one forced hairpin), a chicane on the longest straight and a width that varies
   along the lap, inside FS rules (width >= 3 m, cone spacing <= 5 m, hairpin outer radius >= 9 m).
@@ -229,7 +230,6 @@ def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5):
     normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
     heading = np.arctan2(tangent[:, 1], tangent[:, 0])
     turnrate = np.abs((np.roll(heading, -1) - heading + np.pi) % (2 * np.pi) - np.pi) / ds
-    straight = turnrate < 1e-3
     runs = _straight_runs(turnrate < 1e-3)
     if not runs:
         return None

@@ -183,7 +183,6 @@ class Vcu:
         steer = float(s.steer[0])
         lost = any("AI_COMMS_LOST" in f for f in self.faults)
         rpm = [float(min(max(v, 0.0), 1250.0)) for v in wheel_rpm]
-        act_nm = lambda x: x  # noqa: E731 - actual = applied request (no motor model)
         return [
             c.encode("VCU2AI_Status", {
                 "handshake": self.handshake, "as_switch_status": int(op.as_switch), "ts_switch_status": int(op.ts_switch),
@@ -195,9 +194,9 @@ class Vcu:
                 "mission_status_fault": int(any("while moving" in f for f in self.faults)),
                 "shutdown_request": int(self.state == AS_EMERGENCY),
             }, t),
-            c.encode("VCU2AI_Drive_F", {"front_axle_trq_nm": act_nm(self.torque_f), "front_axle_trq_request_nm": self.torque_f,
+            c.encode("VCU2AI_Drive_F", {"front_axle_trq_nm": self.torque_f,  # actual = applied (no motor model) "front_axle_trq_request_nm": self.torque_f,
                                         "front_axle_trq_max_nm": self.trq_max_f}, t),
-            c.encode("VCU2AI_Drive_R", {"rear_axle_trq_nm": act_nm(self.torque_r), "rear_axle_trq_request_nm": self.torque_r,
+            c.encode("VCU2AI_Drive_R", {"rear_axle_trq_nm": self.torque_r, "rear_axle_trq_request_nm": self.torque_r,
                                         "rear_axle_trq_max_nm": self.trq_max_r}, t),
             c.encode("VCU2AI_Steer", {"angle_rad": max(-math.radians(30), min(math.radians(30), steer)),
                                       "angle_max_rad": self.profile.steering.max_rad,

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from math import isfinite
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -49,7 +49,6 @@ class CodecStats:
     bad_dlc: int = 0
     malformed: int = 0
     out_of_range: int = 0
-    by_reason: dict = field(default_factory=dict)
 
     @property
     def rejected(self) -> int:
