@@ -3,8 +3,8 @@
 import sys
 
 from edge.cli import build_parser, run
-from hil.cli import register_hil, register_sim, register_track
+from hil.cli import register_hil, register_sim, register_slam, register_track
 
-parser = build_parser([register_hil, register_sim, register_track])
+parser = build_parser([register_hil, register_sim, register_slam, register_track])
 parser.prog = "python -m hil"
 sys.exit(run(parser))

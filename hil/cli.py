@@ -321,3 +321,50 @@ def cmd_hil_run(args) -> int:
         print(f"{res['final_state']}: {res['laps_completed']}/{args.laps} laps, off-track {res['off_track']}, "
               f"cones hit {res['cones_hit']}, faults {res['faults'] or 'none'}, {res['x_realtime']}x real time")
     return 0 if res["final_state"] == "AS_FINISHED" else 1
+
+
+# -- coneracer slam eval ------------------------------------------------------------------------
+
+
+def register_slam(sub) -> None:
+    p = sub.add_parser("slam", help="SLAM tools: evaluate the car's FastSLAM against the world's truth",
+                       description="SLAM tools.")
+    ssub = p.add_subparsers(dest="slam_command", metavar="ACTION", required=True)
+    ev = ssub.add_parser("eval", help="drive with ground-truth pure pursuit and score FastSLAM 2.0 on the sensors",
+                         description="Drive K laps with pure pursuit on the ground truth (so control does not depend "
+                         "on SLAM), run the car's FastSLAM 2.0 on the simulated stereo detections and odometry, and "
+                         "print pose and map errors. Without a track: the built-in FSG layout.")
+    _add_track_source(ev, required=False)
+    ev.add_argument("--profile", default="ads-dv")
+    ev.add_argument("--laps", type=int, default=2)
+    ev.add_argument("--particles", type=int, default=100)
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.add_argument("--plot", metavar="PNG", help="true path, SLAM path, dead reckoning, cones, the map, error over time")
+    ev.set_defaults(func=cmd_slam_eval)
+
+
+def cmd_slam_eval(args) -> int:
+    from hil.slam_eval import run_slam_eval
+    from hil.validate import validate_track
+
+    if args.particles < 1 or args.laps < 1:
+        raise ConeracerError("--particles and --laps must be at least 1")
+    profile = _profile(args)
+    track = _load_source(args).scaled(profile.track.scale)
+    errors = validate_track(track, profile.track.min_width_m)
+    if errors:
+        raise ConeracerError(f"track {track.name} is not drivable: {errors[0]}")
+    res = run_slam_eval(track, profile, laps=args.laps, seed=args.seed, particles=args.particles, record=bool(args.plot))
+    paths = res.pop("_paths", None)
+    if args.plot and paths is not None:
+        from hil.plot import plot_slam
+
+        plot_slam(track, paths, args.plot, title=f"{track.name} ({profile.name}), {args.particles} particles")
+        res["plot"] = str(args.plot)
+    if args.json:
+        _emit(res)
+    else:
+        for k in ("pose_rmse_m", "final_pose_error_m", "dead_reckoning_rmse_m", "dead_reckoning_final_m", "map_rmse_m",
+                  "landmarks", "false_landmarks", "missed_cones", "association_error_rate", "diverged", "slam_ms_per_frame"):
+            print(f"{k:26s} {res[k]}")
+    return 1 if res["diverged"] else 0

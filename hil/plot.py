@@ -72,3 +72,43 @@ def plot_drive(track: Track, path: np.ndarray, out: str | Path, title: str | Non
 
     plt.close(fig)
     return Path(out)
+
+
+def plot_slam(track: Track, paths: dict, out: str | Path, title: str | None = None) -> Path:
+    """The seed report's SLAM figures, together: paths, cones and the map with 2-sigma ellipses, and
+    the pose error over time against dead reckoning."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Ellipse
+
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(16, 7), gridspec_kw={"width_ratios": [3, 2]})
+    ax.set_aspect("equal")
+    ax.set_title(title or track.name)
+    draw_track(ax, track)
+    tr, sl, dr = paths["truth"], paths["slam"], paths["dead_reckoning"]
+    if len(tr):
+        ax.plot(tr[:, 0], tr[:, 1], "-", c="k", lw=1.0, label="true path")
+        ax.plot(sl[:, 0], sl[:, 1], "-", c="tab:green", lw=1.0, label="SLAM path")
+        ax.plot(dr[:, 0], dr[:, 1], "-", c="tab:pink", lw=1.0, label="dead reckoning")
+    m = paths["map"]
+    for xy, cov in zip(m["xy"], m["cov"]):
+        vals, vecs = np.linalg.eigh(cov)
+        ang = np.degrees(np.arctan2(vecs[1, 1], vecs[0, 1]))
+        ax.add_patch(Ellipse(xy, 4 * np.sqrt(max(vals[1], 0)), 4 * np.sqrt(max(vals[0], 0)), angle=ang,
+                             fill=False, ec="tab:red", lw=0.6))
+    if len(m["xy"]):
+        ax.scatter(m["xy"][:, 0], m["xy"][:, 1], marker="+", c="tab:red", s=20, label="map (2-sigma)")
+    ax.legend(loc="best", fontsize=8)
+    t = paths["times"]
+    ax2.plot(t, paths["errors"], c="tab:green", label="SLAM position error")
+    if len(tr):
+        ax2.plot(t, np.hypot(dr[:, 0] - tr[:, 0], dr[:, 1] - tr[:, 1]), c="tab:pink", label="dead reckoning error")
+    ax2.set_xlabel("time [s]")
+    ax2.set_ylabel("error [m]")
+    ax2.legend()
+    ax2.grid(alpha=0.3)
+    fig.savefig(out, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return Path(out)

@@ -28,6 +28,12 @@ def run(*args, check=None):
         ("edge", "track", "generate", "--help"),
         ("hil", "--help"),
         ("hil", "sim", "--help"),
+        ("edge", "hil", "--help"),
+        ("edge", "hil", "run", "--help"),
+        ("edge", "hil", "ai", "--help"),
+        ("edge", "hil", "estop", "--help"),
+        ("edge", "slam", "--help"),
+        ("edge", "slam", "eval", "--help"),
         ("training", "--help"),
     ],
 )
@@ -97,3 +103,14 @@ def test_corrupt_file_one_line_error_no_traceback(tmp_path, content, command):
 def test_unknown_profile_is_a_clear_error():
     p = run("edge", "sim", "--profile", "go-kart", check=2)
     assert "unknown profile 'go-kart'" in p.stderr and "ads-dv" in p.stderr
+
+
+def test_slam_eval_json_contract():
+    p = run("edge", "slam", "eval", "--generate", "hard", "--seed", "2", "--profile", "ads-dv", "--laps", "1",
+            "--particles", "20", "--json")
+    assert p.returncode in (0, 1), p.stderr  # 1 = diverged, still a report
+    res = json.loads(p.stdout)
+    for key in ("pose_rmse_m", "final_pose_error_m", "dead_reckoning_rmse_m", "map_rmse_m", "false_landmarks",
+                "missed_cones", "association_error_rate", "diverged"):
+        assert key in res
+    assert res["frames"] > 100 and res["landmarks"] > 50

@@ -1,0 +1,394 @@
+"""FastSLAM 2.0 for cones (Montemerlo et al. 2003), vectorised over particles and landmarks.
+
+State, struct-of-arrays: poses (N, 3); landmark means (N, M, 2), covariances (N, M, 2, 2),
+colours (N, M), seen/missed counts (N, M), an active mask (N, M); log weights (N,). M grows by
+doubling (amortised). No Python loop runs over particles.
+
+- `predict(v, yaw_rate, dt)`: odometry moves every particle's pose mean; the control noise
+  becomes the pose covariance of the proposal.
+- `update(obs)`: for each observation (car-frame x, y with its 2x2 covariance and colour), every
+  particle associates it by maximum likelihood among landmarks of a compatible colour (blue never
+  matches yellow; unknown matches either) inside a Mahalanobis gate, or starts a new landmark.
+  Matched observations refine the particle's pose proposal (the FastSLAM 2.0 step) and multiply
+  its weight by their likelihood; the pose is then *sampled* from the refined proposal, and the
+  landmark EKFs are updated at the sampled pose. Landmarks in view but not seen lose existence
+  and are deleted when it runs out (false positives). Resampling when the effective sample size
+  falls below half (systematic, seeded); resampled particles get their own copies of the map.
+- Bad input never raises: non-finite values, time going backwards, empty frames and frames over
+  `max_observations` are counted in `health`.
+
+Seeded: all randomness comes from the generator made from `seed`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.detections import COLOUR_CODE
+
+UNKNOWN = COLOUR_CODE["unknown"]
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    particles: int = 100
+    speed_noise_frac: float = 0.05  # odometry noise, fraction of speed
+    speed_noise_mps: float = 0.05
+    yaw_rate_noise_radps: float = 0.03
+    lateral_noise_frac: float = 0.08  # unmodelled side slip: lateral velocity noise, fraction of speed
+    gate_chi2: float = 11.8  # Mahalanobis gate, 2 dof (~99.7 %)
+    new_landmark_chi2: float = 16.0  # beyond this for every landmark: a new one
+    max_observations: int = 100
+    max_range_m: float = 15.0
+    min_range_m: float = 2.0  # nearer cones fall below the cameras' view
+    half_fov_rad: float = 0.7
+    existence_seen: float = 1.0
+    existence_missed: float = 0.4
+    existence_min: float = -0.5
+    resample_ess_frac: float = 0.5
+    seed: int = 0
+
+    @classmethod
+    def for_profile(cls, profile, **over) -> "SlamConfig":
+        s, cal = profile.sensors, profile.stereo
+        half_fov = math.atan2(cal.image_size[0] / 2.0, cal.K1[0, 0])
+        cfg = dict(max_range_m=s.max_range_m, min_range_m=0.15 * s.max_range_m, half_fov_rad=0.9 * half_fov,
+                   speed_noise_frac=max(0.02, 2 * s.odom_speed_noise_frac),
+                   yaw_rate_noise_radps=max(0.01, 2 * s.yaw_rate_noise_radps + 2 * s.yaw_rate_bias_radps))
+        cfg.update(over)
+        return cls(**cfg)
+
+
+@dataclass
+class Health:
+    updates: int = 0
+    predicts: int = 0
+    non_finite_inputs: int = 0
+    time_backwards: int = 0
+    empty_frames: int = 0
+    capped_observations: int = 0
+    resamples: int = 0
+    new_landmarks: int = 0
+    deleted_landmarks: int = 0
+    last_ess: float = 0.0
+    healthy: bool = True
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _rot(theta):
+    c, s = np.cos(theta), np.sin(theta)
+    return c, s
+
+
+def _inv2(a):
+    """Inverse and determinant of (..., 2, 2) matrices."""
+    det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    inv = np.empty_like(a)
+    inv[..., 0, 0] = a[..., 1, 1]
+    inv[..., 1, 1] = a[..., 0, 0]
+    inv[..., 0, 1] = -a[..., 0, 1]
+    inv[..., 1, 0] = -a[..., 1, 0]
+    return inv / det[..., None, None], det
+
+
+class FastSlam:
+    def __init__(self, config: SlamConfig = SlamConfig(), start_pose=(0.0, 0.0, 0.0)):
+        self.cfg = config
+        n = config.particles
+        self.rng = np.random.default_rng(config.seed)
+        self.pose = np.tile(np.asarray(start_pose, float), (n, 1))
+        self.pose_cov = np.zeros((3, 3))  # proposal covariance accumulated since the last update
+        self.logw = np.zeros(n)
+        self._alloc(16)
+        self.t: float | None = None
+        self.health = Health()
+
+    # -- storage ---------------------------------------------------------------------------
+    def _alloc(self, m: int) -> None:
+        n = self.cfg.particles
+        self.lm = np.zeros((n, m, 2))
+        self.lm_cov = np.tile(np.eye(2), (n, m, 1, 1))
+        self.lm_colour = np.full((n, m), UNKNOWN, np.int8)
+        self.lm_seen = np.zeros((n, m), np.int32)
+        self.lm_exist = np.zeros((n, m))
+        self.active = np.zeros((n, m), bool)
+
+    def _grow(self) -> None:
+        old = (self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active)
+        m = old[0].shape[1]
+        self._alloc(2 * m)
+        for new, o in zip((self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active), old):
+            new[:, :m] = o
+
+    @property
+    def capacity(self) -> int:
+        return self.lm.shape[1]
+
+    # -- motion ----------------------------------------------------------------------------
+    def predict(self, v: float, yaw_rate: float, t: float, slip_rad: float = 0.0) -> None:
+        """Odometry held since the last call, up to time t: speed, yaw rate and the side-slip angle
+        between heading and travel (the bicycle model's beta from the measured steering)."""
+        if not (math.isfinite(v) and math.isfinite(yaw_rate) and math.isfinite(t) and math.isfinite(slip_rad)):
+            self.health.non_finite_inputs += 1
+            return
+        if self.t is None:
+            self.t = t
+            return
+        dt = t - self.t
+        if dt < 0:
+            self.health.time_backwards += 1
+            return
+        self.t = t
+        if dt == 0:
+            return
+        self.health.predicts += 1
+        c = self.cfg
+        th = self.pose[:, 2] + 0.5 * yaw_rate * dt + slip_rad
+        cos, sin = np.cos(th), np.sin(th)
+        self.pose[:, 0] += v * dt * cos
+        self.pose[:, 1] += v * dt * sin
+        self.pose[:, 2] += yaw_rate * dt
+        # proposal covariance in pose space from the control noise (mean direction of travel):
+        # along-track speed, lateral (slip) speed and yaw rate
+        sv = c.speed_noise_mps + c.speed_noise_frac * abs(v)
+        sl = c.speed_noise_mps + c.lateral_noise_frac * abs(v)
+        sw = c.yaw_rate_noise_radps
+        ch, sh = float(np.mean(cos)), float(np.mean(sin))
+        gu = np.array([[dt * ch, -dt * sh, -0.5 * v * dt * dt * sh],
+                       [dt * sh, dt * ch, 0.5 * v * dt * dt * ch],
+                       [0.0, 0.0, dt]])
+        self.pose_cov += gu @ np.diag([sv * sv, sl * sl, sw * sw]) @ gu.T
+
+    # -- observations ----------------------------------------------------------------------
+    def update(self, xy: np.ndarray, cov: np.ndarray, colour: np.ndarray, t: float | None = None,
+               confidence: np.ndarray | None = None) -> None:
+        """One frame of observations in the car frame: xy (K, 2), cov (K, 2, 2), colour (K,)."""
+        c = self.cfg
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        cov = np.asarray(cov, float).reshape(-1, 2, 2)
+        colour = np.asarray(colour).reshape(-1)
+        if t is not None and self.t is not None and t < self.t - 1e-9:
+            self.health.time_backwards += 1
+            return
+        ok = np.all(np.isfinite(xy), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
+        self.health.non_finite_inputs += int((~ok).sum())
+        xy, cov, colour = xy[ok], cov[ok], colour[ok]
+        if len(xy) == 0:
+            self.health.empty_frames += 1
+            self._resolve_proposal(np.zeros((self.cfg.particles, 3)), None)
+            return
+        if len(xy) > c.max_observations:
+            self.health.capped_observations += len(xy) - c.max_observations
+            order = np.argsort(np.hypot(xy[:, 0], xy[:, 1]))[: c.max_observations]  # nearest are best measured
+            xy, cov, colour = xy[order], cov[order], colour[order]
+        self.health.updates += 1
+        n = c.particles
+        ar = np.arange(n)
+        mu = self.pose.copy()  # proposal means (N, 3)
+        sig = np.tile(self.pose_cov + np.diag([1e-6, 1e-6, 1e-8]), (n, 1, 1))  # proposal covariances
+        matched = np.full((len(xy), n), -1)
+        used = np.zeros_like(self.active)
+        # only the slots in use matter (landmarks fill from slot 0; deletions leave holes)
+        in_use = np.flatnonzero(self.active.any(axis=0))
+        m_used = int(in_use[-1]) + 1 if len(in_use) else 0
+        kk = min(4, m_used)
+        lm_x, lm_y = self.lm[:, :m_used, 0], self.lm[:, :m_used, 1]
+        # availability per observed colour, computed once per frame; a used landmark leaves them all
+        avail = {None: self.active[:, :m_used].copy()}
+        unknown_lm = self.lm_colour[:, :m_used] == UNKNOWN
+        for code in np.unique(colour):
+            if code != UNKNOWN:
+                avail[int(code)] = avail[None] & ((self.lm_colour[:, :m_used] == code) | unknown_lm)
+        for j in range(len(xy)):
+            z, r = xy[j], cov[j]
+            cth, sth = _rot(mu[:, 2])
+            if kk == 0:
+                hit = np.zeros(n, bool)
+                best_d2 = np.full(n, np.inf)
+                matched[j, :] = -2
+                _, r_det = _inv2(r)
+                self.logw += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
+                continue
+            # candidates: the few landmarks nearest the observation's world position in each particle
+            zwx = mu[:, 0] + cth * z[0] - sth * z[1]
+            zwy = mu[:, 1] + sth * z[0] + cth * z[1]
+            ok = avail[None if colour[j] == UNKNOWN else int(colour[j])]
+            dx = lm_x - zwx[:, None]
+            dy = lm_y - zwy[:, None]
+            e2 = dx * dx + dy * dy
+            e2[~ok] = np.inf
+            cand = np.argpartition(e2, kk - 1, axis=1)[:, :kk] if kk < m_used else np.tile(np.arange(kk), (n, 1))
+            lm = self.lm[ar[:, None], cand]  # (N, K, 2)
+            lm_cov = self.lm_cov[ar[:, None], cand]
+            d = lm - mu[:, None, :2]
+            zh = np.stack([cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1],
+                           -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]], axis=-1)
+            nu = z - zh
+            # Jacobians: Hm = R', Hx = [-R' | dR'/dth (m - p)]
+            hm = np.empty((n, 2, 2))
+            hm[:, 0, 0], hm[:, 0, 1], hm[:, 1, 0], hm[:, 1, 1] = cth, sth, -sth, cth
+            s = hm[:, None] @ lm_cov @ np.swapaxes(hm, 1, 2)[:, None] + r
+            # pose uncertainty enters the association through Hx sig Hx'
+            hx = np.zeros((n, kk, 2, 3))
+            hx[..., :2, :2] = -hm[:, None]
+            hx[..., 0, 2] = zh[..., 1]
+            hx[..., 1, 2] = -zh[..., 0]
+            l_cov = s + hx @ sig[:, None] @ np.swapaxes(hx, 2, 3)
+            l_inv, l_det = _inv2(l_cov)
+            d2 = (nu[..., None, :] @ l_inv @ nu[..., :, None])[..., 0, 0]
+            d2 = np.where(np.isfinite(np.take_along_axis(e2, cand, axis=1)), d2, np.inf)
+            best = np.argmin(d2, axis=1)
+            best_d2 = d2[ar, best]
+            hit = best_d2 < c.gate_chi2
+            if hit.any():
+                k = best[hit]  # index among the candidates
+                h = hx[hit, k]  # (H, 2, 3)
+                s_inv, _ = _inv2(s[hit, k])
+                sig_h = sig[hit]
+                # FastSLAM 2.0 proposal: Sigma = (Hx' S^-1 Hx + Sigma^-1)^-1, mu += Sigma Hx' S^-1 nu
+                ht = np.swapaxes(h, 1, 2)
+                new_sig = np.linalg.inv(ht @ s_inv @ h + np.linalg.inv(sig_h))
+                gain = new_sig @ ht @ s_inv
+                mu[hit] += (gain @ nu[hit, k][..., None])[..., 0]
+                sig[hit] = new_sig
+                self.logw[hit] += -0.5 * (best_d2[hit] + np.log((2 * np.pi) ** 2 * l_det[hit, k]))
+                lm_idx = cand[hit, k]
+                matched[j, hit] = lm_idx
+                rows = np.flatnonzero(hit)
+                used[rows, lm_idx] = True
+                for a in avail.values():
+                    a[rows, lm_idx] = False
+            miss = ~hit
+            if miss.any():
+                # the weight of a new landmark: the likelihood at the new-landmark threshold
+                _, r_det = _inv2(r)
+                self.logw[miss] += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
+                # between the gate and the new-landmark threshold it is ambiguous: neither
+                far = miss & (best_d2 > c.new_landmark_chi2)
+                matched[j, far] = -2  # new landmark, placed after the pose is sampled
+        self._resolve_proposal(mu, sig)
+        self._update_landmarks(xy, cov, colour, matched, used)
+        self.last_matched = matched  # (K, N): landmark per observation and particle, -1 none, -2 new
+        self._normalise_and_resample()
+
+    def _resolve_proposal(self, mu, sig) -> None:
+        """Sample each particle's pose from its proposal (or the prediction when nothing matched)."""
+        n = self.cfg.particles
+        if sig is None:
+            sig = np.tile(self.pose_cov + np.diag([1e-9, 1e-9, 1e-12]), (n, 1, 1))
+            mu = self.pose
+        chol = np.linalg.cholesky(0.5 * (sig + np.transpose(sig, (0, 2, 1))) + np.eye(3) * 1e-12)
+        self.pose = mu + (chol @ self.rng.standard_normal((n, 3, 1)))[..., 0]
+        self.pose[:, 2] = (self.pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        self.pose_cov = np.zeros((3, 3))
+
+    def _update_landmarks(self, xy, cov, colour, matched, used) -> None:
+        c = self.cfg
+        n = c.particles
+        cth, sth = _rot(self.pose[:, 2])
+        rot = np.empty((n, 2, 2))
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = cth, -sth, sth, cth
+        for j in range(len(xy)):
+            z, r = xy[j], cov[j]
+            idx = np.flatnonzero(matched[j] >= 0)
+            if len(idx):
+                k = matched[j, idx]
+                m = self.lm[idx, k]
+                hm = np.transpose(rot[idx], (0, 2, 1))
+                d = m - self.pose[idx, :2]
+                zh = (hm @ d[..., None])[..., 0]
+                p = self.lm_cov[idx, k]
+                s = hm @ p @ np.swapaxes(hm, 1, 2) + r
+                s_inv, _ = _inv2(s)
+                gain = p @ np.swapaxes(hm, 1, 2) @ s_inv
+                self.lm[idx, k] = m + (gain @ (z - zh)[..., None])[..., 0]
+                self.lm_cov[idx, k] = p - gain @ hm @ p
+                self.lm_seen[idx, k] += 1
+                self.lm_exist[idx, k] += c.existence_seen
+                upd = colour[j] != UNKNOWN
+                if upd:
+                    unknown = self.lm_colour[idx, k] == UNKNOWN
+                    self.lm_colour[idx[unknown], k[unknown]] = colour[j]
+            new = np.flatnonzero(matched[j] == -2)
+            if len(new):
+                if self.active[new].all(axis=1).any():
+                    self._grow()
+                    used = np.pad(used, ((0, 0), (0, self.capacity - used.shape[1])))
+                slot = np.argmin(self.active[new], axis=1)  # first free slot per particle
+                world = self.pose[new, :2] + rot[new] @ z
+                self.lm[new, slot] = world
+                self.lm_cov[new, slot] = rot[new] @ r @ np.swapaxes(rot[new], 1, 2)
+                self.lm_colour[new, slot] = colour[j]
+                self.lm_seen[new, slot] = 1
+                self.lm_exist[new, slot] = c.existence_seen
+                self.active[new, slot] = True
+                used[new, slot] = True
+                self.health.new_landmarks += len(new)
+        # existence: landmarks in view that nothing matched lose some; delete the exhausted
+        d = self.lm - self.pose[:, None, :2]
+        fwd = cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1]
+        left = -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]
+        rng_m = np.hypot(fwd, left)
+        in_view = self.active & (rng_m < 0.9 * c.max_range_m) & (rng_m > c.min_range_m) & \
+            (np.abs(np.arctan2(left, fwd)) < c.half_fov_rad)
+        missed = in_view & ~used
+        self.lm_exist[missed] -= c.existence_missed
+        dead = self.active & (self.lm_exist < c.existence_min)
+        self.health.deleted_landmarks += int(dead.sum())
+        self.active &= ~dead
+
+    def _normalise_and_resample(self) -> None:
+        lw = self.logw - np.max(self.logw)
+        w = np.exp(lw)
+        w /= w.sum()
+        ess = 1.0 / np.sum(w * w)
+        self.health.last_ess = float(ess)
+        self.health.healthy = bool(np.all(np.isfinite(self.pose)) and np.isfinite(ess))
+        if ess < self.cfg.resample_ess_frac * self.cfg.particles:
+            idx = self._systematic_resample(w)
+            # fancy indexing copies: no two particles share landmark storage afterwards
+            self.pose = self.pose[idx]
+            self.lm, self.lm_cov = self.lm[idx], self.lm_cov[idx]
+            self.lm_colour, self.lm_seen = self.lm_colour[idx], self.lm_seen[idx]
+            self.lm_exist, self.active = self.lm_exist[idx], self.active[idx]
+            self.logw = np.zeros(self.cfg.particles)
+            self.health.resamples += 1
+        else:
+            self.logw = np.log(np.maximum(w, 1e-300))
+
+    def _systematic_resample(self, w: np.ndarray) -> np.ndarray:
+        """Systematic resampling as filterpy's `systematic_resample`, but drawing its one offset from
+        this filter's seeded generator (filterpy draws from numpy's global state, which would make a
+        seeded run depend on whatever else used it)."""
+        n = len(w)
+        positions = (self.rng.random() + np.arange(n)) / n
+        cumulative = np.cumsum(w)
+        cumulative[-1] = 1.0
+        return np.searchsorted(cumulative, positions)
+
+    # -- outputs ---------------------------------------------------------------------------
+    def weights(self) -> np.ndarray:
+        w = np.exp(self.logw - self.logw.max())
+        return w / w.sum()
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """Weighted mean pose (circular mean of heading) and its covariance."""
+        w = self.weights()
+        x = w @ self.pose[:, :2]
+        th = math.atan2(float(w @ np.sin(self.pose[:, 2])), float(w @ np.cos(self.pose[:, 2])))
+        mean = np.array([x[0], x[1], th])
+        d = self.pose - mean
+        d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        return mean, (w[:, None] * d).T @ d
+
+    def best_map(self) -> dict:
+        """The most likely particle's landmarks: positions, covariances, colours, observation counts."""
+        i = int(np.argmax(self.logw))
+        a = self.active[i]
+        return {"xy": self.lm[i, a].copy(), "cov": self.lm_cov[i, a].copy(), "colour": self.lm_colour[i, a].copy(),
+                "seen": self.lm_seen[i, a].copy(), "particle": i}

@@ -1,0 +1,143 @@
+"""SLAM against the truth: drive with ground-truth pure pursuit, run the car's FastSLAM on the
+simulated sensors, and measure pose and map errors (what `coneracer slam eval` prints).
+
+Odometry for SLAM: speed from the rear (unsteered) wheels' rpm, yaw rate from the IMU (or
+v tan(steer) / L without one). Camera frames arrive after their latency; SLAM is advanced through
+the odometry up to each frame's capture stamp before the frame is applied, so the filter never
+mixes a late frame with a newer pose. Dead reckoning integrates the same odometry alone.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from edge.fastslam import FastSlam, SlamConfig
+from edge.profile import Profile
+from edge.stereo import StereoTriangulator
+from hil.sim import TruthDriver
+from hil.track import Track
+from hil.vehicle import Command
+from hil.world import World
+
+
+def odometry(profile: Profile, wheels: dict) -> tuple[float, float, float]:
+    """(speed, yaw rate, side slip) from the wheel sensors, the IMU and the measured steering."""
+    veh = profile.vehicle
+    v = float(np.mean(wheels["wheel_rpm"][0, 2:])) * 2 * math.pi / 60.0 * veh.wheel_radius_m
+    steer = float(wheels["steer_rad"][0])
+    if "yaw_rate_radps" in wheels:
+        w = float(wheels["yaw_rate_radps"][0])
+    else:
+        w = v * math.tan(steer) / veh.wheelbase_m
+    beta = math.atan(veh.cg_to_rear_m / veh.wheelbase_m * math.tan(steer))
+    return v, w, beta
+
+
+def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, particles: int = 100,
+                  record: bool = True) -> dict:
+    world = World(track, profile, laps=laps, seed=seed, stereo=True)
+    driver = TruthDriver(track, profile)
+    start = world.state.pose()[0].copy()
+    slam = FastSlam(SlamConfig.for_profile(profile, particles=particles, seed=seed), start_pose=start)
+    tri = StereoTriangulator(profile)
+    slam.predict(0.0, 0.0, 0.0)
+    odo: list[tuple[float, float, float, float]] = []  # (t, v, yaw rate, slip) not yet given to SLAM
+    truth = {0: start.copy()}
+    dr = start.copy()
+    dr_err, errs, times, dr_at_frames = [], [], [], []
+    dr_hist = {0: start.copy()}
+    assoc_total = assoc_wrong = 0
+    cones = world.cones
+    slam_path, dr_path, true_path = [], [], []
+    wall = time.perf_counter()
+    slam_wall = 0.0
+    while not world.done[0]:
+        st = world.state
+        steer, accel = driver(st.pose()[0], float(st.vx[0]))
+        torque, brake = world.vehicle.accel_to_command(np.array([accel]), st.vx)
+        out = world.step(Command(steer_rad=steer, torque_nm=torque, brake=brake))
+        k = world.steps
+        truth[k] = world.state.pose()[0].copy()
+        v, w, beta = odometry(profile, out.wheels)
+        odo.append((out.t, v, w, beta))
+        # dead reckoning with the same odometry
+        dr[0] += v * world.dt * math.cos(dr[2] + 0.5 * w * world.dt + beta)
+        dr[1] += v * world.dt * math.sin(dr[2] + 0.5 * w * world.dt + beta)
+        dr[2] += w * world.dt
+        true_now = truth[k]
+        dr_err.append(math.hypot(dr[0] - true_now[0], dr[1] - true_now[1]))
+        dr_hist[k] = dr.copy()
+        for _, frame in out.detections:
+            t0 = time.perf_counter()
+            while odo and odo[0][0] <= frame.stamp_s + 1e-9:
+                tt, vv, ww, bb = odo.pop(0)
+                slam.predict(vv, ww, tt, bb)
+            obs = tri.observe(frame)
+            slam.update(obs.xy, obs.cov, obs.colour, t=frame.stamp_s)
+            slam_wall += time.perf_counter() - t0
+            est, _ = slam.estimate()
+            ks = int(round(frame.stamp_s / world.dt))
+            tp = truth[ks]
+            errs.append(math.hypot(est[0] - tp[0], est[1] - tp[1]))
+            dr_at_frames.append(math.hypot(dr_hist[ks][0] - tp[0], dr_hist[ks][1] - tp[1]))
+            times.append(frame.stamp_s)
+            if record:
+                slam_path.append(est.copy())
+                true_path.append(tp.copy())
+                dr_path.append(dr.copy())
+            # association against the truth, for the most likely particle
+            if len(obs) and getattr(slam, "last_matched", None) is not None:
+                best = int(np.argmax(slam.logw))
+                c, s = math.cos(tp[2]), math.sin(tp[2])
+                obs_world = tp[:2] + obs.xy @ np.array([[c, s], [-s, c]])
+                for j, kk in enumerate(slam.last_matched[:, best]):
+                    if kk < 0:
+                        continue
+                    lm = slam.lm[best, kk]
+                    assoc_total += 1
+                    if np.argmin(np.linalg.norm(cones - lm, axis=1)) != np.argmin(np.linalg.norm(cones - obs_world[j], axis=1)):
+                        assoc_wrong += 1
+    wall = time.perf_counter() - wall
+    m = slam.best_map()
+    tol = 1.0 * profile.track.scale
+    d = np.linalg.norm(m["xy"][:, None, :] - cones[None, :, :], axis=-1) if len(m["xy"]) else np.zeros((0, len(cones)))
+    nearest = d.argmin(axis=1) if len(d) else np.zeros(0, int)
+    near_d = d.min(axis=1) if len(d) else np.zeros(0)
+    good = near_d < tol
+    # cones the car passed close enough to see
+    path = np.array([truth[i][:2] for i in range(0, world.steps + 1, 10)])
+    seen_range = 0.6 * profile.sensors.max_range_m
+    passed = np.array([np.min(np.linalg.norm(path - cpos, axis=1)) < seen_range for cpos in cones])
+    mapped = np.zeros(len(cones), bool)
+    mapped[nearest[good]] = True
+    errs_a = np.array(errs) if errs else np.zeros(1)
+    # "final": at the last frame SLAM has processed, against the truth and dead reckoning then
+    final_err = float(errs_a[-1])
+    final_dr = dr_at_frames[-1] if dr_at_frames else 0.0
+    res = {
+        "track": track.name, "profile": profile.name, "particles": particles, "seed": seed, "laps": laps,
+        "laps_completed": world.race.result(0)["laps_completed"],
+        "pose_rmse_m": round(float(np.sqrt(np.mean(errs_a**2))), 4),
+        "final_pose_error_m": round(final_err, 4),
+        "dead_reckoning_rmse_m": round(float(np.sqrt(np.mean(np.square(dr_err)))), 4),
+        "dead_reckoning_final_m": round(final_dr, 4),
+        "map_rmse_m": round(float(np.sqrt(np.mean(near_d[good] ** 2))) if good.any() else float("nan"), 4),
+        "landmarks": int(len(m["xy"])),
+        "false_landmarks": int((~good).sum()),
+        "missed_cones": int((passed & ~mapped).sum()),
+        "cones_passed": int(passed.sum()),
+        "association_error_rate": round(assoc_wrong / assoc_total, 4) if assoc_total else 0.0,
+        "diverged": bool(errs_a.max() > 2.0 * profile.track.scale or not slam.health.healthy),
+        "max_pose_error_m": round(float(errs_a.max()), 4),
+        "frames": len(errs),
+        "slam_ms_per_frame": round(1e3 * slam_wall / max(len(errs), 1), 3),
+        "wall_s": round(wall, 2),
+        "health": slam.health.as_dict(),
+    }
+    if record:
+        res["_paths"] = {"slam": np.array(slam_path), "truth": np.array(true_path), "dead_reckoning": np.array(dr_path),
+                         "times": np.array(times), "errors": errs_a, "map": m, "cones": cones}
+    return res

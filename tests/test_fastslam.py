@@ -1,0 +1,127 @@
+"""FastSLAM 2.0: synthetic cases with known answers, robustness, and the closed loop against truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from edge.detections import COLOUR_CODE
+from edge.fastslam import FastSlam, SlamConfig
+from edge.stereo import StereoTriangulator
+from hil.sensors import StereoRig
+
+BLUE, YELLOW, UNKNOWN = COLOUR_CODE["blue"], COLOUR_CODE["yellow"], COLOUR_CODE["unknown"]
+
+
+def ring(radius, spacing=3.0):
+    a = np.linspace(0, 2 * np.pi, int(2 * np.pi * radius / spacing), endpoint=False)
+    inner = np.column_stack([(radius - 1.5) * np.sin(a), radius - (radius - 1.5) * np.cos(a)])
+    outer = np.column_stack([(radius + 1.5) * np.sin(a), radius - (radius + 1.5) * np.cos(a)])
+    return np.vstack([inner, outer]), np.array([BLUE] * len(a) + [YELLOW] * len(a), np.int8)
+
+
+def drive_circle(profile, radius, speed, particles=30, seed=0, odo_bias=0.0, laps=1):
+    rig, tri = StereoRig(profile, np.random.default_rng(seed)), StereoTriangulator(profile)
+    cones, col = ring(radius)
+    slam = FastSlam(SlamConfig.for_profile(profile, particles=particles, seed=seed))
+    slam.predict(0.0, 0.0, 0.0)
+    w, t, errs, dr_err = speed / radius, 0.0, [], []
+    dr = np.zeros(3)
+    for _ in range(int(laps * 2 * np.pi * radius / speed / 0.04)):
+        for _ in range(4):
+            t += 0.01
+            slam.predict(speed, w + odo_bias, t)
+            dr += [speed * 0.01 * math.cos(dr[2]), speed * 0.01 * math.sin(dr[2]), (w + odo_bias) * 0.01]
+        th = w * t
+        pose = np.array([radius * math.sin(th), radius - radius * math.cos(th), th])
+        obs = tri.observe(rig.capture(pose, cones, col, t))
+        slam.update(obs.xy, obs.cov, obs.colour, t=t)
+        est, _ = slam.estimate()
+        errs.append(math.hypot(*(est - pose)[:2]))
+        dr_err.append(math.hypot(*(dr - pose)[:2]))
+    return slam, np.array(errs), np.array(dr_err), cones
+
+
+def test_a_lap_of_a_ring_maps_every_cone_and_keeps_the_pose(ads_dv):
+    slam, errs, _, cones = drive_circle(ads_dv, 12.0, 6.0)
+    m = slam.best_map()
+    d = np.linalg.norm(m["xy"][:, None] - cones[None], axis=-1)
+    assert np.sqrt(np.mean(errs**2)) < 0.1
+    matched = d.min(axis=1) < 0.5
+    assert np.sqrt(np.mean(d.min(axis=1)[matched] ** 2)) < 0.15
+    assert (d.min(axis=0) < 0.5).mean() > 0.9  # nearly every true cone is in the map
+    assert (~matched).sum() <= 0.1 * len(cones)  # few false landmarks
+
+
+@pytest.mark.slow
+def test_slam_corrects_biased_odometry(ads_dv):
+    """A yaw-rate bias (0.005 rad/s) drifts dead reckoning 1.5 m off over two laps; the map holds
+    SLAM's pose. (At 0.01 rad/s, beyond the filter's yaw-rate noise, 100 particles only halve the
+    drift: measured 0.77 m against 2.95 m.)"""
+    _, errs, dr_err, _ = drive_circle(ads_dv, 12.0, 6.0, particles=100, odo_bias=0.005, laps=2)
+    assert dr_err[-1] > 1.0
+    assert errs[-1] < dr_err[-1] / 5 and np.sqrt(np.mean(errs**2)) < 0.3
+
+
+def test_colour_gates_association(ads_dv):
+    slam = FastSlam(SlamConfig.for_profile(ads_dv, particles=10))
+    slam.predict(0, 0, 0)
+    cov = np.tile(np.eye(2) * 0.01, (1, 1, 1))
+    slam.update(np.array([[8.0, 1.0]]), cov, np.array([BLUE]), t=0.0)
+    slam.update(np.array([[8.0, 1.0]]), cov, np.array([YELLOW]), t=0.0)  # same place, other colour: new
+    assert slam.active.sum(axis=1).tolist() == [2] * 10
+    slam.update(np.array([[8.0, 1.0]]), cov, np.array([UNKNOWN]), t=0.0)  # unknown matches either
+    assert slam.active.sum(axis=1).tolist() == [2] * 10
+
+
+def test_resampled_particles_own_their_maps(ads_dv):
+    slam, _, _, _ = drive_circle(ads_dv, 10.0, 5.0, particles=20)
+    assert slam.health.resamples > 0
+    for a in (slam.lm, slam.lm_cov, slam.active):
+        assert not any(np.shares_memory(a[i], a[j]) for i in range(3) for j in range(i + 1, 4))
+    # writing one particle's map leaves the others alone
+    before = slam.lm[1].copy()
+    slam.lm[0] += 1.0
+    np.testing.assert_array_equal(slam.lm[1], before)
+
+
+def test_bad_input_is_counted_never_raised(ads_dv):
+    slam = FastSlam(SlamConfig.for_profile(ads_dv, particles=10, max_observations=50))
+    slam.predict(0, 0, 0.0)
+    slam.predict(float("nan"), 0.0, 0.01)
+    slam.predict(1.0, 0.0, -1.0)  # time going backwards
+    slam.update(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), t=0.02)
+    xy = np.column_stack([np.linspace(3, 14, 500), np.linspace(-3, 3, 500)])
+    xy[0] = np.nan
+    cov = np.tile(np.eye(2) * 0.05, (500, 1, 1))
+    slam.update(xy, cov, np.zeros(500, np.int8), t=0.03)
+    h = slam.health
+    assert h.non_finite_inputs == 2 and h.time_backwards == 1 and h.empty_frames == 1
+    assert h.capped_observations == 499 - 50 and h.healthy
+    assert np.all(np.isfinite(slam.pose))
+
+
+def test_same_seed_same_estimate(rc):
+    a, _, _, _ = drive_circle(rc, 4.0, 2.0, particles=10, seed=3)
+    b, _, _, _ = drive_circle(rc, 4.0, 2.0, particles=10, seed=3)
+    np.testing.assert_array_equal(a.pose, b.pose)
+
+
+@pytest.mark.slow
+def test_slam_eval_on_fsg_meets_the_pose_goals(ads_dv):
+    """Three seeded 2-lap runs on FSG: none diverges, each ends >= 5x nearer the truth than dead
+    reckoning, and the median run meets the pose (0.2 m) and map (0.15 m) goals."""
+    from hil.cli import DEFAULT_TRACK
+    from hil.slam_eval import run_slam_eval
+    from hil.trackio import load_track
+
+    runs = [run_slam_eval(load_track(DEFAULT_TRACK), ads_dv, laps=2, particles=100, seed=s, record=False)
+            for s in range(3)]
+    for r in runs:
+        assert not r["diverged"] and r["laps_completed"] == 2
+        assert r["final_pose_error_m"] * 5 <= r["dead_reckoning_final_m"]
+        assert r["association_error_rate"] < 0.01
+    assert np.median([r["pose_rmse_m"] for r in runs]) <= 0.2
+    assert np.median([r["map_rmse_m"] for r in runs]) <= 0.15
