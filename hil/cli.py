@@ -43,6 +43,18 @@ def _profile(args):
     return load_profile(args.profile)
 
 
+def _drivable(args):
+    """The profile and the track it is to drive (scaled to the profile), or a one-line error."""
+    from hil.validate import validate_track
+
+    profile = _profile(args)
+    track = _load_source(args).scaled(profile.track.scale)
+    errors = validate_track(track, profile.track.min_width_m)
+    if errors:
+        raise ConeracerError(f"track {track.name} is not drivable: {errors[0]}")
+    return profile, track
+
+
 def _emit(obj: dict) -> None:
     json.dump(obj, sys.stdout, indent=None, default=float)
     sys.stdout.write("\n")
@@ -72,15 +84,10 @@ def register_sim(sub) -> None:
 
 def cmd_sim(args) -> int:
     from hil.sim import run_sim
-    from hil.validate import validate_track
 
     if args.laps < 1:
         raise ConeracerError("--laps must be at least 1")
-    profile = _profile(args)
-    track = _load_source(args).scaled(profile.track.scale)
-    errors = validate_track(track, profile.track.min_width_m)
-    if errors:
-        raise ConeracerError(f"track {track.name} is not drivable: {errors[0]}")
+    profile, track = _drivable(args)
     run = run_sim(track, profile, laps=args.laps, seed=args.seed, model=args.model,
                   stereo=not args.no_stereo, max_time_s=args.max_time)
     res = run.result
@@ -294,13 +301,7 @@ def cmd_hil_estop(args) -> int:
 def cmd_hil_run(args) -> int:
     from hil.lockstep import run_lockstep
 
-    profile = _profile(args)
-    track = _load_source(args).scaled(profile.track.scale)
-    from hil.validate import validate_track
-
-    errors = validate_track(track, profile.track.min_width_m)
-    if errors:
-        raise ConeracerError(f"track {track.name} is not drivable: {errors[0]}")
+    profile, track = _drivable(args)
     from hil.faults import FaultPlan, parse_spec
 
     plan = FaultPlan.load(args.faults) if args.faults else FaultPlan()
@@ -345,15 +346,10 @@ def register_slam(sub) -> None:
 
 def cmd_slam_eval(args) -> int:
     from hil.slam_eval import run_slam_eval
-    from hil.validate import validate_track
 
     if args.particles < 1 or args.laps < 1:
         raise ConeracerError("--particles and --laps must be at least 1")
-    profile = _profile(args)
-    track = _load_source(args).scaled(profile.track.scale)
-    errors = validate_track(track, profile.track.min_width_m)
-    if errors:
-        raise ConeracerError(f"track {track.name} is not drivable: {errors[0]}")
+    profile, track = _drivable(args)
     res = run_slam_eval(track, profile, laps=args.laps, seed=args.seed, particles=args.particles, record=bool(args.plot))
     paths = res.pop("_paths", None)
     if args.plot and paths is not None:
