@@ -111,8 +111,9 @@ def test_same_seed_same_estimate(rc):
 
 @pytest.mark.slow
 def test_slam_eval_on_fsg_meets_the_pose_goals(ads_dv):
-    """Three seeded 2-lap runs on FSG: none diverges, each ends >= 5x nearer the truth than dead
-    reckoning, and the median run meets the pose (0.2 m) and map (0.15 m) goals."""
+    """A regression guard on three fixed seeds (2 laps of FSG): none diverges, each ends >= 5x
+    nearer the truth than dead reckoning, the median meets 0.2 m pose / 0.15 m map. These seeds
+    draw a small IMU bias; over 20 seeds the filter does not meet the goals yet (README, SLAM)."""
     from hil.cli import DEFAULT_TRACK
     from hil.slam_eval import run_slam_eval
     from hil.trackio import load_track
