@@ -117,12 +117,13 @@ class FastSlam:
         self.lm_seen = np.zeros((n, m), np.int32)
         self.lm_exist = np.zeros((n, m))
         self.active = np.zeros((n, m), bool)
+        self.lm_last = np.full((n, m), -np.inf)  # time each landmark was last matched or created
 
     def _grow(self) -> None:
-        old = (self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active)
+        old = (self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last)
         m = old[0].shape[1]
         self._alloc(2 * m)
-        for new, o in zip((self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active), old):
+        for new, o in zip((self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last), old):
             new[:, :m] = o
 
     @property
@@ -337,6 +338,8 @@ class FastSlam:
         in_view = self.active & (rng_m < 0.9 * c.max_range_m) & (rng_m > c.min_range_m) & \
             (np.abs(np.arctan2(left, fwd)) < c.half_fov_rad)
         missed = in_view & ~used
+        if self.t is not None:
+            self.lm_last[used] = self.t
         self.lm_exist[missed] -= c.existence_missed
         dead = self.active & (self.lm_exist < c.existence_min)
         self.health.deleted_landmarks += int(dead.sum())
@@ -356,6 +359,7 @@ class FastSlam:
             self.lm, self.lm_cov = self.lm[idx], self.lm_cov[idx]
             self.lm_colour, self.lm_seen = self.lm_colour[idx], self.lm_seen[idx]
             self.lm_exist, self.active = self.lm_exist[idx], self.active[idx]
+            self.lm_last = self.lm_last[idx]
             self.logw = np.zeros(self.cfg.particles)
             self.health.resamples += 1
         else:
@@ -391,4 +395,4 @@ class FastSlam:
         i = int(np.argmax(self.logw))
         a = self.active[i]
         return {"xy": self.lm[i, a].copy(), "cov": self.lm_cov[i, a].copy(), "colour": self.lm_colour[i, a].copy(),
-                "seen": self.lm_seen[i, a].copy(), "particle": i}
+                "seen": self.lm_seen[i, a].copy(), "last_seen_s": self.lm_last[i, a].copy(), "particle": i}

@@ -5,6 +5,10 @@ Key expressions live under `car/<name>/`:
 | key | payload | who publishes |
 |---|---|---|
 | `car/<name>/perception/cones` | `coneracer/detections` v1 (edge/detections.py) | perception (the HIL's stereo rig) |
+| `car/<name>/sensors/imu` | `coneracer/imu` v1 (edge/imu.py) | the IMU (the HIL, 100 Hz) |
+| `car/<name>/state/pose` | JSON `{t, x, y, yaw, speed_mps, cov_xy}` (map frame, 10 Hz) | the edge daemon |
+| `car/<name>/state/map` | JSON `{t, x[], y[], colour[], seen[]}` (1 Hz) | the edge daemon |
+| `car/<name>/health` | JSON `{t, ok, fault, as_state, laps, slam, counters}` (10 Hz) | the edge daemon |
 | `car/<name>/control/estop` | `coneracer/estop` v1: `{"schema": "coneracer/estop", "version": 1, "pressed": true}` | a remote e-stop (`coneracer hil estop`) |
 
 Every session has multicast scouting disabled and talks over TCP on 127.0.0.1 unless told
@@ -33,6 +37,22 @@ class Keys:
     @property
     def estop(self) -> str:
         return f"car/{self.car}/control/estop"
+
+    @property
+    def imu(self) -> str:
+        return f"car/{self.car}/sensors/imu"
+
+    @property
+    def pose(self) -> str:
+        return f"car/{self.car}/state/pose"
+
+    @property
+    def map(self) -> str:
+        return f"car/{self.car}/state/map"
+
+    @property
+    def health(self) -> str:
+        return f"car/{self.car}/health"
 
 
 def make_config(listen: list[str] | None = None, connect: list[str] | None = None):

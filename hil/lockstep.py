@@ -20,7 +20,9 @@ import numpy as np
 
 from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS, AiHalf, Request
 from edge.can.codec import AI2VCU, Codec
+from edge.canbus import open_bus  # noqa: F401  (re-exported: hil.lockstep.open_bus)
 from edge.errors import ConeracerError
+from edge.imu import ImuSample
 from edge.profile import Profile
 from edge.zenoh_io import Keys, decode_estop, make_config
 from hil.faults import CanFaults, FaultPlan
@@ -30,24 +32,6 @@ from hil.vcu import PROTOCOL_TRQ_MAX_NM, Vcu
 from hil.world import World
 
 GO_DELAY_S = 5.2  # after entering READY (the VCU needs >= 5 s)
-
-
-def open_bus(spec: str) -> can.BusABC:
-    """`virtual:NAME` (in-process) or `socketcan:CHANNEL` (vcan0, can0)."""
-    kind, _, channel = spec.partition(":")
-    if kind == "virtual":
-        return can.Bus(interface="virtual", channel=channel or "coneracer", receive_own_messages=False)
-    if kind == "socketcan":
-        import socket
-
-        if not hasattr(socket, "AF_CAN"):
-            raise ConeracerError("socketcan is not available on this system (no AF_CAN): use --can virtual:NAME")
-        try:
-            return can.Bus(interface="socketcan", channel=channel or "vcan0")
-        except (OSError, can.CanError) as e:
-            raise ConeracerError(f"cannot open socketcan channel {channel or 'vcan0'!r} ({e}); "
-                                 "create it with: modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0") from None
-    raise ConeracerError(f"unknown CAN spec {spec!r}: use virtual:NAME or socketcan:CHANNEL")
 
 
 class TruthAi:
@@ -119,12 +103,20 @@ class ZenohLink:
 
         self.sub = self.session.declare_subscriber(self.keys.estop, on_estop)
 
+        self.imu_pub = self.session.declare_publisher(self.keys.imu)
+        self.imu_published = 0
+
     def publish(self, frame) -> None:
         self.pub.put(frame.encode())
         self.published += 1
 
+    def publish_imu(self, t: float, wheels: dict) -> None:
+        if "yaw_rate_radps" in wheels:
+            self.imu_pub.put(ImuSample(t, float(wheels["yaw_rate_radps"][0])).encode())
+            self.imu_published += 1
+
     def stats(self) -> dict:
-        return {"detections_published": self.published, "estop_received": self.estop.is_set(),
+        return {"detections_published": self.published, "imu_published": self.imu_published, "estop_received": self.estop.is_set(),
                 "bad_estop_payloads": self.bad_estop, "cones_key": self.keys.cones, "estop_key": self.keys.estop}
 
     def close(self) -> None:
@@ -142,7 +134,8 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                  mission: str = "trackdrive", seed: int = 0, max_time_s: float | None = None,
                  res_at_s: float | None = None, ai_stop_at_s: float | None = None, stereo: bool = False,
                  faults: FaultPlan | None = None, zenoh_listen: str | None = None, car: str = "sim",
-                 driver: str = "truth", clock: str = "lockstep", answer_timeout_s: float = 0.2) -> HilResult:
+                 driver: str = "truth", clock: str = "lockstep", answer_timeout_s: float = 0.2,
+                 on_ready=None) -> HilResult:
     """Run a mission. `driver`: `truth` (the built-in AI, in this process) or `external` (an AI
     process on the bus, e.g. the edge daemon or `coneracer hil ai`). `clock`: `lockstep` (the world
     waits for the AI's answer each period; with an external AI up to `answer_timeout_s` of wall
@@ -160,6 +153,8 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
     ai = TruthAi(track, profile, world) if driver == "truth" else None
     vcu_bus = open_bus(can_spec)
     ai_bus = open_bus(can_spec) if ai is not None else None
+    if on_ready is not None:
+        on_ready()  # the bus and zenoh are up: an AI in this process may connect now
     op = vcu.operator
     op.as_switch = op.ts_switch = op.ebs_armed = True
     op.mission = MISSIONS[mission]
@@ -218,6 +213,7 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
             step = world.step(out.command)
             last_wheels = step.wheels
             if link is not None:
+                link.publish_imu(world.t, step.wheels)
                 for _, frame in step.detections:
                     link.publish(frame)
             trace.append((world.t, world.state.x[0], world.state.y[0], world.state.vx[0]))

@@ -1,0 +1,111 @@
+"""The edge daemon's configuration: a TOML file (`coneracer edge run --config FILE`), flags override.
+
+    [can]        # python-can's own settings; leave interface out to use ~/.canrc / $CAN_INTERFACE
+    interface = "socketcan"
+    channel = "can0"
+    bitrate = 500000
+    [zenoh]
+    car = "sim"                              # key prefix car/<car>/...
+    connect = ["tcp/127.0.0.1:7447"]         # loopback only; multicast scouting is always off
+    listen = []
+    [vehicle]
+    profile = "ads-dv"                       # a shipped profile name or a path to a profile TOML
+    [policy]
+    kind = "pure-pursuit"                    # or "onnx"
+    model = ""                               # the ONNX file for kind = "onnx"
+    [mission]
+    laps = 2
+    [slam]
+    particles = 100
+    seed = 0
+    [log]
+    dir = "logs"                             # "" disables the drive log
+    segment_s = 60.0
+    [loop]
+    clock = "wall"                           # wall (the car) | vcu (lock-step with a HIL: one tick per VCU status)
+
+Every key is optional; unknown sections or keys are an error naming them.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+from edge.errors import ConeracerError
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = 500000
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    car: str = "sim"
+    connect: tuple = ()
+    listen: tuple = ()
+
+
+@dataclass(frozen=True)
+class EdgeConfig:
+    can: CanConfig = field(default_factory=CanConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    profile: str = "ads-dv"
+    policy: str = "pure-pursuit"
+    model: str | None = None
+    laps: int = 2
+    particles: int = 100
+    seed: int = 0
+    log_dir: str | None = "logs"
+    segment_s: float = 60.0
+    clock: str = "wall"
+
+    def as_dict(self) -> dict:
+        return {"can": dict(self.can.__dict__), "zenoh": {k: list(v) if isinstance(v, tuple) else v for k, v in self.zenoh.__dict__.items()},
+                **{k: getattr(self, k) for k in ("profile", "policy", "model", "laps", "particles", "seed", "log_dir", "segment_s", "clock")}}
+
+
+_FLAT = {("vehicle", "profile"): "profile", ("policy", "kind"): "policy", ("policy", "model"): "model",
+         ("mission", "laps"): "laps", ("slam", "particles"): "particles", ("slam", "seed"): "seed",
+         ("log", "dir"): "log_dir", ("log", "segment_s"): "segment_s", ("loop", "clock"): "clock"}
+
+
+def load_config(path: str | Path | None) -> EdgeConfig:
+    if path is None:
+        return EdgeConfig()
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConeracerError(f"edge config {p}: no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConeracerError(f"edge config {p}: not valid TOML ({e})") from None
+    over: dict = {}
+    for section, body in raw.items():
+        if not isinstance(body, dict):
+            raise ConeracerError(f"edge config {p}: {section!r} must be a [section]")
+        if section in ("can", "zenoh"):
+            cls = CanConfig if section == "can" else ZenohConfig
+            names = {f.name for f in fields(cls)}
+            bad = set(body) - names
+            if bad:
+                raise ConeracerError(f"edge config {p}: unknown key [{section}] {sorted(bad)[0]} (known: {', '.join(sorted(names))})")
+            vals = {k: tuple(v) if isinstance(v, list) else v for k, v in body.items()}
+            over[section] = cls(**vals)
+            continue
+        for k, v in body.items():
+            if (section, k) not in _FLAT:
+                raise ConeracerError(f"edge config {p}: unknown key [{section}] {k}")
+            over[_FLAT[(section, k)]] = v
+    cfg = replace(EdgeConfig(), **over)
+    if cfg.clock not in ("wall", "vcu"):
+        raise ConeracerError(f"edge config {p}: [loop] clock must be wall or vcu, not {cfg.clock!r}")
+    if cfg.log_dir == "":
+        cfg = replace(cfg, log_dir=None)
+    if cfg.model == "":
+        cfg = replace(cfg, model=None)
+    return cfg

@@ -1,0 +1,306 @@
+"""The edge daemon's core: timestamped events in, CAN frames and records out. No I/O, no wall clock.
+
+    core = EdgeCore(profile, policy, CoreConfig(...))
+    out = core.on_can(t, msg)            # a VCU2AI frame (anything else is counted and ignored)
+    out = core.on_detections(t, bytes)   # a coneracer/detections payload
+    out = core.on_imu(t, bytes)          # a coneracer/imu payload
+    out = core.on_estop(t, bytes)        # a coneracer/estop payload
+    out = core.on_overrun(t, seconds)    # the adapter's loop ran late
+    out = core.tick(t)                   # every 10 ms: the five AI2VCU frames
+
+`t` is the receive time on the car's clock, given by the adapter. Each call returns an `Out`:
+`frames` (can.Message to send) and `records` ((channel, dict) for the drive log and telemetry).
+Everything the core does follows from the events and their order, and its only randomness is
+SLAM's seeded generator, so a logged drive replays to the same frames.
+
+Pipeline: VCU2AI speeds + steer (+ IMU yaw rate) -> odometry -> FastSLAM predict; detections ->
+stereo triangulation -> FastSLAM update; on each tick in AS_DRIVING: pose (SLAM, advanced by the
+odometry since its last frame) and map -> policy -> acceleration to torque/brake -> safety
+supervisor -> the AI half of the protocol. Laps are counted at the start line from the SLAM pose;
+after the mission's laps the car runs out a little, brakes to a stop and reports FINISHED.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from edge.can.ai_half import AS_DRIVING, AS_NAMES, AiHalf, Request
+from edge.can.codec import Codec
+from edge.detections import COLOUR_CODE, PayloadError
+from edge.detections import decode as decode_detections
+from edge.fastslam import FastSlam, SlamConfig
+from edge.imu import decode as decode_imu
+from edge.laps import LapCounter
+from edge.longitudinal import accel_to_request
+from edge.policy import PolicyFault, PolicyView
+from edge.stereo import StereoTriangulator
+from edge.supervisor import Supervisor, SupervisorConfig
+from edge.zenoh_io import decode_estop
+from edge.errors import ConeracerError
+
+ORANGE = COLOUR_CODE["orange"]
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    laps: int = 2
+    particles: int = 100
+    seed: int = 0
+    telemetry_period_s: float = 0.1
+    map_period_s: float = 1.0
+    imu_stale_s: float = 0.05
+    runout_m: float = 4.0  # at full scale: keep driving past the line before braking
+    finish_brake_pct: float = 50.0
+    recent_s: float = 3.0  # the policy sees landmarks matched within this long
+    supervisor: dict = field(default_factory=dict)  # overrides of SupervisorConfig
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class Out:
+    frames: list = field(default_factory=list)
+    records: list = field(default_factory=list)  # (channel, dict)
+
+
+@dataclass
+class Counters:
+    can_rx: int = 0
+    can_unknown: int = 0
+    detections: int = 0
+    bad_detections: int = 0
+    imu: int = 0
+    bad_imu: int = 0
+    bad_estop: int = 0
+    overruns: int = 0
+    ticks: int = 0
+    policy_runs: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class EdgeCore:
+    def __init__(self, profile, policy, cfg: CoreConfig = CoreConfig()):
+        self.profile = profile
+        self.policy = policy
+        self.cfg = cfg
+        self.codec = Codec()
+        self.ai = AiHalf(self.codec)
+        self.slam = FastSlam(SlamConfig.for_profile(profile, particles=cfg.particles, seed=cfg.seed))
+        self.tri = StereoTriangulator(profile)
+        self.sup = Supervisor(SupervisorConfig.for_profile(profile, **cfg.supervisor))
+        self.laps = LapCounter(np.zeros(3), profile.track.scale)
+        self.count = Counters()
+        self.odo: list[tuple[float, float, float, float]] = []  # (t, v, yaw rate, slip) not yet in SLAM
+        self.last_odo_t: float | None = None
+        self.speed = 0.0
+        self.yaw_rate = 0.0
+        self.steer_meas = 0.0
+        self.imu: tuple[float, float] | None = None  # (receive t, yaw rate)
+        self.last_detection_t: float | None = None
+        self.last_vcu_t: float | None = None
+        self.next_telemetry_t = 0.0
+        self.next_map_t = 0.0
+        self.finish_travel: float | None = None
+        self.mission_done = False
+        self.prev_as = 0
+        self.pose = np.zeros(3)
+        self.last_decision = None
+        self._map_cache = None
+
+    # -- inputs ----------------------------------------------------------------------------
+    def on_can(self, t: float, msg: can.Message) -> Out:
+        self.count.can_rx += 1
+        f = self.codec.decode(msg)
+        if f is None or not f.name.startswith("VCU2AI"):
+            self.count.can_unknown += 1
+            return Out()
+        self.ai.on_frame(f, t)
+        self.last_vcu_t = t
+        v = f.values
+        if f.name == "VCU2AI_Steer":
+            self.steer_meas = float(v["angle_rad"])
+        elif f.name == "VCU2AI_Speeds":
+            self._odometry(t, v)
+        return Out()
+
+    def _odometry(self, t: float, v: dict) -> None:
+        veh = self.profile.vehicle
+        rpm = 0.5 * (float(v["rl_wheel_speed_rpm"]) + float(v["rr_wheel_speed_rpm"]))
+        speed = rpm * 2.0 * math.pi / 60.0 * veh.wheel_radius_m
+        if self.imu is not None and t - self.imu[0] <= self.cfg.imu_stale_s + 1e-9:
+            w = self.imu[1]
+        else:
+            w = speed * math.tan(self.steer_meas) / veh.wheelbase_m
+        beta = math.atan(veh.cg_to_rear_m / veh.wheelbase_m * math.tan(self.steer_meas))
+        self.speed, self.yaw_rate = speed, w
+        self.odo.append((t, speed, w, beta))
+        if self.last_odo_t is None:
+            self.slam.predict(0.0, 0.0, t)
+        self.last_odo_t = t
+        if len(self.odo) > 400:  # no camera for 4 s: keep SLAM moving with odometry alone
+            self._advance_slam(self.odo[-200][0])
+
+    def _advance_slam(self, until: float) -> None:
+        while self.odo and self.odo[0][0] <= until + 1e-9:
+            tt, vv, ww, bb = self.odo.pop(0)
+            self.slam.predict(vv, ww, tt, bb)
+
+    def on_imu(self, t: float, payload: bytes) -> Out:
+        try:
+            s = decode_imu(payload)
+        except PayloadError as e:
+            self.count.bad_imu += 1
+            return Out(records=[("health/bad_payload", {"t": t, "source": "imu", "error": str(e)[:200]})])
+        self.count.imu += 1
+        self.imu = (t, s.yaw_rate_radps)
+        return Out()
+
+    def on_detections(self, t: float, payload: bytes) -> Out:
+        try:
+            frame = decode_detections(payload)
+        except PayloadError as e:
+            self.count.bad_detections += 1
+            return Out(records=[("health/bad_payload", {"t": t, "source": "detections", "error": str(e)[:200]})])
+        self.count.detections += 1
+        self.last_detection_t = t
+        # capture time: the message's stamp when it is plausible on our clock, else receive - latency
+        stamp = frame.stamp_s
+        if not (t - 1.0 <= stamp <= t + 0.02):
+            stamp = t - self.profile.sensors.latency_s
+        self._advance_slam(stamp)
+        obs = self.tri.observe(frame)
+        self.slam.update(obs.xy, obs.cov, obs.colour, t=stamp)
+        if self.ai.as_state != AS_DRIVING and not self.laps.locked:
+            m = self.slam.best_map()
+            self.laps.place_line(m["xy"][m["colour"] == ORANGE])
+        return Out()
+
+    def on_estop(self, t: float, payload: bytes) -> Out:
+        try:
+            pressed = decode_estop(payload)
+        except ConeracerError as e:
+            self.count.bad_estop += 1
+            return Out(records=[("health/bad_payload", {"t": t, "source": "estop", "error": str(e)[:200]})])
+        if pressed:
+            self.sup.trip(t, "remote_estop")
+        return Out()
+
+    def on_overrun(self, t: float, seconds: float) -> Out:
+        self.count.overruns += 1
+        if seconds > self.sup.cfg.overrun_s and self.ai.as_state == AS_DRIVING:
+            self.sup.trip(t, "loop_overrun")
+        return Out(records=[("health/overrun", {"t": t, "seconds": seconds})])
+
+    # -- the 10 ms tick ----------------------------------------------------------------------
+    def current_pose(self) -> np.ndarray:
+        """SLAM's pose at its last frame, advanced through the odometry received since."""
+        pose, _ = self.slam.estimate()
+        x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+        prev = self.slam.t
+        for tt, vv, ww, bb in self.odo:
+            if prev is None:
+                prev = tt
+                continue
+            dt = tt - prev
+            if dt > 0:
+                a = th + 0.5 * ww * dt + bb
+                x += vv * dt * math.cos(a)
+                y += vv * dt * math.sin(a)
+                th += ww * dt
+            prev = tt
+        return np.array([x, y, th])
+
+    def tick(self, t: float) -> Out:
+        out = Out()
+        self.count.ticks += 1
+        driving = self.ai.as_state == AS_DRIVING
+        if self.ai.as_state != self.prev_as:
+            out.records.append(("state/as", {"t": t, "as_state": AS_NAMES.get(self.ai.as_state, str(self.ai.as_state))}))
+            self.prev_as = self.ai.as_state
+        self.pose = pose = self.current_pose()
+        self.sup.watch(t, driving=driving, last_vcu_t=self.last_vcu_t, last_detection_t=self.last_detection_t,
+                       slam_healthy=self.slam.health.healthy)
+        decision = None
+        lap_done = False
+        if driving:
+            lap_done = self.laps.update(t, pose[:2])
+            if self.laps.laps >= self.cfg.laps and self.finish_travel is None:
+                self.finish_travel = self.laps.travel
+            if self.finish_travel is not None and self.laps.travel - self.finish_travel >= self.cfg.runout_m * self.profile.track.scale:
+                self.mission_done = True
+        if driving and self.sup.fault is None and not self.mission_done:
+            m = self.best_map()
+            # plan on what SLAM has seen lately: the map as it is around the car now, not a stale
+            # copy from the last lap a few decimetres off
+            recent = m["last_seen_s"] >= (self.slam.t or 0.0) - self.cfg.recent_s
+            view = PolicyView(pose, m["xy"][recent], m["colour"][recent], m["seen"][recent], self.speed,
+                              self.yaw_rate, self.steer_meas, self.slam.health.updates)
+            try:
+                decision = self.policy.decide(view)
+                self.count.policy_runs += 1
+                if not (math.isfinite(decision.steer_rad) and math.isfinite(decision.accel_mps2)):
+                    raise PolicyFault(f"non-finite action ({decision.steer_rad}, {decision.accel_mps2})")
+            except PolicyFault as e:
+                self.sup.trip(t, "policy_fault")
+                out.records.append(("health/policy_fault", {"t": t, "error": str(e)[:200]}))
+                decision = None
+        if decision is not None:
+            tf, tr, brake = accel_to_request(decision.accel_mps2, self.speed, self.profile)
+            lim = self.sup.limit(t, decision.steer_rad, tf, tr, brake, self.speed)
+        elif driving and self.mission_done and self.sup.fault is None:
+            lim = self.sup.limit(t, self.sup.steer, 0.0, 0.0, self.cfg.finish_brake_pct, self.speed)
+        elif driving:
+            lim = self.sup.limit(t, self.sup.steer, 0.0, 0.0, 0.0, self.speed)  # a fault: safe stop
+        else:
+            self.sup.hold(self.steer_meas)
+            self.sup.last_t = t
+            lim = None
+        req = Request(lap_counter=self.laps.laps, speed_actual_mps=self.speed, mission_done=self.mission_done,
+                      cones_all=int(self.slam.active[int(np.argmax(self.slam.logw))].sum()))
+        if lim is not None:
+            req.steer_rad, req.torque_front_nm, req.torque_rear_nm = lim.steer_rad, lim.torque_front_nm, lim.torque_rear_nm
+            req.brake_pct, req.estop = lim.brake_pct, lim.estop
+            req.speed_demand_mps = decision.info.get("v_ref", 0.0) if decision is not None else 0.0
+        self.ai.set_request(req)
+        out.frames = self.ai.tick(t)
+        if lim is not None:
+            out.records.append(("control/action", {
+                "t": t, "steer_rad": round(req.steer_rad, 6), "accel_mps2": round(decision.accel_mps2, 5) if decision else None,
+                "action": decision.action if decision else None, "torque_front_nm": round(req.torque_front_nm, 4),
+                "torque_rear_nm": round(req.torque_rear_nm, 4), "brake_pct": round(req.brake_pct, 3),
+                "estop": req.estop, "safe_stop": lim.safe_stop, "mission_done": self.mission_done}))
+        if lap_done:
+            out.records.append(("state/lap", {"t": t, "lap": self.laps.laps, "lap_time_s": self.laps.lap_times[-1]}))
+        if t >= self.next_telemetry_t - 1e-9:
+            self.next_telemetry_t = t + self.cfg.telemetry_period_s
+            _, cov = self.slam.estimate()
+            out.records.append(("state/pose", {"t": t, "x": round(float(pose[0]), 4), "y": round(float(pose[1]), 4),
+                                               "yaw": round(float(pose[2]), 5), "speed_mps": round(self.speed, 4),
+                                               "cov_xy": [round(float(cov[0, 0]), 6), round(float(cov[0, 1]), 6), round(float(cov[1, 1]), 6)]}))
+            out.records.append(("state/health", self.health(t)))
+        if t >= self.next_map_t - 1e-9:
+            self.next_map_t = t + self.cfg.map_period_s
+            m = self.slam.best_map()
+            out.records.append(("state/map", {"t": t, "x": np.round(m["xy"][:, 0], 3).tolist(), "y": np.round(m["xy"][:, 1], 3).tolist(),
+                                              "colour": m["colour"].tolist(), "seen": m["seen"].tolist()}))
+        return out
+
+    def best_map(self) -> dict:
+        """The most likely particle's map, rebuilt only when SLAM has changed it."""
+        v = (self.slam.health.updates, self.slam.health.resamples)
+        if self._map_cache is None or self._map_cache[0] != v:
+            self._map_cache = (v, self.slam.best_map())
+        return self._map_cache[1]
+
+    def health(self, t: float) -> dict:
+        return {"t": t, "ok": self.sup.fault is None and self.slam.health.healthy, "fault": self.sup.fault,
+                "faults": self.sup.faults[-5:], "as_state": AS_NAMES.get(self.ai.as_state, str(self.ai.as_state)),
+                "mission_status": self.ai.mission_status, "laps": self.laps.laps, "lap_times_s": list(self.laps.lap_times),
+                "slam": self.slam.health.as_dict(), "counters": self.count.as_dict(), "codec": self.codec.stats.as_dict()}

@@ -1,0 +1,228 @@
+"""The edge daemon: the core between its adapters (python-can, zenoh, the clock, the drive log).
+
+`EdgeDaemon(config).run()` opens the bus and a zenoh session (peer, loopback, multicast scouting
+off), loads the policy (refusing a model that does not fit), warms it up, tells systemd READY=1,
+and loops:
+
+- CAN frames from the bus and zenoh samples (detections, IMU, e-stop; queued by zenoh's
+  callback threads) are stamped with the clock and handed to the core in arrival order;
+- every 10 ms the core ticks and its AI2VCU frames go on the bus; telemetry (pose, map, health)
+  goes out over zenoh at ~10 Hz; everything in and out goes to the drive log;
+- WATCHDOG=1 goes to systemd only while the loop is healthy (ticking on time, no fault latched);
+- a tick that comes later than 50 ms after its due time is reported to the core as an overrun.
+
+Clocks: `wall` (time.monotonic(), the car and a real-time HIL) or `vcu` (lock-step with a HIL:
+time advances 10 ms per VCU2AI_Status frame and the core ticks on each one, so the daemon keeps
+pace with a simulation that runs faster than real time; its watchdogs then count VCU periods).
+
+On any exception inside the loop the daemon sends safe frames (zero torque, brake, steering held)
+for as long as it can before it exits, never leaving the last command standing.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import can
+
+from edge import __version__
+from edge.can.ai_half import PERIOD_S
+from edge.canbus import open_bus
+from edge.config import EdgeConfig
+from edge.core import CoreConfig, EdgeCore
+from edge.drivelog import DriveLog, can_doc
+from edge.errors import ConeracerError
+from edge.policy import load_policy, model_info
+from edge.profile import load_profile
+from edge.sdnotify import Notifier
+from edge.zenoh_io import Keys, make_config
+
+TELEMETRY_CHANNELS = {"state/pose": "pose", "state/map": "map", "state/health": "health"}
+OVERRUN_S = 0.05
+
+
+@dataclass
+class DaemonResult:
+    ticks: int
+    frames_sent: int
+    log: str | None
+    health: dict
+
+
+class EdgeDaemon:
+    def __init__(self, config: EdgeConfig, can_spec: str | None = None, bus: can.BusABC | None = None,
+                 notifier: Notifier | None = None, log_name: str | None = None):
+        self.cfg = config
+        self.profile = load_profile(config.profile)
+        self.policy = load_policy(config.policy, self.profile, config.model)  # refuses a mismatch, warms up
+        self.core = EdgeCore(self.profile, self.policy, CoreConfig(laps=config.laps, particles=config.particles,
+                                                                   seed=config.seed))
+        c = config.can
+        self.bus = bus or open_bus(can_spec, interface=c.interface, channel=c.channel, bitrate=c.bitrate)
+        self.keys = Keys(config.zenoh.car)
+        self.inbox: queue.Queue = queue.Queue()
+        self.session = None
+        self.pubs: dict = {}
+        self.notifier = notifier or Notifier()
+        self.stop_event = threading.Event()
+        self.frames_sent = 0
+        self.vcu_periods = 0
+        self.log = None
+        if config.log_dir:
+            meta = {"config": config.as_dict(), "profile": self.profile.name, **model_info(self.policy),
+                    "seed": config.seed, "coneracer": __version__, "core": self.core.cfg.as_dict()}
+            self.log = DriveLog(config.log_dir, meta, segment_s=config.segment_s, name=log_name)
+        self.ready = False
+
+    # -- zenoh ------------------------------------------------------------------------------
+    def _open_zenoh(self) -> None:
+        z = self.cfg.zenoh
+        if not z.connect and not z.listen:
+            return
+        import zenoh
+
+        self.session = zenoh.open(make_config(listen=list(z.listen), connect=list(z.connect)))
+        for key, kind in ((self.keys.cones, "cones"), (self.keys.imu, "imu"), (self.keys.estop, "estop")):
+            self.session.declare_subscriber(key, lambda s, kind=kind: self.inbox.put((kind, s.payload.to_bytes())))
+        for ch, name in TELEMETRY_CHANNELS.items():
+            self.pubs[ch] = self.session.declare_publisher(getattr(self.keys, name))
+
+    # -- the loop ---------------------------------------------------------------------------
+    def _now(self) -> float:
+        if self.cfg.clock == "vcu":
+            return max(self.vcu_periods - 1, 0) * PERIOD_S
+        return time.monotonic()
+
+    def _emit(self, out, t: float) -> None:
+        for m in out.frames:
+            try:
+                self.bus.send(m)
+                self.frames_sent += 1
+            except can.CanError:
+                pass  # a full TX queue drops this period's frame; the next period sends again
+            if self.log:
+                self.log.write("/can/tx", can_doc(t, m), t)
+        for ch, doc in out.records:
+            if self.log:
+                self.log.write("/" + ch, doc, t)
+            pub = self.pubs.get(ch)
+            if pub is not None:
+                pub.put(json.dumps(doc, separators=(",", ":")).encode())
+
+    def _input(self, channel: str, doc: dict, t: float) -> None:
+        if self.log:
+            self.log.write(channel, doc, t)
+
+    def _drain_zenoh(self) -> None:
+        while True:
+            try:
+                kind, payload = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            t = self._now()
+            text = payload.decode("utf-8", "replace")
+            if kind == "cones":
+                self._input("/perception/cones", {"t": t, "payload": text}, t)
+                self._emit(self.core.on_detections(t, payload), t)
+            elif kind == "imu":
+                self._input("/sensors/imu", {"t": t, "payload": text}, t)
+                self._emit(self.core.on_imu(t, payload), t)
+            else:
+                self._input("/control/estop", {"t": t, "payload": text}, t)
+                self._emit(self.core.on_estop(t, payload), t)
+
+    def _tick(self, t: float) -> None:
+        self._input("/loop/tick", {"t": t}, t)
+        self._emit(self.core.tick(t), t)
+
+    def run(self, duration_s: float | None = None, until=None) -> DaemonResult:
+        """Loop until stopped (`stop()`, `until()` true, or `duration_s` of wall time)."""
+        self._open_zenoh()
+        self.ready = True
+        self.notifier.notify("READY=1")
+        self.notifier.notify(f"STATUS=policy {self.policy.name}, profile {self.profile.name}")
+        wd = Notifier.watchdog_interval()
+        wall0 = time.monotonic()
+        next_wd = wall0
+        next_tick = time.monotonic()
+        status_id = self.core.codec.frame_id("VCU2AI_Status")
+        late = 0.0
+        try:
+            while not self.stop_event.is_set():
+                if duration_s is not None and time.monotonic() - wall0 > duration_s:
+                    break
+                if until is not None and until():
+                    break
+                if self.cfg.clock == "vcu":
+                    msg = self.bus.recv(timeout=0.05)
+                    self._drain_zenoh()
+                    if msg is not None:
+                        if msg.arbitration_id == status_id:
+                            self.vcu_periods += 1
+                        t = self._now()
+                        self._input("/can/rx", can_doc(t, msg), t)
+                        self._emit(self.core.on_can(t, msg), t)
+                        if msg.arbitration_id == status_id:
+                            self._tick(t)
+                else:
+                    msg = self.bus.recv(timeout=max(0.0, min(next_tick - time.monotonic(), 0.002)))
+                    self._drain_zenoh()
+                    if msg is not None:
+                        t = self._now()
+                        self._input("/can/rx", can_doc(t, msg), t)
+                        self._emit(self.core.on_can(t, msg), t)
+                    now = time.monotonic()
+                    if now >= next_tick:
+                        late = now - next_tick
+                        if late > OVERRUN_S:
+                            self._input("/loop/overrun", {"t": now, "seconds": round(late, 4)}, now)
+                            self._emit(self.core.on_overrun(now, late), now)
+                            next_tick = now
+                        self._tick(now)
+                        next_tick += PERIOD_S
+                if wd is not None and time.monotonic() >= next_wd:
+                    next_wd = time.monotonic() + wd
+                    if self.core.sup.fault is None and late <= OVERRUN_S:
+                        self.notifier.notify("WATCHDOG=1")
+        except Exception:
+            self._safe_frames()
+            raise
+        finally:
+            self.close()
+        return DaemonResult(self.core.count.ticks, self.frames_sent, str(self.log.dir) if self.log else None,
+                            self.core.health(self._now()))
+
+    def _safe_frames(self, periods: int = 20) -> None:
+        """After a crash in the loop: brake, zero torque, steering held, for a few periods."""
+        try:
+            self.core.sup.trip(self._now(), "daemon_exception")
+            for _ in range(periods):
+                for m in self.core.tick(self._now()).frames:
+                    self.bus.send(m)
+                time.sleep(PERIOD_S)
+        except Exception:  # noqa: BLE001 - the bus itself may be what failed
+            pass
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def close(self) -> None:
+        self.notifier.notify("STOPPING=1")
+        if self.log:
+            self.log.close()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        try:
+            self.bus.shutdown()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def check_clock(name: str) -> None:
+    if name not in ("wall", "vcu"):
+        raise ConeracerError(f"clock must be wall or vcu, not {name!r}")

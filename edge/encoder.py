@@ -1,0 +1,140 @@
+"""Observation encoders: the SLAM map and the car's motion as the Q-network's input.
+
+Versioned; the id and version travel in the ONNX metadata (`encoder`, e.g. `boundary/1`) and the
+car refuses a model trained on another encoding. Both take the same inputs: the SLAM pose, the
+most likely particle's map (positions, colours, sighting counts), speed, yaw rate and the measured
+steering angle, and the profile (for scale and limits).
+
+- `boundary/1` (the seed report's own future-work idea): the left (blue) and right (yellow) track
+  boundaries ahead, each ordered from the car and resampled to K points at a fixed spacing, in the
+  car frame, divided by the horizon; then speed / v_max, yaw rate / 2 rad/s, steer / steer_max.
+  Shape (4K + 3,), float32. A boundary that is mapped for less than K points repeats its last one.
+- `bitmap/1` (the seed's input, at a size a small network can use): an egocentric raster, the car
+  at the bottom centre facing up, 0.5 m cells at full scale; blue cones 1, yellow 2, car 3.
+  Shape (1, H, W), float32.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.detections import COLOUR_CODE
+from edge.map_pursuit import chain
+
+BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
+
+
+def _to_car(pose, xy):
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    return (np.asarray(xy, float).reshape(-1, 2) - [float(pose[0]), float(pose[1])]) @ np.array([[c, -s], [s, c]])
+
+
+def _resample(path: np.ndarray, k: int, ds: float) -> np.ndarray:
+    if len(path) == 0:
+        return np.zeros((k, 2))
+    if len(path) == 1:
+        return np.repeat(path, k, axis=0)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.minimum(np.arange(k) * ds, cum[-1])
+    return np.column_stack([np.interp(s, cum, path[:, 0]), np.interp(s, cum, path[:, 1])])
+
+
+@dataclass(frozen=True)
+class BoundaryEncoder:
+    scale: float
+    v_max: float
+    steer_max: float
+    k: int = 8
+    spacing_m: float = 2.5  # at full scale
+    horizon_m: float = 20.0  # at full scale
+    min_seen: int = 2
+    id: str = "boundary"
+    version: int = 1
+
+    @classmethod
+    def for_profile(cls, profile, **kw) -> "BoundaryEncoder":
+        return cls(scale=profile.track.scale, v_max=profile.max_speed_mps, steer_max=profile.steering.max_rad, **kw)
+
+    @property
+    def name(self) -> str:
+        return f"{self.id}/{self.version}"
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (4 * self.k + 3,)
+
+    def encode(self, pose, xy, colour, seen, speed_mps: float, yaw_rate_radps: float, steer_rad: float) -> np.ndarray:
+        h = self.horizon_m * self.scale
+        local = _to_car(pose, xy)
+        colour = np.asarray(colour)
+        keep = (np.linalg.norm(local, axis=1) < 1.5 * h) & (local[:, 0] > -2.0 * self.scale)
+        if seen is not None:
+            keep &= np.asarray(seen) >= self.min_seen
+        out = []
+        w = 1.5 * self.scale
+        for code, start in ((BLUE, (0.0, w)), (YELLOW, (0.0, -w))):
+            pts = local[keep & (colour == code)]
+            side = chain(pts, np.array(start), self.scale) if len(pts) else np.array([start], float)
+            out.append(_resample(side[1:] if len(side) > 1 else side, self.k, self.spacing_m * self.scale) / h)
+        v = np.concatenate([out[0].ravel(), out[1].ravel(),
+                            [speed_mps / self.v_max, yaw_rate_radps / 2.0, steer_rad / self.steer_max]])
+        return np.clip(v, -5.0, 5.0).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class BitmapEncoder:
+    scale: float
+    height: int = 48
+    width: int = 48
+    cell_m: float = 0.5  # at full scale
+    car_row: int = 40  # the car's row (0 at the top)
+    min_seen: int = 2
+    id: str = "bitmap"
+    version: int = 1
+
+    @classmethod
+    def for_profile(cls, profile, **kw) -> "BitmapEncoder":
+        return cls(scale=profile.track.scale, **kw)
+
+    @property
+    def name(self) -> str:
+        return f"{self.id}/{self.version}"
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (1, self.height, self.width)
+
+    def encode(self, pose, xy, colour, seen, speed_mps: float = 0.0, yaw_rate_radps: float = 0.0,
+               steer_rad: float = 0.0) -> np.ndarray:
+        img = np.zeros(self.shape, np.float32)
+        local = _to_car(pose, xy)
+        colour = np.asarray(colour)
+        cell = self.cell_m * self.scale
+        rows = (self.car_row - np.floor(local[:, 0] / cell)).astype(int)
+        cols = (self.width // 2 - np.floor(local[:, 1] / cell)).astype(int)
+        ok = (rows >= 0) & (rows < self.height) & (cols >= 0) & (cols < self.width) & np.isin(colour, (BLUE, YELLOW))
+        if seen is not None:
+            ok &= np.asarray(seen) >= self.min_seen
+        img[0, rows[ok], cols[ok]] = np.where(colour[ok] == BLUE, 1.0, 2.0)
+        img[0, self.car_row, self.width // 2] = 3.0
+        return img
+
+
+ENCODERS = {"boundary": BoundaryEncoder, "bitmap": BitmapEncoder}
+
+
+def make_encoder(name: str, profile):
+    """`boundary`, `boundary/1`, `bitmap` or `bitmap/1` for this profile."""
+    from edge.errors import ConeracerError
+
+    ident, _, ver = name.partition("/")
+    if ident not in ENCODERS:
+        raise ConeracerError(f"unknown observation encoder {name!r}: use one of {', '.join(ENCODERS)}")
+    enc = ENCODERS[ident].for_profile(profile)
+    if ver and int(ver) != enc.version:
+        raise ConeracerError(f"encoder {name}: this build has {enc.name} only")
+    return enc

@@ -1,0 +1,202 @@
+"""Pure pursuit on the SLAM map: the car's classical driver, the fallback and the policies' baseline.
+
+From the map (blue landmarks on the left, yellow on the right, car-frame after transforming by the
+SLAM pose) it builds a local centreline ahead of the car each decision:
+
+1. Centre points: the midpoint of each blue cone and its nearest yellow one (and each yellow and
+   its nearest blue) when they are a plausible track width apart; merged where they coincide.
+   Where only one side is mapped, the cone shifted half a nominal width inwards stands in.
+2. Ordering: a greedy chain from the rear axle, each step to the nearest unused centre point
+   ahead within a step length and a turning angle; the chain stops where the map does.
+3. Pure pursuit on the chain at a speed-dependent lookahead; the speed asked for is the least of
+   the curvature limit (lateral budget), the profile's cap, and the speed from which the car can
+   still stop before the chain (the part of the track not yet mapped) ends.
+
+Nothing here knows the track: it drives what SLAM has mapped, on any layout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.detections import COLOUR_CODE
+from edge.pure_pursuit import PursuitParams
+
+BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
+FULL_SIZE_WIDTH_M = 3.0  # nominal FS track width at scale 1
+
+
+@dataclass(frozen=True)
+class MapPursuitParams:
+    pursuit: PursuitParams
+    scale: float  # track scale of the profile (1.0 full size)
+    horizon_m: float  # plan this far around the car
+    min_seen: int = 2  # landmarks seen fewer times are not trusted yet
+    stop_margin_m: float = 1.0  # keep this much chain in hand when braking for its end
+
+    @classmethod
+    def for_profile(cls, profile, aggressiveness: float = 0.45) -> "MapPursuitParams":
+        s = profile.track.scale
+        return cls(pursuit=PursuitParams.for_profile(profile, aggressiveness), scale=s,
+                   horizon_m=max(2.0 * profile.sensors.max_range_m, 25.0 * s), stop_margin_m=1.0 * s)
+
+
+def centre_points(xy: np.ndarray, colour: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate centreline points from blue/yellow cones (car frame in, car frame out), each with
+    the vector from its yellow cone to its blue one (which must point left of the direction of
+    travel: that is what rejects a pair across two neighbouring lanes), zero for one-sided points."""
+    blue, yellow = xy[colour == BLUE], xy[colour == YELLOW]
+    w = FULL_SIZE_WIDTH_M * scale
+    pts, lrs = [], []
+    if len(blue) and len(yellow):
+        d = np.linalg.norm(blue[:, None, :] - yellow[None, :, :], axis=-1)
+        lo, hi = 0.4 * w, 2.8 * w
+        jb = d.argmin(axis=1)
+        db = d[np.arange(len(blue)), jb]
+        keep = (db > lo) & (db < hi)
+        pts.append(0.5 * (blue[keep] + yellow[jb[keep]]))
+        lrs.append(blue[keep] - yellow[jb[keep]])
+        jy = d.argmin(axis=0)
+        dy = d[jy, np.arange(len(yellow))]
+        keep = (dy > lo) & (dy < hi)
+        pts.append(0.5 * (yellow[keep] + blue[jy[keep]]))
+        lrs.append(blue[jy[keep]] - yellow[keep])
+    if not pts or sum(len(p) for p in pts) < 2:
+        # one side only: blue is on the left (+y in the car frame), yellow on the right
+        if len(blue):
+            pts.append(blue - [0.0, 0.5 * w])
+            lrs.append(np.zeros_like(blue))
+        if len(yellow):
+            pts.append(yellow + [0.0, 0.5 * w])
+            lrs.append(np.zeros_like(yellow))
+    if not pts:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    p, lr = np.concatenate(pts), np.concatenate(lrs)
+    # merge near-duplicates (both pairings of the same two cones give the same midpoint)
+    out: list[int] = []
+    order = np.argsort(p[:, 0], kind="stable")
+    for i in order:
+        if not out or np.min(np.linalg.norm(p[out] - p[i], axis=1)) > 0.25 * w:
+            out.append(int(i))
+    return p[out], lr[out]
+
+
+def _clear_of(cur: np.ndarray, pts: np.ndarray, cones: np.ndarray, clearance: float) -> np.ndarray:
+    """For each segment cur -> pts[k]: does it keep `clearance` from every cone?"""
+    if len(cones) == 0:
+        return np.ones(len(pts), bool)
+    d = pts - cur  # (P, 2)
+    L2 = np.maximum((d * d).sum(axis=1), 1e-12)
+    rel = cones[None, :, :] - cur  # (1, C, 2)
+    u = np.clip((rel * d[:, None, :]).sum(axis=2) / L2[:, None], 0.0, 1.0)  # (P, C)
+    near = cur + u[:, :, None] * d[:, None, :]
+    dist = np.linalg.norm(near - cones[None, :, :], axis=2)
+    return dist.min(axis=1) > clearance
+
+
+def chain(points: np.ndarray, start: np.ndarray, scale: float, max_turn_rad: float = 1.0,
+          cones: np.ndarray | None = None, lr: np.ndarray | None = None) -> np.ndarray:
+    """Order centre points into a path from `start` heading +x (car frame), greedily. With `cones`,
+    a step that would pass closer than a fifth of the track width to a cone is not taken."""
+    step_max = 8.0 * scale
+    path = [np.asarray(start, float)]
+    heading = np.array([1.0, 0.0])
+    used = np.zeros(len(points), bool)
+    while True:
+        cur = path[-1]
+        d = points - cur
+        dist = np.linalg.norm(d, axis=1)
+        cosang = (d @ heading) / np.maximum(dist, 1e-9)
+        ok = ~used & (dist < step_max) & (dist > 1e-6) & (cosang > math.cos(max_turn_rad))
+        if lr is not None and ok.any():
+            # blue must lie left of travel, yellow right: cross(step, yellow->blue) > 0
+            side = d[:, 0] * lr[:, 1] - d[:, 1] * lr[:, 0]
+            ok &= (side > 0.0) | (np.abs(lr).sum(axis=1) == 0.0)
+        if cones is not None and ok.any():
+            idx = np.flatnonzero(ok)
+            ok[idx] = _clear_of(cur, points[idx], cones, 0.2 * FULL_SIZE_WIDTH_M * scale)
+        if not ok.any():
+            break
+        # nearest, but penalise turning so a point across a hairpin loses to the one ahead
+        cost = np.where(ok, dist * (2.0 - cosang), np.inf)
+        k = int(np.argmin(cost))
+        used[k] = True
+        # skip points that this step passes by (they are behind the new heading)
+        new_heading = d[k] / dist[k]
+        behind = ~used & (dist < dist[k]) & (((points - points[k]) @ new_heading) < 0)
+        used |= behind
+        heading = new_heading
+        path.append(points[k])
+        if len(path) > 2000:
+            break
+    return np.array(path)
+
+
+class MapPursuit:
+    """`command(pose, speed, map_xy, map_colour, map_seen)` -> (steer_rad, accel_mps2, info)."""
+
+    def __init__(self, params: MapPursuitParams):
+        self.p = params
+        self.last_path = np.zeros((0, 2))
+        self.map_version: int | None = None
+        self.points = 0
+
+    def command(self, pose: np.ndarray, speed: float, xy: np.ndarray, colour: np.ndarray,
+                seen: np.ndarray | None = None, map_version: int | None = None) -> tuple[float, float, dict]:
+        """With `map_version`, the centreline is rebuilt only when the map has changed; in between the
+        last one (kept in the map frame) is followed from the current pose."""
+        pp = self.p.pursuit
+        x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
+        c, s = math.cos(yaw), math.sin(yaw)
+        to_car = np.array([[c, -s], [s, c]])
+        rear = np.array([-pp.cg_to_rear_m, 0.0])
+        if map_version is None or map_version != self.map_version or len(self.last_path) < 2:
+            local = (np.asarray(xy, float) - [x, y]) @ to_car
+            keep = np.linalg.norm(local, axis=1) < self.p.horizon_m
+            if seen is not None:
+                keep &= np.asarray(seen) >= self.p.min_seen
+            local, col = local[keep], np.asarray(colour)[keep]
+            pts, lr = centre_points(local, col, self.p.scale)
+            cones = local[(col == BLUE) | (col == YELLOW)]
+            path = chain(pts, rear, self.p.scale, cones=cones, lr=lr) if len(pts) else rear[None, :]
+            self.last_path = path @ np.array([[c, s], [-s, c]]) + [x, y]
+            self.map_version = map_version
+            self.points = len(pts)
+        else:
+            # follow the kept path from where the car is now: drop what is behind the rear axle
+            path = (self.last_path - [x, y]) @ to_car
+            ahead = np.flatnonzero(path[:, 0] > rear[0])
+            path = np.vstack([rear, path[ahead[0]:]]) if len(ahead) else rear[None, :]
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        length = float(seg.sum())
+        ld = pp.lookahead_min_m + pp.lookahead_gain_s * max(speed, 0.0)
+        if len(path) < 2:
+            return 0.0, -pp.a_brake_mps2, {"path_m": 0.0, "points": self.points, "v_ref": 0.0}
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        target = np.array([np.interp(min(ld, length), cum, path[:, 0]), np.interp(min(ld, length), cum, path[:, 1])])
+        dx, dy = target - rear
+        alpha = math.atan2(dy, dx)
+        dist = max(math.hypot(dx, dy), 1e-3)
+        steer = math.atan2(2.0 * pp.wheelbase_m * math.sin(alpha), dist)
+        steer = max(-pp.steer_max_rad, min(pp.steer_max_rad, steer))
+        # speed: curvature of the chain (least over the stretch ahead), then stopping before its end
+        v_ref = pp.v_max_mps
+        if len(path) >= 3:
+            a, b, cc = path[:-2], path[1:-1], path[2:]
+            ab, bc, ca = b - a, cc - b, a - cc
+            cross = np.abs(ab[:, 0] * bc[:, 1] - ab[:, 1] * bc[:, 0])
+            den = np.linalg.norm(ab, axis=1) * np.linalg.norm(bc, axis=1) * np.linalg.norm(ca, axis=1)
+            kappa = np.where(den > 1e-12, 2.0 * cross / np.maximum(den, 1e-12), 0.0)
+            # each corner limits the speed now by what braking can shed before reaching it
+            dist_to = cum[1:-1]
+            v_corner = np.sqrt(pp.a_lat_mps2 / np.maximum(kappa, 1e-6))
+            v_now = np.sqrt(v_corner**2 + 2.0 * pp.a_brake_mps2 * np.maximum(dist_to - ld * 0.5, 0.0))
+            v_ref = min(v_ref, float(v_now.min()))
+        # steering rate: a sharp steer demand needs time the actuator does not have at speed
+        v_ref = min(v_ref, math.sqrt(2.0 * pp.a_brake_mps2 * max(length - self.p.stop_margin_m, 0.0)))
+        accel = pp.speed_gain * (v_ref - speed)
+        accel = max(-pp.a_brake_mps2 * 1.5, min(pp.a_accel_mps2, accel))
+        return steer, accel, {"path_m": round(length, 3), "points": int(self.points), "v_ref": round(v_ref, 3)}

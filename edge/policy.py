@@ -1,0 +1,152 @@
+"""Policies: what turns the SLAM pose and map into a steering angle and an acceleration.
+
+- `OnnxPolicy`: the exported Q-network through onnxruntime (CPU, one intra-op thread). At load it
+  checks the model against what the car would feed it and refuses a mismatch with an error naming
+  both sides: the input name, shape and dtype; the output shape (one Q-value per action); and the
+  metadata `encoder` (id/version), `action_table` (JSON) and `profile`. It runs a warm-up inference
+  before it reports ready. A non-finite Q-value is a `PolicyFault`.
+- `PurePursuitPolicy`: pure pursuit on the SLAM map (edge/map_pursuit.py), the fallback and baseline.
+
+Both answer `decide(view) -> Decision` where `view` is a `PolicyView` (pose, map, motion).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from edge.actions import ActionTable
+from edge.encoder import make_encoder
+from edge.errors import ConeracerError
+from edge.map_pursuit import MapPursuit, MapPursuitParams
+
+INPUT_NAME = "obs"
+OUTPUT_NAME = "q"
+
+
+class PolicyError(ConeracerError):
+    """A model that does not fit this car (named: what the model says, what the car expects)."""
+
+
+class PolicyFault(RuntimeError):
+    """The policy produced something unusable while driving (non-finite output)."""
+
+
+@dataclass
+class PolicyView:
+    pose: np.ndarray  # (3,) x, y, yaw in the map frame
+    map_xy: np.ndarray  # (M, 2)
+    map_colour: np.ndarray  # (M,)
+    map_seen: np.ndarray  # (M,)
+    speed_mps: float
+    yaw_rate_radps: float
+    steer_rad: float
+    map_version: int | None = None  # changes whenever the map does (SLAM's update count)
+
+
+@dataclass
+class Decision:
+    steer_rad: float
+    accel_mps2: float
+    action: int = -1  # index into the action table (-1: not a table policy)
+    info: dict = field(default_factory=dict)
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+class PurePursuitPolicy:
+    name = "pure-pursuit"
+
+    def __init__(self, profile, aggressiveness: float = 0.45):
+        self.pursuit = MapPursuit(MapPursuitParams.for_profile(profile, aggressiveness))
+        self.model_sha256 = None
+
+    def decide(self, v: PolicyView) -> Decision:
+        steer, accel, info = self.pursuit.command(v.pose, v.speed_mps, v.map_xy, v.map_colour, v.map_seen, v.map_version)
+        return Decision(steer, accel, -1, info)
+
+
+class OnnxPolicy:
+    name = "onnx"
+
+    def __init__(self, path: str | Path, profile):
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise PolicyError(f"model {path}: no such file")
+        self.path = path
+        self.model_sha256 = file_sha256(path)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own types for a corrupt file
+            raise PolicyError(f"model {path}: onnxruntime cannot load it ({str(e).splitlines()[0][:200]})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        for key in ("encoder", "action_table", "profile"):
+            if key not in meta:
+                raise PolicyError(f"model {path}: metadata has no {key!r} (export it with `coneracer export`)")
+        if meta["profile"] != profile.name:
+            raise PolicyError(f"model {path} was trained for profile {meta['profile']}, the car runs {profile.name}")
+        self.encoder = make_encoder(meta["encoder"].split("/")[0], profile)
+        if meta["encoder"] != self.encoder.name:
+            raise PolicyError(f"model expects encoder {meta['encoder']}, this car gives {self.encoder.name}")
+        try:
+            model_table = ActionTable.from_json(meta["action_table"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise PolicyError(f"model {path}: action_table metadata is not valid ({e})") from None
+        self.table = ActionTable.for_profile(profile)
+        if not model_table.same_as(self.table):
+            raise PolicyError(f"model {path}: action table of {len(model_table)} actions differs from the car's "
+                              f"{len(self.table)}-action table for {profile.name}")
+        ins, outs = self.session.get_inputs(), self.session.get_outputs()
+        if len(ins) != 1 or ins[0].name != INPUT_NAME:
+            raise PolicyError(f"model inputs {[i.name for i in ins]}, the car feeds one input {INPUT_NAME!r}")
+        if ins[0].type != "tensor(float)":
+            raise PolicyError(f"model input {INPUT_NAME} is {ins[0].type}, the car feeds tensor(float)")
+        want = list(self.encoder.shape)
+        got = list(ins[0].shape[1:])
+        if [g if isinstance(g, int) else None for g in got] != want:
+            raise PolicyError(f"model input shape {ins[0].shape}, encoder {self.encoder.name} gives [batch, {', '.join(map(str, want))}]")
+        if len(outs) != 1 or outs[0].name != OUTPUT_NAME or outs[0].type != "tensor(float)":
+            raise PolicyError(f"model outputs {[(o.name, o.type) for o in outs]}, the car reads one float output {OUTPUT_NAME!r}")
+        if not isinstance(outs[0].shape[-1], int) or outs[0].shape[-1] != len(self.table):
+            raise PolicyError(f"model output shape {outs[0].shape}, the action table has {len(self.table)} actions")
+        self.metadata = dict(meta)
+        self.q(np.zeros(self.encoder.shape, np.float32))  # warm-up before the car reports ready
+
+    def q(self, obs: np.ndarray) -> np.ndarray:
+        return self.session.run([OUTPUT_NAME], {INPUT_NAME: obs[None, ...]})[0][0]
+
+    def decide(self, v: PolicyView) -> Decision:
+        obs = self.encoder.encode(v.pose, v.map_xy, v.map_colour, v.map_seen, v.speed_mps, v.yaw_rate_radps, v.steer_rad)
+        q = self.q(obs)
+        if not np.all(np.isfinite(q)):
+            raise PolicyFault(f"model returned non-finite Q-values ({int((~np.isfinite(q)).sum())} of {len(q)})")
+        k = int(np.argmax(q))
+        steer, accel = self.table[k]
+        return Decision(steer, accel, k, {"q_max": round(float(q[k]), 4)})
+
+
+def load_policy(kind: str, profile, model: str | Path | None = None):
+    if kind == "pure-pursuit":
+        return PurePursuitPolicy(profile)
+    if kind == "onnx":
+        if model is None:
+            raise PolicyError("policy onnx needs a model file (--model PATH)")
+        return OnnxPolicy(model, profile)
+    raise PolicyError(f"unknown policy {kind!r}: use pure-pursuit or onnx")
+
+
+def model_info(policy) -> dict:
+    return {"policy": policy.name, "model": str(getattr(policy, "path", "")) or None,
+            "model_sha256": policy.model_sha256, "metadata": json.loads(json.dumps(getattr(policy, "metadata", {})))}

@@ -1,0 +1,99 @@
+"""The edge core and the virtual car in one deterministic loop, without a bus or zenoh in between.
+
+The same events the daemon's adapters would deliver (VCU2AI frames, detection and IMU payloads,
+10 ms ticks), handed to `edge.core.EdgeCore` directly, with the core's AI2VCU frames handed back
+to the VCU. Same seed, same drive, bit for bit: the fault tests and quick experiments use it; the
+demo and the closed-loop tests go through the real bus and zenoh (hil/demo.py).
+
+`tamper(t, kind, payload)` sees every event before the core does (kind: "vcu2ai" with a
+can.Message, "detections"/"imu" with bytes, "ai2vcu" with the list of frames) and returns what
+to deliver: the same, a changed one, a list of several, or None to drop it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edge.can.ai_half import AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS
+from edge.core import CoreConfig, EdgeCore
+from edge.imu import ImuSample
+from hil.vcu import Vcu
+from hil.world import World
+
+GO_DELAY_S = 5.2
+
+
+@dataclass
+class EdgeRun:
+    result: dict
+    core: EdgeCore
+    world: World
+    vcu: Vcu
+    path: np.ndarray
+    records: list = field(default_factory=list)
+
+
+def _deliver(tamper, t, kind, item):
+    if tamper is None:
+        return [item]
+    got = tamper(t, kind, item)
+    if got is None:
+        return []
+    return got if isinstance(got, list) and kind != "ai2vcu" else [got]
+
+
+def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mission: str = "trackdrive",
+                    max_time_s: float | None = None, core_cfg: CoreConfig | None = None, tamper=None,
+                    res_at_s: float | None = None, stop_when=None, keep_records: bool = False) -> EdgeRun:
+    world = World(track, profile, laps=laps, seed=seed, stereo=True, max_time_s=max_time_s)
+    core = EdgeCore(profile, policy, core_cfg or CoreConfig(laps=laps, seed=seed))
+    vcu = Vcu(profile)
+    op = vcu.operator
+    op.as_switch = op.ts_switch = op.ebs_armed = True
+    op.mission = MISSIONS[mission]
+    limit = world.race.max_time_s + 30.0
+    wheels = world.read_wheels()
+    trace, records = [], []
+    while True:
+        t = world.t
+        out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
+        for m in out.frames:
+            for mm in _deliver(tamper, t, "vcu2ai", m):
+                core.on_can(t, mm)
+        o = core.tick(t)
+        if keep_records:
+            records.extend(o.records)
+        frames = o.frames
+        if tamper is not None:
+            frames = tamper(t, "ai2vcu", frames) or []
+        for m in frames:
+            f = vcu.codec.decode(m)
+            if f is not None:
+                vcu.on_frame(f, t)
+        if vcu.ready_since is not None and t >= vcu.ready_since + GO_DELAY_S:
+            op.go = True
+        if res_at_s is not None and t >= res_at_s:
+            op.res_pressed = True
+        if out.state == AS_FINISHED or (out.state == AS_EMERGENCY and world.state.vx[0] <= 0.0):
+            break
+        if t > limit or (stop_when is not None and stop_when(world, core, vcu)):
+            break
+        step = world.step(out.command)
+        wheels = step.wheels
+        tn = world.t
+        if "yaw_rate_radps" in wheels:
+            for p in _deliver(tamper, tn, "imu", ImuSample(tn, float(wheels["yaw_rate_radps"][0])).encode()):
+                core.on_imu(tn, p)
+        for _, frame in step.detections:
+            for p in _deliver(tamper, tn, "detections", frame.encode()):
+                o = core.on_detections(tn, p)
+                if keep_records:
+                    records.extend(o.records)
+        trace.append((tn, world.state.x[0], world.state.y[0], world.state.vx[0]))
+    res = world.race.result(0)
+    res.update(final_state=AS_NAMES[vcu.state], state_log=[list(e) for e in vcu.log], faults=sorted(vcu.faults),
+               sim_time_s=round(world.t, 3), edge_fault=core.sup.fault, edge_faults=list(core.sup.faults),
+               edge_laps=core.laps.laps, counters=core.count.as_dict())
+    return EdgeRun(res, core, world, vcu, np.array(trace).reshape(-1, 4), records)

@@ -1,0 +1,206 @@
+"""Every fault ends in the safe state within a bound of simulated time (the edge core with the
+virtual VCU and world in one deterministic loop, hil/edge_loop.py; rc-1-10 on FSG)."""
+
+import math
+
+import can
+import numpy as np
+import pytest
+
+from edge.can.ai_half import AS_DRIVING
+from edge.core import CoreConfig
+from edge.policy import Decision, PurePursuitPolicy
+from edge.profile import load_profile
+from hil.edge_loop import run_edge_direct
+from hil.trackio import load_track
+from hil.cli import DEFAULT_TRACK
+
+T_FAULT = 8.0  # GO is at ~5.2 s: the car is well under way
+
+
+@pytest.fixture(scope="module")
+def setup():
+    prof = load_profile("rc-1-10")
+    return prof, load_track(DEFAULT_TRACK).scaled(prof.track.scale)
+
+
+def drive(setup, tamper=None, policy=None, until=T_FAULT + 4.0, **kw):
+    prof, track = setup
+    frames = []
+
+    def spy(t, kind, item):
+        if kind == "ai2vcu":
+            frames.append((t, list(item)))
+        return tamper(t, kind, item) if tamper else item
+
+    run = run_edge_direct(track, prof, policy or PurePursuitPolicy(prof), laps=1, tamper=spy,
+                          stop_when=lambda w, c, v: w.t >= until, keep_records=True, **kw)
+    return run, frames
+
+
+def requests(frames, codec, since):
+    """(t, torque, brake, estop, steer) from the core's own AI2VCU frames after `since`."""
+    out = []
+    for t, fs in frames:
+        if t < since:
+            continue
+        v = {codec.decode(m).name: codec.decode(m).values for m in fs}
+        out.append((t, v["AI2VCU_Drive_R"]["rear_axle_trq_request_nm"] + v["AI2VCU_Drive_F"]["front_axle_trq_request_nm"],
+                    v["AI2VCU_Brake"]["hyd_press_f_req_pct"], v["AI2VCU_Status"]["estop_request"], v["AI2VCU_Steer"]["steer_request_rad"]))
+    return out
+
+
+def assert_safe_stop(run, frames, within_s, fault, vcu_fault="AI ESTOP_REQUEST"):
+    core = run.core
+    assert core.sup.fault == fault, core.sup.faults
+    assert T_FAULT <= core.sup.fault_t <= T_FAULT + within_s
+    t_ebs = min([t for t, st in run.result["state_log"] if "EMERGENCY" in st] or [math.inf])
+    # from the fault until the VCU fires the EBS (after which the protocol zeroes every request)
+    req = [r for r in requests(frames, core.codec, core.sup.fault_t + 0.011) if r[0] < t_ebs]
+    assert req, "no frames after the fault"
+    assert all(tq == 0.0 for _, tq, _, _, _ in req), "torque after the fault"
+    assert all(b > 0.0 for _, _, b, _, _ in req), "no brake after the fault"
+    steer0 = req[0][4]
+    assert all(abs(s - steer0) < 1e-3 for _, _, _, _, s in req), "steering not held"
+    # after the grace, ESTOP_REQUEST, and the VCU fires the EBS (or it has already, for its own reason)
+    if vcu_fault == "AI ESTOP_REQUEST":
+        assert any(e for *_, e, _ in req)
+    assert any(vcu_fault in f for f in run.vcu.faults), run.vcu.faults
+    assert run.result["final_state"] == "AS_EMERGENCY_BRAKE"
+
+
+def test_clean_drive_has_no_fault(setup):
+    run, _ = drive(setup)
+    assert run.core.sup.fault is None
+    assert run.result["final_state"] == "AS_DRIVING"
+    assert run.world.state.vx[0] > 1.0
+
+
+def test_vcu_frames_stop(setup):
+    run, frames = drive(setup, lambda t, k, m: None if k == "vcu2ai" and t >= T_FAULT else m)
+    # the AI's echo of a handshake it no longer sees goes stale too: the VCU trips AI_COMMS_LOST
+    assert_safe_stop(run, frames, 0.06, "vcu_stale", vcu_fault="AI_COMMS_LOST")
+
+
+def test_detections_stop(setup):
+    run, frames = drive(setup, lambda t, k, m: None if k == "detections" and t >= T_FAULT else m)
+    assert_safe_stop(run, frames, 0.35, "detections_stale")
+
+
+class NanAfter(PurePursuitPolicy):
+    def decide(self, v):
+        d = super().decide(v)
+        return Decision(float("nan"), d.accel_mps2) if self.t_now() >= T_FAULT else d
+
+
+def test_policy_returns_nan(setup):
+    prof, _ = setup
+    clock = {"t": 0.0}
+
+    def tamper(t, kind, item):
+        clock["t"] = t
+        return item
+
+    pol = NanAfter(prof)
+    pol.t_now = lambda: clock["t"]
+    run, frames = drive(setup, tamper, policy=pol)
+    assert_safe_stop(run, frames, 0.02, "policy_fault")
+
+
+def test_res_pressed_brings_the_car_to_a_stop(setup):
+    run, frames = drive(setup, res_at_s=T_FAULT, until=T_FAULT + 6.0)
+    assert run.result["final_state"] == "AS_EMERGENCY_BRAKE"
+    assert any("RES" in s for _, s in run.result["state_log"])
+    assert run.world.state.vx[0] <= 0.0  # the loop ends when the EBS has stopped the car
+    # the AI stops asking for anything once the VCU has left DRIVING
+    req = requests(frames, run.core.codec, T_FAULT + 0.05)
+    assert all(tq == 0.0 for _, tq, *_ in req)
+
+
+def test_handshake_disturbed(setup):
+    prof, _ = setup
+
+    def stuck(t, kind, item):
+        if kind == "ai2vcu" and t >= T_FAULT:
+            c = run_codec
+            return [c.encode("AI2VCU_Status", {**c.decode(m).values, "handshake": 0}, t)
+                    if m.arbitration_id == c.frame_id("AI2VCU_Status") else m for m in item]
+        return item
+
+    from edge.can.codec import Codec
+    run_codec = Codec()
+    run, _ = drive(setup, stuck)
+    assert run.result["final_state"] == "AS_EMERGENCY_BRAKE"
+    lost = [t for t, s in run.result["state_log"] if "handshake" in s]
+    assert lost and lost[0] <= T_FAULT + 0.15
+    assert run.core.ai.as_state != AS_DRIVING
+
+
+@pytest.fixture(scope="module")
+def clean_actions(setup):
+    run, _ = drive(setup, until=T_FAULT + 4.0)
+    return [r for ch, r in run.records if ch == "control/action"]
+
+
+def test_garbage_frames_on_the_bus_leave_control_unaffected(setup, clean_actions):
+    rng = np.random.default_rng(1)
+    from edge.can.codec import Codec
+    ids = [m.frame_id for m in Codec().db.messages]
+
+    def garbage(t, kind, item):
+        if kind != "vcu2ai":
+            return item
+        out = [item]
+        for _ in range(2):
+            if rng.random() < 0.5:  # an unknown identifier
+                out.append(can.Message(arbitration_id=int(rng.integers(0, 0x7FF)) | 0x1, data=rng.bytes(8), is_extended_id=False))
+            else:  # a known identifier with the wrong length
+                fid = int(rng.choice(ids))
+                out.append(can.Message(arbitration_id=fid, data=rng.bytes(int(rng.integers(0, 2))), is_extended_id=False))
+        return [m for m in out if m is item or m.arbitration_id not in ids or m.dlc < 2]
+
+    run, _ = drive(setup, garbage, until=T_FAULT + 4.0)
+    acts = [r for ch, r in run.records if ch == "control/action"]
+    assert acts == clean_actions  # bit for bit the same decisions
+    st = run.core.codec.stats
+    assert st.unknown_id + st.bad_dlc > 1000
+    assert run.core.sup.fault is None
+
+
+def test_a_flood_of_malformed_payloads_is_counted_and_control_unaffected(setup, clean_actions):
+    bad = [b"", b"{", b"\xff\xfe", b'{"schema": "coneracer/detections", "version": 2}', b"[]" * 1000,
+           b'{"schema": "coneracer/imu", "version": 1, "stamp_s": "x"}']
+    n = {"sent": 0}
+
+    def flood(t, kind, item):
+        if kind in ("detections", "imu"):
+            n["sent"] += len(bad)
+            return [*bad, item]  # the good one last, as a late arrival
+        return item
+
+    run, _ = drive(setup, flood, until=T_FAULT + 4.0)
+    acts = [r for ch, r in run.records if ch == "control/action"]
+    assert acts == clean_actions
+    c = run.core.count
+    assert c.bad_detections + c.bad_imu == n["sent"]
+    assert run.core.sup.fault is None
+    assert any(ch == "health/bad_payload" for ch, _ in run.records)
+
+
+def test_remote_estop_over_zenoh_payload(setup):
+    from edge.zenoh_io import encode_estop
+
+    prof, track = setup
+    state = {"done": False}
+
+    def stop_when(w, core, v):
+        if w.t >= T_FAULT and not state["done"]:
+            core.on_estop(w.t, b"not json")  # counted, ignored
+            core.on_estop(w.t, encode_estop(True))
+            state["done"] = True
+        return w.t >= T_FAULT + 2.0
+
+    run = run_edge_direct(track, prof, PurePursuitPolicy(prof), laps=1, stop_when=stop_when)
+    assert run.core.sup.fault == "remote_estop"
+    assert run.core.count.bad_estop == 1
+    assert math.isclose(run.core.sup.fault_t, T_FAULT, abs_tol=0.011)
