@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml | $(PY)
 
 demo: $(STAMP)
 	@mkdir -p out
-	$(VENV)/bin/coneracer sim --laps 2 --plot out/demo.png
+	$(VENV)/bin/coneracer demo
 
 test: $(STAMP)
 	$(PY) -m pytest

@@ -77,6 +77,36 @@ class EdgeDaemon:
                     "seed": config.seed, "coneracer": __version__, "core": self.core.cfg.as_dict()}
             self.log = DriveLog(config.log_dir, meta, segment_s=config.segment_s, name=log_name)
         self.ready = False
+        self.warm_up()
+        self._open_zenoh()  # before run(): opening a session takes a while, the loop must not wait on it
+
+    def warm_up(self, ticks: int = 30) -> None:
+        """Run a scratch core through a few driving periods with synthetic detections so that every
+        first-call cost (OpenCV, numpy, onnxruntime, the planner) is paid before READY=1, not in
+        the first 100 ms of a mission, where a stall is AI_COMMS_LOST."""
+        import numpy as np
+
+        from edge.can.ai_half import AS_DRIVING
+        from edge.detections import DetectionFrame
+
+        scratch = EdgeCore(self.profile, self.policy, CoreConfig(laps=1, particles=self.core.cfg.particles, seed=0))
+        c = scratch.codec
+        w, h = self.profile.stereo.image_size
+        k = np.arange(12)
+        u = w / 2 + (k - 6) * w / 20
+        disp = 20.0 + 5.0 * (k % 4)
+        frame = DetectionFrame(0, 0.0, (w, h), u, np.full(12, 0.6 * h), u - disp, np.full(12, 0.6 * h),
+                               (k % 2).astype(np.int8), np.ones(12))
+        for i in range(ticks):
+            t = i * PERIOD_S
+            scratch.on_can(t, c.encode("VCU2AI_Status", {"handshake": i % 2, "as_state": AS_DRIVING, "ami_state": 4}, t))
+            scratch.on_can(t, c.encode("VCU2AI_Speeds", {"rl_wheel_speed_rpm": 100.0, "rr_wheel_speed_rpm": 100.0}, t))
+            if i % 3 == 0:
+                frame.stamp_s = t
+                scratch.on_detections(t, frame.encode())
+            scratch.tick(t)
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
 
     # -- zenoh ------------------------------------------------------------------------------
     def _open_zenoh(self) -> None:
@@ -141,7 +171,6 @@ class EdgeDaemon:
 
     def run(self, duration_s: float | None = None, until=None) -> DaemonResult:
         """Loop until stopped (`stop()`, `until()` true, or `duration_s` of wall time)."""
-        self._open_zenoh()
         self.ready = True
         self.notifier.notify("READY=1")
         self.notifier.notify(f"STATUS=policy {self.policy.name}, profile {self.profile.name}")

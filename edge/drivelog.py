@@ -55,7 +55,7 @@ class DriveLog:
         self.last_flush_t: float | None = None
         self.records = 0
         self.paths: list[Path] = []
-        self._open(0.0)
+        self.closed = False  # the first segment opens with the first record (its time starts the clock)
 
     def _open(self, t: float) -> None:
         self._close()
@@ -87,9 +87,9 @@ class DriveLog:
         self.records += 1
 
     def write(self, channel: str, doc: dict, t: float) -> None:
-        if self.writer is None:
+        if self.closed:
             return
-        if t - self.seg_start_t >= self.segment_s:
+        if self.writer is None or t - self.seg_start_t >= self.segment_s:
             self._open(t)
         self._write(channel, doc, t)
         if t - self.last_flush_t >= self.flush_s:
@@ -104,6 +104,7 @@ class DriveLog:
 
     def close(self) -> None:
         self._close()
+        self.closed = True
 
 
 def can_doc(t: float, msg) -> dict:

@@ -63,9 +63,12 @@ def file_sha256(path: str | Path) -> str:
 class PurePursuitPolicy:
     name = "pure-pursuit"
 
-    def __init__(self, profile, aggressiveness: float = 0.45):
+    def __init__(self, profile, aggressiveness: float = 0.35):
         self.pursuit = MapPursuit(MapPursuitParams.for_profile(profile, aggressiveness))
         self.model_sha256 = None
+
+    def reset(self) -> None:
+        self.pursuit = MapPursuit(self.pursuit.p)
 
     def decide(self, v: PolicyView) -> Decision:
         steer, accel, info = self.pursuit.command(v.pose, v.speed_mps, v.map_xy, v.map_colour, v.map_seen, v.map_version)

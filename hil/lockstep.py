@@ -32,6 +32,7 @@ from hil.vcu import PROTOCOL_TRQ_MAX_NM, Vcu
 from hil.world import World
 
 GO_DELAY_S = 5.2  # after entering READY (the VCU needs >= 5 s)
+REALTIME_SLIP_S = 0.02  # a real-time HIL this far behind the wall clock slips instead of catching up
 
 
 class TruthAi:
@@ -164,6 +165,7 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
     t0 = time.perf_counter()
     wall0 = time.monotonic()
     last_wheels = None
+    slips = 0
     try:
         while True:
             t = world.t
@@ -171,6 +173,11 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                 delay = wall0 + t - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
+                elif delay < -REALTIME_SLIP_S:
+                    # behind the wall clock (a stall): slip, never burst periods to catch up, which
+                    # would starve a real-time AI of the time the protocol gives it to answer
+                    wall0 -= delay
+                    slips += 1
             wheels = last_wheels if last_wheels is not None else world.read_wheels()
             out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
             for m in can_faults.pass_frames(t, "vcu2ai", out.frames):
@@ -231,7 +238,7 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
         sim_time_s=round(world.t, 3), x_realtime=round(world.t / max(wall, 1e-9), 1),
         frames_sent=sent, frames_received=received,
         codec_vcu=vcu.codec.stats.as_dict(), codec_ai=ai.ai.codec.stats.as_dict() if ai is not None else None,
-        driver=driver, clock=clock,
+        driver=driver, clock=clock, realtime_slips=slips,
         reached_driving=any(AS_NAMES[AS_DRIVING] in s for _, s in vcu.log),
         injected=plan.describe(), injected_counts=can_faults.counts,
         zenoh=link.stats() if link is not None else None,

@@ -1,0 +1,120 @@
+"""The edge daemon through the HIL: python-can `virtual` bus, zenoh on loopback, SLAM in the loop."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+
+from edge.config import EdgeConfig, ZenohConfig
+from edge.daemon import EdgeDaemon
+from edge.profile import load_profile
+from hil.cli import DEFAULT_TRACK
+from hil.demo import free_port, run_demo
+from hil.trackio import load_track
+from tests.conftest import SHARED_TRACKS
+
+
+def read_log(folder: Path) -> dict:
+    topics: dict[str, list] = {}
+    for seg in sorted(folder.glob("seg-*.mcap")):
+        with open(seg, "rb") as f:
+            for _, ch, msg in make_reader(f).iter_messages(log_time_order=False):
+                topics.setdefault(ch.topic, []).append(json.loads(msg.data))
+    return topics
+
+
+def mission(track_path, profile_name, tmp_path):
+    prof = load_profile(profile_name)
+    track = load_track(track_path).scaled(prof.track.scale)
+    res = run_demo(track, prof, profile_name, laps=2, policy="pure-pursuit", log_dir=str(tmp_path))
+    return res
+
+
+def assert_mission_done(res):
+    assert res["final_state"] == "AS_FINISHED", (res["state_log"], res["faults"], res["edge_fault"])
+    assert res["laps_completed"] == 2
+    assert res["off_track"] == 0
+    assert res["edge_fault"] is None
+    assert res["edge_laps"] == 2  # the car counted its own laps from SLAM, and agreed
+
+
+@pytest.mark.slow
+def test_fsg_scaled_rc_1_10_full_mission_on_the_slam_map(tmp_path):
+    res = mission(DEFAULT_TRACK, "rc-1-10", tmp_path)
+    assert_mission_done(res)
+    assert res["zenoh"]["detections_published"] > 1000 and res["zenoh"]["imu_published"] > 4000
+    log = read_log(Path(res["log"]))
+    meta = log["/meta/drive"][0]
+    assert meta["policy"] == "pure-pursuit" and meta["profile"] == "rc-1-10" and meta["seed"] == 0
+    assert len(log["/can/tx"]) >= 5 * len(log["/loop/tick"]) - 5  # five AI2VCU frames every tick
+    assert len(log["/perception/cones"]) > 1000 and log["/state/lap"][-1]["lap"] == 2
+    assert log["/state/health"][-1]["as_state"] in ("AS_DRIVING", "AS_FINISHED")
+
+
+@pytest.mark.slow
+def test_eufs_comp_2021_ads_dv_full_mission_on_the_slam_map(tmp_path):
+    res = mission(SHARED_TRACKS / "eufs_comp_2021.csv", "ads-dv", tmp_path)
+    assert_mission_done(res)
+
+
+@pytest.mark.slow
+def test_wall_clock_daemon_with_a_real_time_hil_reaches_driving():
+    """The separate-process arrangement (edge on the car's clock, HIL in real time), in one process."""
+    from hil.lockstep import run_lockstep
+
+    prof = load_profile("rc-1-10")
+    track = load_track(DEFAULT_TRACK).scaled(prof.track.scale)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = EdgeConfig(profile="rc-1-10", log_dir=None, clock="wall", zenoh=ZenohConfig(connect=(endpoint,)))
+    d = EdgeDaemon(cfg, can_spec="virtual:wallclock")
+    th = threading.Thread(target=d.run, daemon=True)
+    res = run_lockstep(track, prof, can_spec="virtual:wallclock", driver="external", clock="realtime",
+                       zenoh_listen=endpoint, max_time_s=7.5, on_ready=th.start)
+    d.stop()
+    th.join(5)
+    assert res.result["reached_driving"], res.result["state_log"]
+    # no trouble while the mission ran (after the 7.5 s time limit the world stops and so do the cameras)
+    assert not any("EMERGENCY" in s and t < 7.5 for t, s in res.result["state_log"]), (res.result["state_log"], d.core.sup.faults)
+    assert d.core.count.detections > 100 and d.core.count.imu > 300
+    assert res.world.state.x[0] != res.world.geometry.start_pose[0]  # it drove
+
+
+def test_kill_9_loses_at_most_about_a_second_and_closed_segments_stay_whole(tmp_path):
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(f'[vehicle]\nprofile = "rc-1-10"\n[log]\ndir = "{tmp_path / "logs"}"\nsegment_s = 1.0\n')
+    p = subprocess.Popen([sys.executable, "-m", "edge", "edge", "run", "--config", str(cfg), "--can", "virtual:kill9"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = p.stdout.readline()  # printed once the daemon is up
+    assert "edge: policy pure-pursuit" in line, line + p.stderr.read()
+    time.sleep(3.5)
+    t_kill = time.monotonic()
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    segs = sorted((tmp_path / "logs").glob("drive-*/seg-*.mcap"))
+    assert len(segs) >= 3
+    for seg in segs[:-1]:  # closed segments: whole, with a summary
+        with open(seg, "rb") as f:
+            r = make_reader(f)
+            assert r.get_summary() is not None
+            assert sum(1 for _ in r.iter_messages()) > 100
+    # the open one: readable record by record up to where it was cut
+    last_t = None
+    with open(segs[-1], "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                if type(rec).__name__ == "Message":
+                    last_t = json.loads(rec.data).get("t", last_t)
+        except Exception:  # noqa: BLE001 - the truncated tail
+            pass
+    if last_t is None:  # killed right after a rotation: the previous segment ends the log
+        with open(segs[-2], "rb") as f:
+            last_t = max(json.loads(m.data).get("t", 0.0) for _, _, m in make_reader(f).iter_messages())
+    assert t_kill - last_t < 1.6, (t_kill, last_t)
