@@ -179,6 +179,8 @@ class EdgeDaemon:
         next_wd = wall0
         next_tick = time.monotonic()
         status_id = self.core.codec.frame_id("VCU2AI_Status")
+        last_id = self.core.codec.frame_id("VCU2AI_Wheel_counts")
+        ticked = 0
         late = 0.0
         try:
             while not self.stop_event.is_set():
@@ -187,16 +189,23 @@ class EdgeDaemon:
                 if until is not None and until():
                     break
                 if self.cfg.clock == "vcu":
+                    # lock-step: a period is the VCU's burst of frames, status first, wheel counts
+                    # last; the core ticks once it has them all (or when the next burst begins)
                     msg = self.bus.recv(timeout=0.05)
                     self._drain_zenoh()
                     if msg is not None:
                         if msg.arbitration_id == status_id:
+                            if ticked < self.vcu_periods:
+                                self._tick(self._now())
+                                ticked = self.vcu_periods
                             self.vcu_periods += 1
                         t = self._now()
                         self._input("/can/rx", can_doc(t, msg), t)
                         self._emit(self.core.on_can(t, msg), t)
-                        if msg.arbitration_id == status_id:
+                        if msg.arbitration_id == last_id and ticked < self.vcu_periods:
+                            self._drain_zenoh()
                             self._tick(t)
+                            ticked = self.vcu_periods
                 else:
                     msg = self.bus.recv(timeout=max(0.0, min(next_tick - time.monotonic(), 0.002)))
                     self._drain_zenoh()

@@ -197,14 +197,20 @@ class FastSlam:
         # only the slots in use matter (landmarks fill from slot 0; deletions leave holes)
         in_use = np.flatnonzero(self.active.any(axis=0))
         m_used = int(in_use[-1]) + 1 if len(in_use) else 0
-        kk = min(4, m_used)
-        lm_x, lm_y = self.lm[:, :m_used, 0], self.lm[:, :m_used, 1]
+        # only landmarks near the car (in some particle) can match this frame: every observation is
+        # within range, a match within the gate of it. The rest of the map is left out of the search.
+        reach = 1.5 * c.max_range_m + 1.0
+        near = ((self.lm[:, :m_used, 0] - mu[:, :1]) ** 2 + (self.lm[:, :m_used, 1] - mu[:, 1:2]) ** 2 < reach * reach)
+        slots = np.flatnonzero((near & self.active[:, :m_used]).any(axis=0))
+        m_near = len(slots)
+        kk = min(4, m_near)
+        lm_x, lm_y = self.lm[:, slots, 0], self.lm[:, slots, 1]
         # availability per observed colour, computed once per frame; a used landmark leaves them all
-        avail = {None: self.active[:, :m_used].copy()}
-        unknown_lm = self.lm_colour[:, :m_used] == UNKNOWN
+        avail = {None: self.active[:, slots].copy()}
+        unknown_lm = self.lm_colour[:, slots] == UNKNOWN
         for code in np.unique(colour):
             if code != UNKNOWN:
-                avail[int(code)] = avail[None] & ((self.lm_colour[:, :m_used] == code) | unknown_lm)
+                avail[int(code)] = avail[None] & ((self.lm_colour[:, slots] == code) | unknown_lm)
         for j in range(len(xy)):
             z, r = xy[j], cov[j]
             cth, sth = _rot(mu[:, 2])
@@ -223,9 +229,10 @@ class FastSlam:
             dy = lm_y - zwy[:, None]
             e2 = dx * dx + dy * dy
             e2[~ok] = np.inf
-            cand = np.argpartition(e2, kk - 1, axis=1)[:, :kk] if kk < m_used else np.tile(np.arange(kk), (n, 1))
-            lm = self.lm[ar[:, None], cand]  # (N, K, 2)
-            lm_cov = self.lm_cov[ar[:, None], cand]
+            cand = np.argpartition(e2, kk - 1, axis=1)[:, :kk] if kk < m_near else np.tile(np.arange(kk), (n, 1))
+            cslot = slots[cand]  # candidates' slots in the full map
+            lm = self.lm[ar[:, None], cslot]  # (N, K, 2)
+            lm_cov = self.lm_cov[ar[:, None], cslot]
             d = lm - mu[:, None, :2]
             zh = np.stack([cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1],
                            -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]], axis=-1)
@@ -258,12 +265,13 @@ class FastSlam:
                 mu[hit] += (gain @ nu[hit, k][..., None])[..., 0]
                 sig[hit] = new_sig
                 self.logw[hit] += -0.5 * (best_d2[hit] + np.log((2 * np.pi) ** 2 * l_det[hit, k]))
-                lm_idx = cand[hit, k]
+                local_idx = cand[hit, k]
+                lm_idx = slots[local_idx]
                 matched[j, hit] = lm_idx
                 rows = np.flatnonzero(hit)
                 used[rows, lm_idx] = True
                 for a in avail.values():
-                    a[rows, lm_idx] = False
+                    a[rows, local_idx] = False
             miss = ~hit
             if miss.any():
                 # the weight of a new landmark: the likelihood at the new-landmark threshold

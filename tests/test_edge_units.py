@@ -1,0 +1,92 @@
+"""Small pieces of the edge daemon: config, lap counting, the acceleration -> request mapping,
+the supervisor's limits, the encoders."""
+
+import math
+
+import numpy as np
+import pytest
+
+from edge.config import load_config
+from edge.encoder import make_encoder
+from edge.errors import ConeracerError
+from edge.laps import LapCounter
+from edge.longitudinal import PROTOCOL_TRQ_MAX_NM, accel_to_request
+from edge.profile import load_profile
+from edge.supervisor import Supervisor, SupervisorConfig
+
+
+def test_config_errors_name_the_key_and_the_file(tmp_path):
+    p = tmp_path / "e.toml"
+    p.write_text("[can]\nchanel = 'can0'\n")
+    with pytest.raises(ConeracerError, match=r"unknown key \[can\] chanel"):
+        load_config(p)
+    p.write_text("[mission]\nlaps = 3\nspeed = 2\n")
+    with pytest.raises(ConeracerError, match=r"unknown key \[mission\] speed"):
+        load_config(p)
+    p.write_text("[loop\n")
+    with pytest.raises(ConeracerError, match="not valid TOML"):
+        load_config(p)
+    p.write_text("[loop]\nclock = 'sundial'\n")
+    with pytest.raises(ConeracerError, match="clock must be wall or vcu"):
+        load_config(p)
+    p.write_text("[mission]\nlaps = 3\n[log]\ndir = ''\n")
+    cfg = load_config(p)
+    assert cfg.laps == 3 and cfg.log_dir is None
+
+
+def test_laps_count_forward_crossings_after_a_lap_of_travel():
+    lc = LapCounter(np.zeros(3), 1.0)
+    lc.place_line(np.array([[5.0, 2.0], [5.0, -2.0]]))  # the line 5 m ahead: the car starts behind it
+    r = 20.0
+    done = []
+    for i in range(3 * 400 + 30):  # three circles through the line (centre (5, r))
+        a = -math.pi / 2 + 2 * math.pi * (i / 400) - 0.2
+        done.append(lc.update(i * 0.05, np.array([5.0 + r * math.cos(a), r + r * math.sin(a)])))
+    assert lc.started_behind and lc.laps == 3 and sum(done) == 3
+    assert all(abs(t - 20.0) < 0.1 for t in lc.lap_times)
+
+
+def test_acceleration_becomes_torque_or_brake_never_both():
+    ads, rc = load_profile("ads-dv"), load_profile("rc-1-10")
+    f, r, b = accel_to_request(2.0, 5.0, rc)
+    assert f == 0.0 and r > 0.0 and b == 0.0  # rear drive
+    f, r, b = accel_to_request(100.0, 5.0, rc)
+    assert r == pytest.approx(PROTOCOL_TRQ_MAX_NM)  # the real limit is the protocol's full scale
+    f, r, b = accel_to_request(-5.0, 5.0, ads)
+    assert f == r == 0.0 and 0.0 < b <= 100.0
+    assert accel_to_request(float("nan"), 1.0, ads) == (0.0, 0.0, 100.0)
+
+
+def test_supervisor_limits_steering_rate_and_range_and_latches_a_fault():
+    rc = load_profile("rc-1-10")
+    s = Supervisor(SupervisorConfig.for_profile(rc))
+    out = [s.limit(0.01 * i, 10.0, 5.0, 0.0, 0.0, 1.0) for i in range(100)]
+    steps = np.diff([o.steer_rad for o in out])
+    assert np.all(steps <= rc.steering.rate_radps * 0.01 + 1e-9)
+    assert out[-1].steer_rad == pytest.approx(rc.steering.max_rad)
+    assert s.limit(1.0, 0.0, 5.0, 0.0, 20.0, 1.0).torque_rear_nm == 0.0  # brake wins
+    s.watch(1.01, driving=True, last_vcu_t=0.9, last_detection_t=1.0, slam_healthy=True)
+    assert s.fault == "vcu_stale"
+    late = s.limit(1.02, -1.0, 5.0, 5.0, 0.0, 1.0)
+    assert late.safe_stop and late.torque_rear_nm == 0.0 and late.brake_pct > 0 and not late.estop
+    assert s.limit(2.1, 0.0, 5.0, 5.0, 0.0, 1.0).estop  # after the grace
+    s.watch(3.0, driving=True, last_vcu_t=3.0, last_detection_t=3.0, slam_healthy=True)
+    assert s.fault == "vcu_stale"  # latched
+
+
+@pytest.mark.parametrize("name, shape", [("boundary", (35,)), ("bitmap/1", (1, 48, 48))])
+def test_encoders_have_their_documented_shape_and_see_the_track(name, shape):
+    rc = load_profile("rc-1-10")
+    enc = make_encoder(name, rc)
+    xs = np.arange(1, 10) * 0.6
+    xy = np.concatenate([np.column_stack([xs, np.full(9, 0.45)]), np.column_stack([xs, np.full(9, -0.45)])])
+    colour = np.array([0] * 9 + [1] * 9)
+    obs = enc.encode(np.zeros(3), xy, colour, np.full(18, 3), 1.0, 0.1, 0.05)
+    assert obs.shape == shape and obs.dtype == np.float32 and np.all(np.isfinite(obs))
+    if name == "boundary":
+        left, right = obs[:16].reshape(8, 2), obs[16:32].reshape(8, 2)
+        assert np.all(left[:, 1] > 0) and np.all(right[:, 1] < 0)  # blue left, yellow right
+    else:
+        assert set(np.unique(obs)) == {0.0, 1.0, 2.0, 3.0}
+    with pytest.raises(ConeracerError, match="unknown observation encoder"):
+        make_encoder("pixels", rc)
