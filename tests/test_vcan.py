@@ -2,7 +2,8 @@
 
 This machine's kernel has no SocketCAN; tests/vcan/ boots Debian's kernel under qemu (software
 emulation) with vcan0 up and runs tests/vcan/guest_job.py there: a socketcan round trip through
-the project's adapter, and the VCU and the AI half as two processes on vcan0, the AI killed.
+the project's adapter, the VCU and the AI half as two processes on vcan0 (the AI killed), and
+the edge daemon and the HIL as two processes on vcan0.
 """
 
 from __future__ import annotations
@@ -61,4 +62,8 @@ def test_socketcan_round_trip_and_two_processes_on_a_real_vcan0(tmp_path):
     assert "AS_DRIVING" in report["vcu_states"]
     assert report["vcu_states"][-1].startswith("AS_EMERGENCY_BRAKE")
     assert any(f.startswith("AI_COMMS_LOST") for f in report["faults"])
+    # the edge daemon and the HIL as separate processes: handshake, AS_DRIVING, then (no cameras
+    # in this run) the supervisor's detections watchdog and the emergency stop it asks for
+    assert "AS_DRIVING" in report["edge_vcu_states"], report
+    assert report["edge_fault"] == "detections_stale" and "AI ESTOP_REQUEST" in report["edge_vcu_faults"], report
     assert report["ok"] and p.returncode == 0

@@ -4,6 +4,10 @@
    every ADS-DV message, encoded, sent, received by a second socket, decoded, compared.
 2. The HIL's VCU and the AI half as two separate processes on vcan0: they reach AS_DRIVING; the AI
    process is then killed (SIGKILL) and the VCU must end in AS_EMERGENCY_BRAKE (AI_COMMS_LOST).
+3. The edge daemon (`coneracer edge run`, lock-step clock) and the HIL as two processes on vcan0:
+   the handshake completes and the VCU reaches AS_DRIVING. There are no cameras in this run (no
+   zenoh), so the daemon's supervisor then trips `detections_stale`, holds a safe stop and asks
+   for the emergency stop: the VCU must end in AS_EMERGENCY_BRAKE (AI ESTOP_REQUEST).
 
 Prints one JSON line with the findings and exits 0 when both hold.
 """
@@ -79,13 +83,37 @@ def two_processes() -> dict:
     return {"ai_saw": seen, "killed_after_s": round(killed_after, 1), "vcu_states": states, "faults": res["faults"]}
 
 
+def edge_and_hil() -> dict:
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    edge = subprocess.Popen([str(BIN), "edge", "run", "--can", f"socketcan:{CHANNEL}", "--clock", "vcu", "--profile",
+                             "rc-1-10", "--log-dir", "", "--json"], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        ready = edge.stdout.readline()  # printed after the warm-up, once it is listening
+        hil = subprocess.run([str(BIN), "hil", "run", "--driver", "external", "--can", f"socketcan:{CHANNEL}",
+                              "--profile", "rc-1-10", "--laps", "1", "--max-time", "30", "--json"],
+                             capture_output=True, text=True, env=env, timeout=900)
+        edge.send_signal(signal.SIGTERM)
+        out, _ = edge.communicate(timeout=60)
+    finally:
+        if edge.poll() is None:
+            edge.kill()
+    res = json.loads(hil.stdout)
+    summary = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+    return {"edge_ready": ready.strip(), "edge_vcu_states": [s for _, s in res["state_log"]], "edge_vcu_faults": res["faults"],
+            "edge_fault": summary.get("fault"), "edge_ticks": summary.get("ticks")}
+
+
 def main() -> int:
     report = {"channel": CHANNEL}
     report.update(round_trip())
     report.update(two_processes())
+    report.update(edge_and_hil())
     states = report["vcu_states"]
+    edge_states = report["edge_vcu_states"]
     ok = (report["round_trip_messages"] == len(AI2VCU + VCU2AI) and "AS_DRIVING" in states
-          and states[-1].startswith("AS_EMERGENCY_BRAKE") and any(f.startswith("AI_COMMS_LOST") for f in report["faults"]))
+          and states[-1].startswith("AS_EMERGENCY_BRAKE") and any(f.startswith("AI_COMMS_LOST") for f in report["faults"])
+          and "AS_DRIVING" in edge_states and report["edge_fault"] == "detections_stale"
+          and "AI ESTOP_REQUEST" in report["edge_vcu_faults"])
     report["ok"] = ok
     print(json.dumps(report))
     return 0 if ok else 1
