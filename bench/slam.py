@@ -1,15 +1,17 @@
-"""Benchmark: FastSLAM 2.0 update time, vectorised, against a per-particle Python loop.
+"""Benchmark: FastSLAM 2.0 update time (compiled kernel), against its numpy path and a per-particle Python loop.
 
 For (particles, visible observations, map size) = (100, 30, 300), (500, 30, 300), (100, 60, 600)
 it builds a filter whose particles already hold the map, then times one update (the observations
-of one camera frame, after one odometry step) on one core; median and p99 over repeats. The
-baseline is the same update run particle by particle in a Python loop: one single-particle filter
-per particle (the vectorised code with N = 1), the way a plain implementation iterates.
+of one camera frame, after one odometry step) on one core; median and p99 over repeats (after a
+warm-up: numba compiles on the first call). Beside it: the same filter through the numpy
+reference path (`use_numba=False`, one numpy pass per observation over all particles), and the
+baseline, the same update run particle by particle in a Python loop: one single-particle filter
+per particle (the numpy code with N = 1), the way a plain implementation iterates.
 
     python bench/slam.py [--repeats 30] [--json]
 
 --json prints a list of {"particles", "observations", "landmarks", "median_ms", "p99_ms",
-"baseline_median_ms"}.
+"numpy_median_ms", "baseline_median_ms"}.
 """
 
 from __future__ import annotations
@@ -26,9 +28,9 @@ from edge.fastslam import FastSlam, SlamConfig
 CASES = ((100, 30, 300), (500, 30, 300), (100, 60, 600))
 
 
-def make(particles: int, landmarks: int, seed: int = 0) -> tuple[FastSlam, np.ndarray]:
+def make(particles: int, landmarks: int, seed: int = 0, use_numba: bool = True) -> tuple[FastSlam, np.ndarray]:
     rng = np.random.default_rng(seed)
-    cfg = SlamConfig(particles=particles, max_range_m=15.0, seed=seed)
+    cfg = SlamConfig(particles=particles, max_range_m=15.0, seed=seed, use_numba=use_numba)
     slam = FastSlam(cfg)
     while slam.capacity < landmarks:
         slam._grow()
@@ -77,9 +79,13 @@ def main() -> None:
     for n, k, m in CASES:
         rng = np.random.default_rng(1)
         slam, world = make(n, m)
+        time_update(slam, world, k, 2, np.random.default_rng(99))  # warm-up: numba's first call compiles
         times = time_update(slam, world, k, args.repeats, rng)
-        # baseline: one single-particle filter per particle, updated in a Python loop
-        singles = [make(1, m, seed=i)[0] for i in range(n)]
+        # the same filter through the numpy reference path (one numpy pass per observation)
+        ref, _ = make(n, m, use_numba=False)
+        ref_times = time_update(ref, world, k, max(5, args.repeats // 3), np.random.default_rng(1))
+        # baseline: one single-particle filter per particle, updated in a Python loop (numpy, no kernel)
+        singles = [make(1, m, seed=i, use_numba=False)[0] for i in range(n)]
         base = []
         for r in range(max(3, args.repeats // 10)):
             pose, xy, cov, col = frame(slam, world, k, rng)
@@ -91,15 +97,16 @@ def main() -> None:
             base.append((time.perf_counter() - t0) * 1e3)
         rows.append({"particles": n, "observations": k, "landmarks": m,
                      "median_ms": round(float(np.median(times)), 2), "p99_ms": round(float(np.percentile(times, 99)), 2),
+                     "numpy_median_ms": round(float(np.median(ref_times)), 2),
                      "baseline_median_ms": round(float(np.median(base)), 2)})
     if args.json:
         print(json.dumps(rows))
         return
-    print("FastSLAM 2.0 update, one core (vectorised vs per-particle loop)")
-    print(f"{'particles':>9} {'obs':>4} {'map':>5} {'median ms':>10} {'p99 ms':>8} {'loop ms':>9} {'ratio':>6}")
+    print("FastSLAM 2.0 update, one core (compiled kernel vs numpy path vs per-particle loop)")
+    print(f"{'particles':>9} {'obs':>4} {'map':>5} {'median ms':>10} {'p99 ms':>8} {'numpy ms':>9} {'loop ms':>9} {'vs loop':>8}")
     for r in rows:
         print(f"{r['particles']:>9} {r['observations']:>4} {r['landmarks']:>5} {r['median_ms']:>10.2f} {r['p99_ms']:>8.2f} "
-              f"{r['baseline_median_ms']:>9.1f} {r['baseline_median_ms'] / r['median_ms']:>5.1f}x")
+              f"{r['numpy_median_ms']:>9.2f} {r['baseline_median_ms']:>9.1f} {r['baseline_median_ms'] / r['median_ms']:>7.1f}x")
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.detections import COLOUR_CODE
+from edge.fastslam_kernel import associate, update_landmarks
 
 UNKNOWN = COLOUR_CODE["unknown"]
 
@@ -50,6 +51,7 @@ class SlamConfig:
     existence_min: float = -0.5
     resample_ess_frac: float = 0.5
     seed: int = 0
+    use_numba: bool = True  # the compiled association (edge/fastslam_kernel.py); False: the numpy reference
 
     @classmethod
     def for_profile(cls, profile, **over) -> "SlamConfig":
@@ -203,6 +205,7 @@ class FastSlam:
         near = ((self.lm[:, :m_used, 0] - mu[:, :1]) ** 2 + (self.lm[:, :m_used, 1] - mu[:, 1:2]) ** 2 < reach * reach)
         slots = np.flatnonzero((near & self.active[:, :m_used]).any(axis=0))
         m_near = len(slots)
+        self._near_slots = slots
         kk = min(4, m_near)
         lm_x, lm_y = self.lm[:, slots, 0], self.lm[:, slots, 1]
         # availability per observed colour, computed once per frame; a used landmark leaves them all
@@ -211,75 +214,79 @@ class FastSlam:
         for code in np.unique(colour):
             if code != UNKNOWN:
                 avail[int(code)] = avail[None] & ((self.lm_colour[:, slots] == code) | unknown_lm)
-        for j in range(len(xy)):
-            z, r = xy[j], cov[j]
-            cth, sth = _rot(mu[:, 2])
-            if kk == 0:
-                hit = np.zeros(n, bool)
-                best_d2 = np.full(n, np.inf)
-                matched[j, :] = -2
-                _, r_det = _inv2(r)
-                self.logw += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
-                continue
-            # candidates: the few landmarks nearest the observation's world position in each particle
-            zwx = mu[:, 0] + cth * z[0] - sth * z[1]
-            zwy = mu[:, 1] + sth * z[0] + cth * z[1]
-            ok = avail[None if colour[j] == UNKNOWN else int(colour[j])]
-            dx = lm_x - zwx[:, None]
-            dy = lm_y - zwy[:, None]
-            e2 = dx * dx + dy * dy
-            e2[~ok] = np.inf
-            cand = np.argpartition(e2, kk - 1, axis=1)[:, :kk] if kk < m_near else np.tile(np.arange(kk), (n, 1))
-            cslot = slots[cand]  # candidates' slots in the full map
-            lm = self.lm[ar[:, None], cslot]  # (N, K, 2)
-            lm_cov = self.lm_cov[ar[:, None], cslot]
-            d = lm - mu[:, None, :2]
-            zh = np.stack([cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1],
-                           -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]], axis=-1)
-            nu = z - zh
-            # Jacobians: Hm = R', Hx = [-R' | dR'/dth (m - p)]
-            hm = np.empty((n, 2, 2))
-            hm[:, 0, 0], hm[:, 0, 1], hm[:, 1, 0], hm[:, 1, 1] = cth, sth, -sth, cth
-            s = hm[:, None] @ lm_cov @ np.swapaxes(hm, 1, 2)[:, None] + r
-            # pose uncertainty enters the association through Hx sig Hx'
-            hx = np.zeros((n, kk, 2, 3))
-            hx[..., :2, :2] = -hm[:, None]
-            hx[..., 0, 2] = zh[..., 1]
-            hx[..., 1, 2] = -zh[..., 0]
-            l_cov = s + hx @ sig[:, None] @ np.swapaxes(hx, 2, 3)
-            l_inv, l_det = _inv2(l_cov)
-            d2 = (nu[..., None, :] @ l_inv @ nu[..., :, None])[..., 0, 0]
-            d2 = np.where(np.isfinite(np.take_along_axis(e2, cand, axis=1)), d2, np.inf)
-            best = np.argmin(d2, axis=1)
-            best_d2 = d2[ar, best]
-            hit = best_d2 < c.gate_chi2
-            if hit.any():
-                k = best[hit]  # index among the candidates
-                h = hx[hit, k]  # (H, 2, 3)
-                s_inv, _ = _inv2(s[hit, k])
-                sig_h = sig[hit]
-                # FastSLAM 2.0 proposal: Sigma = (Hx' S^-1 Hx + Sigma^-1)^-1, mu += Sigma Hx' S^-1 nu
-                ht = np.swapaxes(h, 1, 2)
-                new_sig = np.linalg.inv(ht @ s_inv @ h + np.linalg.inv(sig_h))
-                gain = new_sig @ ht @ s_inv
-                mu[hit] += (gain @ nu[hit, k][..., None])[..., 0]
-                sig[hit] = new_sig
-                self.logw[hit] += -0.5 * (best_d2[hit] + np.log((2 * np.pi) ** 2 * l_det[hit, k]))
-                local_idx = cand[hit, k]
-                lm_idx = slots[local_idx]
-                matched[j, hit] = lm_idx
-                rows = np.flatnonzero(hit)
-                used[rows, lm_idx] = True
-                for a in avail.values():
-                    a[rows, local_idx] = False
-            miss = ~hit
-            if miss.any():
-                # the weight of a new landmark: the likelihood at the new-landmark threshold
-                _, r_det = _inv2(r)
-                self.logw[miss] += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
-                # between the gate and the new-landmark threshold it is ambiguous: neither
-                far = miss & (best_d2 > c.new_landmark_chi2)
-                matched[j, far] = -2  # new landmark, placed after the pose is sampled
+        if c.use_numba and associate is not None:
+            associate(mu, sig, self.lm, self.lm_cov, self.lm_colour, self.active, slots.astype(np.int64), xy, cov,
+                      colour.astype(np.int8), UNKNOWN, c.gate_chi2, c.new_landmark_chi2, kk, self.logw, matched, used)
+        else:  # the numpy reference: one pass over all particles per observation
+            for j in range(len(xy)):
+                z, r = xy[j], cov[j]
+                cth, sth = _rot(mu[:, 2])
+                if kk == 0:
+                    hit = np.zeros(n, bool)
+                    best_d2 = np.full(n, np.inf)
+                    matched[j, :] = -2
+                    _, r_det = _inv2(r)
+                    self.logw += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
+                    continue
+                # candidates: the few landmarks nearest the observation's world position in each particle
+                zwx = mu[:, 0] + cth * z[0] - sth * z[1]
+                zwy = mu[:, 1] + sth * z[0] + cth * z[1]
+                ok = avail[None if colour[j] == UNKNOWN else int(colour[j])]
+                dx = lm_x - zwx[:, None]
+                dy = lm_y - zwy[:, None]
+                e2 = dx * dx + dy * dy
+                e2[~ok] = np.inf
+                cand = np.argpartition(e2, kk - 1, axis=1)[:, :kk] if kk < m_near else np.tile(np.arange(kk), (n, 1))
+                cslot = slots[cand]  # candidates' slots in the full map
+                lm = self.lm[ar[:, None], cslot]  # (N, K, 2)
+                lm_cov = self.lm_cov[ar[:, None], cslot]
+                d = lm - mu[:, None, :2]
+                zh = np.stack([cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1],
+                               -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]], axis=-1)
+                nu = z - zh
+                # Jacobians: Hm = R', Hx = [-R' | dR'/dth (m - p)]
+                hm = np.empty((n, 2, 2))
+                hm[:, 0, 0], hm[:, 0, 1], hm[:, 1, 0], hm[:, 1, 1] = cth, sth, -sth, cth
+                s = hm[:, None] @ lm_cov @ np.swapaxes(hm, 1, 2)[:, None] + r
+                # pose uncertainty enters the association through Hx sig Hx'
+                hx = np.zeros((n, kk, 2, 3))
+                hx[..., :2, :2] = -hm[:, None]
+                hx[..., 0, 2] = zh[..., 1]
+                hx[..., 1, 2] = -zh[..., 0]
+                l_cov = s + hx @ sig[:, None] @ np.swapaxes(hx, 2, 3)
+                l_inv, l_det = _inv2(l_cov)
+                d2 = (nu[..., None, :] @ l_inv @ nu[..., :, None])[..., 0, 0]
+                d2 = np.where(np.isfinite(np.take_along_axis(e2, cand, axis=1)), d2, np.inf)
+                best = np.argmin(d2, axis=1)
+                best_d2 = d2[ar, best]
+                hit = best_d2 < c.gate_chi2
+                if hit.any():
+                    k = best[hit]  # index among the candidates
+                    h = hx[hit, k]  # (H, 2, 3)
+                    s_inv, _ = _inv2(s[hit, k])
+                    sig_h = sig[hit]
+                    # FastSLAM 2.0 proposal: Sigma = (Hx' S^-1 Hx + Sigma^-1)^-1, mu += Sigma Hx' S^-1 nu
+                    ht = np.swapaxes(h, 1, 2)
+                    new_sig = np.linalg.inv(ht @ s_inv @ h + np.linalg.inv(sig_h))
+                    gain = new_sig @ ht @ s_inv
+                    mu[hit] += (gain @ nu[hit, k][..., None])[..., 0]
+                    sig[hit] = new_sig
+                    self.logw[hit] += -0.5 * (best_d2[hit] + np.log((2 * np.pi) ** 2 * l_det[hit, k]))
+                    local_idx = cand[hit, k]
+                    lm_idx = slots[local_idx]
+                    matched[j, hit] = lm_idx
+                    rows = np.flatnonzero(hit)
+                    used[rows, lm_idx] = True
+                    for a in avail.values():
+                        a[rows, local_idx] = False
+                miss = ~hit
+                if miss.any():
+                    # the weight of a new landmark: the likelihood at the new-landmark threshold
+                    _, r_det = _inv2(r)
+                    self.logw[miss] += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
+                    # between the gate and the new-landmark threshold it is ambiguous: neither
+                    far = miss & (best_d2 > c.new_landmark_chi2)
+                    matched[j, far] = -2  # new landmark, placed after the pose is sampled
         self._resolve_proposal(mu, sig)
         self._update_landmarks(xy, cov, colour, matched, used)
         self.last_matched = matched  # (K, N): landmark per observation and particle, -1 none, -2 new
@@ -302,7 +309,15 @@ class FastSlam:
         cth, sth = _rot(self.pose[:, 2])
         rot = np.empty((n, 2, 2))
         rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = cth, -sth, sth, cth
-        for j in range(len(xy)):
+        if c.use_numba and update_landmarks is not None:
+            need = int((matched == -2).sum(axis=0).max()) if len(xy) else 0
+            while need and int((~self.active).sum(axis=1).min()) < need:
+                self._grow()
+                used = np.pad(used, ((0, 0), (0, self.capacity - used.shape[1])))
+            self.health.new_landmarks += update_landmarks(
+                self.pose, self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, used,
+                xy, cov, colour.astype(np.int8), UNKNOWN, matched, c.existence_seen)
+        for j in range(len(xy) if not (c.use_numba and update_landmarks is not None) else 0):
             z, r = xy[j], cov[j]
             idx = np.flatnonzero(matched[j] >= 0)
             if len(idx):
@@ -338,20 +353,25 @@ class FastSlam:
                 self.active[new, slot] = True
                 used[new, slot] = True
                 self.health.new_landmarks += len(new)
-        # existence: landmarks in view that nothing matched lose some; delete the exhausted
-        d = self.lm - self.pose[:, None, :2]
+        # existence: landmarks in view that nothing matched lose some; delete the exhausted. Only
+        # the slots near the car can be in view (the rest of the map is left alone)
+        sl = self._near_slots
+        d = self.lm[:, sl] - self.pose[:, None, :2]
         fwd = cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1]
         left = -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]
         rng_m = np.hypot(fwd, left)
-        in_view = self.active & (rng_m < 0.9 * c.max_range_m) & (rng_m > c.min_range_m) & \
+        act = self.active[:, sl]
+        in_view = act & (rng_m < 0.9 * c.max_range_m) & (rng_m > c.min_range_m) & \
             (np.abs(np.arctan2(left, fwd)) < c.half_fov_rad)
-        missed = in_view & ~used
+        missed = in_view & ~used[:, sl]
         if self.t is not None:
             self.lm_last[used] = self.t
-        self.lm_exist[missed] -= c.existence_missed
-        dead = self.active & (self.lm_exist < c.existence_min)
+        ex = self.lm_exist[:, sl]
+        ex[missed] -= c.existence_missed
+        self.lm_exist[:, sl] = ex
+        dead = act & (ex < c.existence_min)
         self.health.deleted_landmarks += int(dead.sum())
-        self.active &= ~dead
+        self.active[:, sl] = act & ~dead
 
     def _normalise_and_resample(self) -> None:
         lw = self.logw - np.max(self.logw)

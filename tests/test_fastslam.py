@@ -126,3 +126,34 @@ def test_slam_eval_on_fsg_meets_the_pose_goals(ads_dv):
         assert r["association_error_rate"] < 0.01
     assert np.median([r["pose_rmse_m"] for r in runs]) <= 0.2
     assert np.median([r["map_rmse_m"] for r in runs]) <= 0.15
+
+
+def test_the_numba_kernel_and_the_numpy_path_agree():
+    """The compiled association/proposal and landmark EKFs against the numpy reference: same
+    poses, weights and maps over a drive with new landmarks, unknown colours and map growth."""
+    rng = np.random.default_rng(0)
+    cones = (rng.uniform(-10, 10, (300, 2)) + [8.0, 0.0]) * 3.0
+    colour = rng.integers(0, 4, 300).astype(np.int8)
+    fast, ref = (FastSlam(SlamConfig(particles=40, seed=1, use_numba=u)) for u in (True, False))
+    for f in (fast, ref):
+        f.predict(0.0, 0.0, 0.0)
+    for k in range(60):
+        t = 0.05 * (k + 1)
+        for f in (fast, ref):
+            f.predict(3.0, 0.2, t)
+        pose = ref.estimate()[0]
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        rel = (cones - pose[:2]) @ np.array([[c, -s], [s, c]])
+        vis = (rel[:, 0] > 0) & (np.hypot(rel[:, 0], rel[:, 1]) < 12)
+        z = rel[vis] + rng.normal(0, 0.05, (int(vis.sum()), 2))
+        cov = np.tile(np.array([[0.01, 0.002], [0.002, 0.02]]), (int(vis.sum()), 1, 1))
+        for f in (fast, ref):
+            f.update(z, cov, colour[vis], t=t)
+    assert ref.health.new_landmarks > 500 and ref.health.resamples > 0
+    assert np.abs(fast.pose - ref.pose).max() < 1e-9
+    assert np.abs(fast.logw - ref.logw).max() < 1e-9
+    assert fast.active.sum() == ref.active.sum()
+    assert np.abs(fast.lm[fast.active] - ref.lm[ref.active]).max() < 1e-9
+    assert np.abs(fast.lm_cov[fast.active] - ref.lm_cov[ref.active]).max() < 1e-12
+    assert (fast.lm_colour[fast.active] == ref.lm_colour[ref.active]).all()
+    assert fast.health.new_landmarks == ref.health.new_landmarks
