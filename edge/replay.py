@@ -1,0 +1,217 @@
+"""Process replay of a drive log: the logged inputs through a fresh edge core, every output compared.
+
+`replay(log)` rebuilds the core from the log's `/meta/drive` (profile, policy, model, core config,
+seed), feeds it the input channels in the order the daemon consumed them, and compares what it
+produces with what was logged right after each input:
+
+- `/can/tx` frames: exact (identifier and bytes);
+- `/control/action`, `/state/pose`, `/state/lap`, `/state/as`: integers, booleans and strings
+  exact, floats within `tolerance` (absolute, 1e-9 by default: the core is deterministic, so a
+  replay on the same build matches bit for bit);
+- other outputs (health, map snapshots, bad-payload notes) are produced but not compared.
+
+The first divergence is reported with its time, channel, field and both values. A log whose last
+segment was cut (a killed daemon) replays up to its last complete record and says where it ends;
+a file that is not MCAP at all is an error naming the file and the offset.
+
+`--model` / `--config` (`overrides`): the same inputs through another model or core parameters;
+then the report summarises how the decisions differ instead of failing on the first one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import can
+
+from edge.core import CoreConfig, EdgeCore
+from edge.errors import ConeracerError
+from edge.policy import load_policy
+from edge.profile import load_profile
+
+COMPARED = ("/can/tx", "/control/action", "/state/pose", "/state/lap", "/state/as")
+
+
+@dataclass
+class LogRecord:
+    channel: str
+    doc: dict
+
+
+@dataclass
+class ReadResult:
+    records: list
+    segments: int
+    truncated: str | None = None  # where a cut segment ends
+
+
+def read_log(path: str | Path) -> ReadResult:
+    """All records of a drive (a folder of segments, or one .mcap file), in file order."""
+    import struct
+    import zlib
+
+    from mcap.exceptions import McapError
+    from mcap.stream_reader import StreamReader
+
+    path = Path(path)
+    segs = sorted(path.glob("seg-*.mcap")) if path.is_dir() else [path]
+    if not segs or not all(p.is_file() for p in segs):
+        raise ConeracerError(f"drive log {path}: no seg-*.mcap segments (give a drive folder or an .mcap file)")
+    records: list[LogRecord] = []
+    truncated = None
+    for seg in segs:
+        channels: dict[int, str] = {}
+        with open(seg, "rb") as f:
+            head = f.read(8)
+            if not head.startswith(b"\x89MCAP"):
+                raise ConeracerError(f"drive log {seg}: not an MCAP file (bad magic at offset 0)")
+            f.seek(0)
+            reader = StreamReader(f, skip_magic=False)
+            try:
+                for rec in reader.records:
+                    kind = type(rec).__name__
+                    if kind == "Channel":
+                        channels[rec.id] = rec.topic
+                    elif kind == "Message":
+                        records.append(LogRecord(channels[rec.channel_id], json.loads(rec.data)))
+            except (McapError, EOFError, ValueError, KeyError, struct.error, zlib.error, json.JSONDecodeError,
+                    Exception) as e:  # noqa: BLE001 - any way a cut tail (e.g. a half zstd chunk) fails to parse
+                truncated = f"{seg.name} ends at byte {f.tell()} ({type(e).__name__}): replayed up to its last complete record"
+    return ReadResult(records, len(segs), truncated)
+
+
+@dataclass
+class Mismatch:
+    t: float
+    channel: str
+    field: str
+    logged: object
+    replayed: object
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class ReplayReport:
+    inputs: int = 0
+    outputs_compared: int = 0
+    mismatches: int = 0
+    first_mismatch: dict | None = None
+    segments: int = 0
+    truncated: str | None = None
+    log_duration_s: float = 0.0
+    wall_s: float = 0.0
+    x_realtime: float = 0.0
+    differences: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _core_from_meta(meta: dict, overrides: dict | None):
+    cfg = meta.get("config", {})
+    profile = load_profile(cfg.get("profile", meta.get("profile")))
+    over = overrides or {}
+    model = over.get("model", meta.get("model"))
+    kind = "onnx" if over.get("model") else meta.get("policy", "pure-pursuit")
+    policy = load_policy(kind, profile, model)
+    if over.get("model") is None and meta.get("model_sha256") and getattr(policy, "model_sha256", None) != meta["model_sha256"]:
+        raise ConeracerError(f"the log was driven by model {meta.get('model')} with SHA-256 {meta['model_sha256'][:12]}..., "
+                             f"the file there now differs: give it with --model to replay against it anyway")
+    core_cfg = dict(meta.get("core", {}))
+    core_cfg.update(over.get("core", {}))
+    known = {f for f in CoreConfig.__dataclass_fields__}
+    bad = set(core_cfg) - known
+    if bad:
+        raise ConeracerError(f"core config key {sorted(bad)[0]!r} unknown (known: {', '.join(sorted(known))})")
+    return EdgeCore(profile, policy, replace(CoreConfig(), **core_cfg))
+
+
+def _compare(logged: dict, got: dict, tol: float):
+    for k, v in logged.items():
+        w = got.get(k)
+        if isinstance(v, float) or isinstance(w, float):
+            if v is None or w is None or not (math.isclose(float(v), float(w), rel_tol=0.0, abs_tol=tol)
+                                              or (math.isnan(float(v)) and math.isnan(float(w)))):
+                return k, v, w
+        elif isinstance(v, list) and isinstance(w, list) and len(v) == len(w):
+            for a, b in zip(v, w):
+                if (isinstance(a, float) or isinstance(b, float)) and not math.isclose(float(a), float(b), abs_tol=tol):
+                    return k, v, w
+                if not isinstance(a, float) and not isinstance(b, float) and a != b:
+                    return k, v, w
+        elif v != w:
+            return k, v, w
+    return None
+
+
+def replay(path: str | Path, tolerance: float = 1e-9, overrides: dict | None = None) -> ReplayReport:
+    rr = read_log(path)
+    recs = rr.records
+    if not recs or recs[0].channel != "/meta/drive":
+        raise ConeracerError(f"drive log {path}: does not start with /meta/drive (not a coneracer drive log?)")
+    core = _core_from_meta(recs[0].doc, overrides)
+    ab = overrides is not None
+    report = ReplayReport(segments=rr.segments, truncated=rr.truncated)
+    produced: list[tuple[str, dict]] = []  # outputs of the last input, in order, waiting for the logged ones
+    t_first = t_last = None
+    diff_counts: dict[str, int] = {}
+    wall0 = time.perf_counter()
+
+    def consume(channel: str, doc: dict) -> None:
+        nonlocal produced
+        if channel not in COMPARED:
+            return
+        # the next replayed output on the same channel
+        for i, (ch, got) in enumerate(produced):
+            if ch == channel:
+                del produced[i]
+                break
+        else:
+            got = None
+        report.outputs_compared += 1
+        bad = ("(missing)", doc, None) if got is None else _compare(doc, got, tolerance)
+        if bad is not None:
+            report.mismatches += 1
+            diff_counts[f"{channel}:{bad[0]}"] = diff_counts.get(f"{channel}:{bad[0]}", 0) + 1
+            if report.first_mismatch is None:
+                report.first_mismatch = Mismatch(doc.get("t", float("nan")), channel, bad[0], bad[1], bad[2]).as_dict()
+
+    for rec in recs[1:]:
+        ch, d = rec.channel, rec.doc
+        if ch == "/meta/drive":
+            continue  # the start of the next segment
+        t = d.get("t")
+        if ch in ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop", "/loop/tick", "/loop/overrun"):
+            report.inputs += 1
+            t_first = t if t_first is None else t_first
+            t_last = t
+            if ch == "/can/rx":
+                out = core.on_can(t, can.Message(arbitration_id=d["id"], data=bytes.fromhex(d["data"]), dlc=d["dlc"],
+                                                 is_extended_id=False, check=False))
+            elif ch == "/perception/cones":
+                out = core.on_detections(t, d["payload"].encode())
+            elif ch == "/sensors/imu":
+                out = core.on_imu(t, d["payload"].encode())
+            elif ch == "/control/estop":
+                out = core.on_estop(t, d["payload"].encode())
+            elif ch == "/loop/overrun":
+                out = core.on_overrun(t, d["seconds"])
+            else:
+                out = core.tick(t)
+            produced = [("/can/tx", {"t": t, "id": int(m.arbitration_id), "data": bytes(m.data).hex(), "dlc": int(m.dlc)})
+                        for m in out.frames] + [("/" + c, doc) for c, doc in out.records]
+        else:
+            consume(ch, d)
+        if report.mismatches and not ab:
+            break
+    report.wall_s = round(time.perf_counter() - wall0, 3)
+    report.log_duration_s = round((t_last or 0.0) - (t_first or 0.0), 3)
+    report.x_realtime = round(report.log_duration_s / max(report.wall_s, 1e-9), 1)
+    report.differences = dict(sorted(diff_counts.items(), key=lambda kv: -kv[1])[:20])
+    return report

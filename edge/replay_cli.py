@@ -1,0 +1,48 @@
+"""`coneracer replay LOG`: process replay of a drive log (edge/replay.py)."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+
+def register_replay(sub) -> None:
+    p = sub.add_parser("replay", help="replay a drive log through the edge core and compare every output",
+                       description="Feed a logged drive's inputs to a fresh edge core in log order and compare its "
+                                   "frames, actions and poses with the logged ones. Exit 1 on any mismatch.")
+    p.add_argument("log", metavar="LOG", help="a drive folder (drive-*/) or one seg-*.mcap file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--tolerance", type=float, default=1e-9, help="absolute tolerance for floats (default 1e-9)")
+    p.add_argument("--model", help="replay through this ONNX model instead (A/B: summarise the differences)")
+    p.add_argument("--config", metavar="TOML", help="core parameters to change, e.g. recent_s = 2.0 (A/B)")
+    p.set_defaults(func=cmd_replay)
+
+
+def cmd_replay(args) -> int:
+    from edge.errors import ConeracerError
+    from edge.replay import replay
+
+    overrides = None
+    if args.model or args.config:
+        overrides = {"model": args.model}
+        if args.config:
+            try:
+                with open(args.config, "rb") as f:
+                    overrides["core"] = tomllib.load(f)
+            except (OSError, tomllib.TOMLDecodeError) as e:
+                raise ConeracerError(f"replay config {args.config}: {e}") from None
+    rep = replay(args.log, tolerance=args.tolerance, overrides=overrides)
+    d = rep.as_dict()
+    if args.json:
+        print(json.dumps(d, default=str))
+    else:
+        print(f"replayed {d['inputs']} inputs ({d['log_duration_s']} s of drive) in {d['wall_s']} s, "
+              f"{d['x_realtime']}x real time; {d['outputs_compared']} outputs compared, {d['mismatches']} mismatches")
+        if d["truncated"]:
+            print(f"note: {d['truncated']}")
+        if d["first_mismatch"]:
+            m = d["first_mismatch"]
+            print(f"first mismatch at t={m['t']}: {m['channel']} {m['field']}: logged {m['logged']!r}, replayed {m['replayed']!r}")
+        for k, v in d["differences"].items():
+            print(f"  {k}: {v}")
+    return 0 if overrides is not None or d["mismatches"] == 0 else 1
