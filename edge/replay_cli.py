@@ -15,6 +15,8 @@ def register_replay(sub) -> None:
     p.add_argument("--tolerance", type=float, default=1e-9, help="absolute tolerance for floats (default 1e-9)")
     p.add_argument("--model", help="replay through this ONNX model instead (A/B: summarise the differences)")
     p.add_argument("--config", metavar="TOML", help="core parameters to change, e.g. recent_s = 2.0 (A/B)")
+    p.add_argument("--export-can", metavar="FILE", help="write every CAN frame instead: .log (candump), .asc (Vector), .blf, .csv")
+    p.add_argument("--export-csv", metavar="DIR", help="write detections.csv and pose.csv instead")
     p.set_defaults(func=cmd_replay)
 
 
@@ -22,6 +24,17 @@ def cmd_replay(args) -> int:
     from edge.errors import ConeracerError
     from edge.replay import replay
 
+    if args.export_can or args.export_csv:
+        from edge.export import export_can, export_csv
+
+        done = {}
+        if args.export_can:
+            done["can_frames"] = export_can(args.log, args.export_can)
+            done["can_file"] = args.export_can
+        if args.export_csv:
+            done.update(export_csv(args.log, args.export_csv))
+        print(json.dumps(done) if args.json else ", ".join(f"{k} {v}" for k, v in done.items()))
+        return 0
     overrides = None
     if args.model or args.config:
         overrides = {"model": args.model}

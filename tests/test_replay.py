@@ -57,3 +57,30 @@ def test_a_corrupt_file_is_one_clear_error(tmp_path):
         replay(bad)
     with pytest.raises(ConeracerError, match="no seg-"):
         replay(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("ext", ["log", "asc"])
+def test_can_export_reads_back_with_python_can(drive, tmp_path, ext):
+    import can
+
+    from edge.export import export_can
+    from edge.replay import read_log
+
+    out = tmp_path / f"drive.{ext}"
+    n = export_can(drive, out)
+    frames = [r.doc for r in read_log(drive).records if r.channel in ("/can/rx", "/can/tx")]
+    back = list(can.LogReader(str(out)))
+    assert n == len(frames) == len(back) > 1000
+    for f, m in zip(frames[:200], back[:200]):
+        assert m.arbitration_id == f["id"] and bytes(m.data).hex() == f["data"]
+
+
+def test_csv_export_has_every_detection_and_pose(drive, tmp_path):
+    import csv
+
+    from edge.export import export_csv
+
+    res = export_csv(drive, tmp_path)
+    rows = list(csv.DictReader(open(tmp_path / "pose.csv")))
+    assert len(rows) == res["poses"] > 50 and res["detections"] > 1000
+    assert {"t", "x", "y", "yaw", "speed_mps"} <= set(rows[0])
