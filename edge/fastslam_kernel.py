@@ -86,7 +86,6 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
             b_s00 = b_s01 = b_s10 = b_s11 = 0.0
             b_nu0 = b_nu1 = b_ldet = 0.0
             b_zh0 = b_zh1 = 0.0
-            s00 = sig[i, 0, 0]
             for a in range(kk):
                 q = cand[a]
                 if q < 0 or not math.isfinite(cande[a]):
@@ -159,7 +158,6 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
                 logw[i] += miss_w
                 if best_d2 > new_chi2:
                     matched[j, i] = -2
-    return s00
 
 
 def _inv3(a, out):  # pragma: no cover - compiled

@@ -85,8 +85,10 @@ def two_processes() -> dict:
 
 def edge_and_hil() -> dict:
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    # the guest is an emulated CPU and numba's JIT is off there: a small filter keeps the warm-up short
     edge = subprocess.Popen([str(BIN), "edge", "run", "--can", f"socketcan:{CHANNEL}", "--clock", "vcu", "--profile",
-                             "rc-1-10", "--log-dir", "", "--json"], stdout=subprocess.PIPE, text=True, env=env)
+                             "rc-1-10", "--particles", "10", "--log-dir", "", "--json"], stdout=subprocess.PIPE, text=True,
+                            env=env)
     try:
         ready = edge.stdout.readline()  # printed after the warm-up, once it is listening
         hil = subprocess.run([str(BIN), "hil", "run", "--driver", "external", "--can", f"socketcan:{CHANNEL}",
