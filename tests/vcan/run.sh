@@ -9,11 +9,12 @@ work="$(cd "$1" && pwd)"
 [ -f "$work/job.sh" ] || { echo "run.sh: $work/job.sh not found" >&2; exit 2; }
 command -v qemu-system-x86_64 >/dev/null || { echo "run.sh: qemu-system-x86_64 not installed (apt-get install qemu-system-x86)" >&2; exit 3; }
 cache="$("$here/build.sh")"
+repo="$(cd "$here/../.." && pwd)"
 rm -f "$work/job.rc"
 timeout "${VCAN_TIMEOUT:-900}" qemu-system-x86_64 -accel tcg -machine q35 -cpu max -smp 1 -m 1536 \
   -nographic -nodefaults -serial stdio -nic none -no-reboot \
   -kernel "$cache/vmlinux" -initrd "$cache/initramfs.cpio.gz" \
-  -append "console=ttyS0 quiet panic=-1 tsc=reliable no_timer_check coneracer.work=$work" \
+  -append "console=ttyS0 quiet panic=-1 tsc=reliable no_timer_check coneracer.work=$work coneracer.repo=$repo" \
   -fsdev local,id=hostroot,path=/,readonly=on,multidevs=remap,security_model=none \
   -device virtio-9p-pci,fsdev=hostroot,mount_tag=hostroot \
   -fsdev local,id=work,path="$work",multidevs=remap,security_model=none \
