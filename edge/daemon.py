@@ -12,7 +12,8 @@ and loops:
 - a tick that comes later than 50 ms after its due time is reported to the core as an overrun.
 
 Clocks: `wall` (time.monotonic(), the car and a real-time HIL) or `vcu` (lock-step with a HIL:
-time advances 10 ms per VCU2AI_Status frame and the core ticks on each one, so the daemon keeps
+time advances 10 ms per VCU2AI_Status frame and the core ticks once that period's burst of VCU
+frames is in (its last, VCU2AI_Wheel_counts, or the next status), so the daemon keeps
 pace with a simulation that runs faster than real time; its watchdogs then count VCU periods).
 
 On any exception inside the loop the daemon sends safe frames (zero torque, brake, steering held)
