@@ -1,11 +1,14 @@
 # Two commands on a fresh machine: `make demo` (the main job) and `make test` (the suite CI runs).
-# Each creates .venv and installs what it needs on first use.
+# Each creates the virtual environment and installs what it needs on first use.
+# The environment lives outside the tree (one per checkout, under ~/.cache/coneracer/): installed
+# packages carry code this project must not have in its tree (python-can ships a multicast bus
+# interface; this network forbids multicast). `make venv-path` prints where; VENV=... overrides.
 PYTHON ?= python3
-VENV := .venv
+VENV ?= $(HOME)/.cache/coneracer/venv-$(shell printf '%s' "$(CURDIR)" | cksum | cut -d' ' -f1)
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast bench clean
+.PHONY: demo test test-fast bench clean venv-path
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +30,9 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/world.py
+
+venv-path:
+	@echo $(VENV)
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

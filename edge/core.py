@@ -111,7 +111,6 @@ class EdgeCore:
         self.mission_done = False
         self.prev_as = 0
         self.pose = np.zeros(3)
-        self.last_decision = None
         self._map_cache = None
 
     # -- inputs ----------------------------------------------------------------------------
@@ -152,12 +151,16 @@ class EdgeCore:
             tt, vv, ww, bb = self.odo.pop(0)
             self.slam.predict(vv, ww, tt, bb)
 
+    def _bad_payload(self, t: float, source: str, e: Exception) -> Out:
+        """A payload that does not parse: counted, noted in the log, dropped."""
+        setattr(self.count, f"bad_{source}", getattr(self.count, f"bad_{source}") + 1)
+        return Out(records=[("health/bad_payload", {"t": t, "source": source, "error": str(e)[:200]})])
+
     def on_imu(self, t: float, payload: bytes) -> Out:
         try:
             s = decode_imu(payload)
         except PayloadError as e:
-            self.count.bad_imu += 1
-            return Out(records=[("health/bad_payload", {"t": t, "source": "imu", "error": str(e)[:200]})])
+            return self._bad_payload(t, "imu", e)
         self.count.imu += 1
         self.imu = (t, s.yaw_rate_radps)
         return Out()
@@ -166,8 +169,7 @@ class EdgeCore:
         try:
             frame = decode_detections(payload)
         except PayloadError as e:
-            self.count.bad_detections += 1
-            return Out(records=[("health/bad_payload", {"t": t, "source": "detections", "error": str(e)[:200]})])
+            return self._bad_payload(t, "detections", e)
         self.count.detections += 1
         self.last_detection_t = t
         # capture time: the message's stamp when it is plausible on our clock, else receive - latency
@@ -178,7 +180,7 @@ class EdgeCore:
         obs = self.tri.observe(frame)
         self.slam.update(obs.xy, obs.cov, obs.colour, t=stamp)
         if self.ai.as_state != AS_DRIVING and not self.laps.locked:
-            m = self.slam.best_map()
+            m = self.best_map()
             self.laps.place_line(m["xy"][m["colour"] == ORANGE])
         return Out()
 
@@ -186,8 +188,7 @@ class EdgeCore:
         try:
             pressed = decode_estop(payload)
         except ConeracerError as e:
-            self.count.bad_estop += 1
-            return Out(records=[("health/bad_payload", {"t": t, "source": "estop", "error": str(e)[:200]})])
+            return self._bad_payload(t, "estop", e)
         if pressed:
             self.sup.trip(t, "remote_estop")
         return Out()
@@ -199,9 +200,10 @@ class EdgeCore:
         return Out(records=[("health/overrun", {"t": t, "seconds": seconds})])
 
     # -- the 10 ms tick ----------------------------------------------------------------------
-    def current_pose(self) -> np.ndarray:
-        """SLAM's pose at its last frame, advanced through the odometry received since."""
-        pose, _ = self.slam.estimate()
+    def current_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """SLAM's pose at its last frame, advanced through the odometry received since, and SLAM's
+        pose covariance."""
+        pose, cov = self.slam.estimate()
         x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
         prev = self.slam.t
         for tt, vv, ww, bb in self.odo:
@@ -215,7 +217,7 @@ class EdgeCore:
                 y += vv * dt * math.sin(a)
                 th += ww * dt
             prev = tt
-        return np.array([x, y, th])
+        return np.array([x, y, th]), cov
 
     def tick(self, t: float) -> Out:
         out = Out()
@@ -224,7 +226,8 @@ class EdgeCore:
         if self.ai.as_state != self.prev_as:
             out.records.append(("state/as", {"t": t, "as_state": AS_NAMES.get(self.ai.as_state, str(self.ai.as_state))}))
             self.prev_as = self.ai.as_state
-        self.pose = pose = self.current_pose()
+        pose, cov = self.current_pose()
+        self.pose = pose
         self.sup.watch(t, driving=driving, last_vcu_t=self.last_vcu_t, last_detection_t=self.last_detection_t,
                        slam_healthy=self.slam.health.healthy)
         decision = None
@@ -263,7 +266,7 @@ class EdgeCore:
             self.sup.last_t = t
             lim = None
         req = Request(lap_counter=self.laps.laps, speed_actual_mps=self.speed, mission_done=self.mission_done,
-                      cones_all=int(self.slam.active[int(np.argmax(self.slam.logw))].sum()))
+                      cones_all=len(self.best_map()["xy"]))
         if lim is not None:
             req.steer_rad, req.torque_front_nm, req.torque_rear_nm = lim.steer_rad, lim.torque_front_nm, lim.torque_rear_nm
             req.brake_pct, req.estop = lim.brake_pct, lim.estop
@@ -280,21 +283,20 @@ class EdgeCore:
             out.records.append(("state/lap", {"t": t, "lap": self.laps.laps, "lap_time_s": self.laps.lap_times[-1]}))
         if t >= self.next_telemetry_t - 1e-9:
             self.next_telemetry_t = t + self.cfg.telemetry_period_s
-            _, cov = self.slam.estimate()
             out.records.append(("state/pose", {"t": t, "x": round(float(pose[0]), 4), "y": round(float(pose[1]), 4),
                                                "yaw": round(float(pose[2]), 5), "speed_mps": round(self.speed, 4),
                                                "cov_xy": [round(float(cov[0, 0]), 6), round(float(cov[0, 1]), 6), round(float(cov[1, 1]), 6)]}))
             out.records.append(("state/health", self.health(t)))
         if t >= self.next_map_t - 1e-9:
             self.next_map_t = t + self.cfg.map_period_s
-            m = self.slam.best_map()
+            m = self.best_map()
             out.records.append(("state/map", {"t": t, "x": np.round(m["xy"][:, 0], 3).tolist(), "y": np.round(m["xy"][:, 1], 3).tolist(),
                                               "colour": m["colour"].tolist(), "seen": m["seen"].tolist()}))
         return out
 
     def best_map(self) -> dict:
         """The most likely particle's map, rebuilt only when SLAM has changed it."""
-        v = (self.slam.health.updates, self.slam.health.resamples)
+        v = self.slam.health.updates  # only an update changes the map (or which particle is best)
         if self._map_cache is None or self._map_cache[0] != v:
             self._map_cache = (v, self.slam.best_map())
         return self._map_cache[1]

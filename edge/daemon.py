@@ -35,8 +35,7 @@ from edge.can.ai_half import PERIOD_S
 from edge.canbus import open_bus
 from edge.config import EdgeConfig
 from edge.core import CoreConfig, EdgeCore
-from edge.drivelog import DriveLog, can_doc
-from edge.errors import ConeracerError
+from edge.drivelog import PAYLOAD_INPUTS, DriveLog, can_doc
 from edge.policy import load_policy, model_info
 from edge.profile import load_profile
 from edge.sdnotify import Notifier
@@ -117,8 +116,9 @@ class EdgeDaemon:
         import zenoh
 
         self.session = zenoh.open(make_config(listen=list(z.listen), connect=list(z.connect)))
-        for key, kind in ((self.keys.cones, "cones"), (self.keys.imu, "imu"), (self.keys.estop, "estop")):
-            self.session.declare_subscriber(key, lambda s, kind=kind: self.inbox.put((kind, s.payload.to_bytes())))
+        for key, channel in ((self.keys.cones, "/perception/cones"), (self.keys.imu, "/sensors/imu"),
+                             (self.keys.estop, "/control/estop")):
+            self.session.declare_subscriber(key, lambda s, ch=channel: self.inbox.put((ch, s.payload.to_bytes())))
         for ch, name in TELEMETRY_CHANNELS.items():
             self.pubs[ch] = self.session.declare_publisher(getattr(self.keys, name))
 
@@ -151,20 +151,12 @@ class EdgeDaemon:
     def _drain_zenoh(self) -> None:
         while True:
             try:
-                kind, payload = self.inbox.get_nowait()
+                channel, payload = self.inbox.get_nowait()
             except queue.Empty:
                 return
             t = self._now()
-            text = payload.decode("utf-8", "replace")
-            if kind == "cones":
-                self._input("/perception/cones", {"t": t, "payload": text}, t)
-                self._emit(self.core.on_detections(t, payload), t)
-            elif kind == "imu":
-                self._input("/sensors/imu", {"t": t, "payload": text}, t)
-                self._emit(self.core.on_imu(t, payload), t)
-            else:
-                self._input("/control/estop", {"t": t, "payload": text}, t)
-                self._emit(self.core.on_estop(t, payload), t)
+            self._input(channel, {"t": t, "payload": payload.decode("utf-8", "replace")}, t)
+            self._emit(getattr(self.core, PAYLOAD_INPUTS[channel])(t, payload), t)
 
     def _tick(self, t: float) -> None:
         self._input("/loop/tick", {"t": t}, t)
@@ -261,7 +253,3 @@ class EdgeDaemon:
         except Exception:  # noqa: BLE001
             pass
 
-
-def check_clock(name: str) -> None:
-    if name not in ("wall", "vcu"):
-        raise ConeracerError(f"clock must be wall or vcu, not {name!r}")

@@ -37,6 +37,8 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 INPUT_CHANNELS = ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop", "/loop/overrun", "/loop/tick")
+# the payload inputs (logged as received) and the core method each goes to
+PAYLOAD_INPUTS = {"/perception/cones": "on_detections", "/sensors/imu": "on_imu", "/control/estop": "on_estop"}
 LOG_VERSION = 1
 
 
@@ -109,3 +111,11 @@ class DriveLog:
 
 def can_doc(t: float, msg) -> dict:
     return {"t": t, "id": int(msg.arbitration_id), "data": bytes(msg.data).hex(), "dlc": int(msg.dlc)}
+
+
+def doc_message(doc: dict, **kw):
+    """The can.Message a `/can/rx` or `/can/tx` record holds (`can_doc`'s inverse)."""
+    import can
+
+    return can.Message(timestamp=doc["t"], arbitration_id=doc["id"], data=bytes.fromhex(doc["data"]), dlc=doc["dlc"],
+                       is_extended_id=False, check=False, **kw)

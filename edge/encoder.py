@@ -16,20 +16,15 @@ steering angle, and the profile (for scale and limits).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from edge.detections import COLOUR_CODE
 from edge.map_pursuit import chain
+from edge.polyline import to_car_frame
 
 BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
-
-
-def _to_car(pose, xy):
-    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
-    return (np.asarray(xy, float).reshape(-1, 2) - [float(pose[0]), float(pose[1])]) @ np.array([[c, -s], [s, c]])
 
 
 def _resample(path: np.ndarray, k: int, ds: float) -> np.ndarray:
@@ -69,7 +64,7 @@ class BoundaryEncoder:
 
     def encode(self, pose, xy, colour, seen, speed_mps: float, yaw_rate_radps: float, steer_rad: float) -> np.ndarray:
         h = self.horizon_m * self.scale
-        local = _to_car(pose, xy)
+        local = to_car_frame(pose, xy)
         colour = np.asarray(colour)
         keep = (np.linalg.norm(local, axis=1) < 1.5 * h) & (local[:, 0] > -2.0 * self.scale)
         if seen is not None:
@@ -111,7 +106,7 @@ class BitmapEncoder:
     def encode(self, pose, xy, colour, seen, speed_mps: float = 0.0, yaw_rate_radps: float = 0.0,
                steer_rad: float = 0.0) -> np.ndarray:
         img = np.zeros(self.shape, np.float32)
-        local = _to_car(pose, xy)
+        local = to_car_frame(pose, xy)
         colour = np.asarray(colour)
         cell = self.cell_m * self.scale
         rows = (self.car_row - np.floor(local[:, 0] / cell)).astype(int)

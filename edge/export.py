@@ -10,6 +10,7 @@ from pathlib import Path
 
 import can
 
+from edge.drivelog import doc_message
 from edge.errors import ConeracerError
 from edge.replay import read_log
 
@@ -26,10 +27,7 @@ def export_can(log: str | Path, out: str | Path, channel: str = "can0") -> int:
     try:
         for rec in rr.records:
             if rec.channel in ("/can/rx", "/can/tx"):
-                d = rec.doc
-                writer.on_message_received(can.Message(timestamp=d["t"], arbitration_id=d["id"], data=bytes.fromhex(d["data"]),
-                                                       dlc=d["dlc"], is_extended_id=False, is_rx=rec.channel == "/can/rx",
-                                                       channel=channel, check=False))
+                writer.on_message_received(doc_message(rec.doc, is_rx=rec.channel == "/can/rx", channel=channel))
                 n += 1
     finally:
         writer.stop()

@@ -101,6 +101,7 @@ def _inv2(a):
 class FastSlam:
     def __init__(self, config: SlamConfig = SlamConfig(), start_pose=(0.0, 0.0, 0.0)):
         self.cfg = config
+        self.kernels = config.use_numba and associate is not None  # else the numpy reference path
         n = config.particles
         self.rng = np.random.default_rng(config.seed)
         self.pose = np.tile(np.asarray(start_pose, float), (n, 1))
@@ -205,7 +206,6 @@ class FastSlam:
         near = ((self.lm[:, :m_used, 0] - mu[:, :1]) ** 2 + (self.lm[:, :m_used, 1] - mu[:, 1:2]) ** 2 < reach * reach)
         slots = np.flatnonzero((near & self.active[:, :m_used]).any(axis=0))
         m_near = len(slots)
-        self._near_slots = slots
         kk = min(4, m_near)
         lm_x, lm_y = self.lm[:, slots, 0], self.lm[:, slots, 1]
         # availability per observed colour, computed once per frame; a used landmark leaves them all
@@ -214,7 +214,7 @@ class FastSlam:
         for code in np.unique(colour):
             if code != UNKNOWN:
                 avail[int(code)] = avail[None] & ((self.lm_colour[:, slots] == code) | unknown_lm)
-        if c.use_numba and associate is not None:
+        if self.kernels:
             associate(mu, sig, self.lm, self.lm_cov, self.lm_colour, self.active, slots.astype(np.int64), xy, cov,
                       colour.astype(np.int8), UNKNOWN, c.gate_chi2, c.new_landmark_chi2, kk, self.logw, matched, used)
         else:  # the numpy reference: one pass over all particles per observation
@@ -288,7 +288,7 @@ class FastSlam:
                     far = miss & (best_d2 > c.new_landmark_chi2)
                     matched[j, far] = -2  # new landmark, placed after the pose is sampled
         self._resolve_proposal(mu, sig)
-        self._update_landmarks(xy, cov, colour, matched, used)
+        self._update_landmarks(xy, cov, colour, matched, used, slots)
         self.last_matched = matched  # (K, N): landmark per observation and particle, -1 none, -2 new
         self._normalise_and_resample()
 
@@ -303,13 +303,13 @@ class FastSlam:
         self.pose[:, 2] = (self.pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
         self.pose_cov = np.zeros((3, 3))
 
-    def _update_landmarks(self, xy, cov, colour, matched, used) -> None:
+    def _update_landmarks(self, xy, cov, colour, matched, used, slots) -> None:
         c = self.cfg
         n = c.particles
         cth, sth = _rot(self.pose[:, 2])
         rot = np.empty((n, 2, 2))
         rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = cth, -sth, sth, cth
-        if c.use_numba and update_landmarks is not None:
+        if self.kernels:
             need = int((matched == -2).sum(axis=0).max()) if len(xy) else 0
             while need and int((~self.active).sum(axis=1).min()) < need:
                 self._grow()
@@ -317,7 +317,32 @@ class FastSlam:
             self.health.new_landmarks += update_landmarks(
                 self.pose, self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, used,
                 xy, cov, colour.astype(np.int8), UNKNOWN, matched, c.existence_seen)
-        for j in range(len(xy) if not (c.use_numba and update_landmarks is not None) else 0):
+        else:
+            used = self._ekf_numpy(xy, cov, colour, matched, used, rot)
+        # existence: landmarks in view that nothing matched lose some; delete the exhausted. Only
+        # the slots near the car can be in view (the rest of the map is left alone)
+        d = self.lm[:, slots] - self.pose[:, None, :2]
+        fwd = cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1]
+        left = -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]
+        rng_m = np.hypot(fwd, left)
+        act = self.active[:, slots]
+        in_view = act & (rng_m < 0.9 * c.max_range_m) & (rng_m > c.min_range_m) & \
+            (np.abs(np.arctan2(left, fwd)) < c.half_fov_rad)
+        missed = in_view & ~used[:, slots]
+        if self.t is not None:
+            self.lm_last[used] = self.t
+        ex = self.lm_exist[:, slots]
+        ex[missed] -= c.existence_missed
+        self.lm_exist[:, slots] = ex
+        dead = act & (ex < c.existence_min)
+        self.health.deleted_landmarks += int(dead.sum())
+        self.active[:, slots] = act & ~dead
+
+    def _ekf_numpy(self, xy, cov, colour, matched, used, rot) -> np.ndarray:
+        """The numpy reference of the kernel's landmark step: EKFs of matched landmarks, new ones
+        in the first free slot (growing the map when a particle is full). Returns `used`."""
+        c = self.cfg
+        for j in range(len(xy)):
             z, r = xy[j], cov[j]
             idx = np.flatnonzero(matched[j] >= 0)
             if len(idx):
@@ -353,25 +378,7 @@ class FastSlam:
                 self.active[new, slot] = True
                 used[new, slot] = True
                 self.health.new_landmarks += len(new)
-        # existence: landmarks in view that nothing matched lose some; delete the exhausted. Only
-        # the slots near the car can be in view (the rest of the map is left alone)
-        sl = self._near_slots
-        d = self.lm[:, sl] - self.pose[:, None, :2]
-        fwd = cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1]
-        left = -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]
-        rng_m = np.hypot(fwd, left)
-        act = self.active[:, sl]
-        in_view = act & (rng_m < 0.9 * c.max_range_m) & (rng_m > c.min_range_m) & \
-            (np.abs(np.arctan2(left, fwd)) < c.half_fov_rad)
-        missed = in_view & ~used[:, sl]
-        if self.t is not None:
-            self.lm_last[used] = self.t
-        ex = self.lm_exist[:, sl]
-        ex[missed] -= c.existence_missed
-        self.lm_exist[:, sl] = ex
-        dead = act & (ex < c.existence_min)
-        self.health.deleted_landmarks += int(dead.sum())
-        self.active[:, sl] = act & ~dead
+        return used
 
     def _normalise_and_resample(self) -> None:
         lw = self.logw - np.max(self.logw)

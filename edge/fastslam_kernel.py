@@ -27,6 +27,24 @@ except ImportError:  # pragma: no cover - the car's base install has it; the num
 LOG_2PI_SQ = math.log((2.0 * math.pi) ** 2)
 
 
+def _predict_obs(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11):  # pragma: no cover - compiled
+    """A landmark (lx, ly; covariance P) seen from the pose (px, py, heading with cos c, sin s): the
+    expected observation zh = Hm (l - p), Hm P and the innovation covariance S = Hm P Hm' + R, with
+    Hm = R(heading)' = [[c, s], [-s, c]]."""
+    dx, dy = lx - px, ly - py
+    zh0 = c * dx + s * dy
+    zh1 = -s * dx + c * dy
+    a00 = c * p00 + s * p10
+    a01 = c * p01 + s * p11
+    a10 = -s * p00 + c * p10
+    a11 = -s * p01 + c * p11
+    S00 = a00 * c + a01 * s + r00
+    S01 = -a00 * s + a01 * c + r01
+    S10 = a10 * c + a11 * s + r10
+    S11 = -a10 * s + a11 * c + r11
+    return zh0, zh1, a00, a01, a10, a11, S00, S01, S10, S11
+
+
 def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, unknown, gate, new_chi2, kk,
                logw, matched, used):  # pragma: no cover - compiled
     n = mu.shape[0]
@@ -37,6 +55,8 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
     cand = np.empty(max(kk, 1), np.int64)
     cande = np.empty(max(kk, 1))
     inv_sig = np.empty((3, 3))
+    new_sig = np.empty((3, 3))
+    h = np.empty((2, 3))
     for i in range(n):
         taken[:] = False
         for j in range(nobs):
@@ -91,21 +111,10 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
                 if q < 0 or not math.isfinite(cande[a]):
                     continue
                 sl = slots[q]
-                dx = lm[i, sl, 0] - mu[i, 0]
-                dy = lm[i, sl, 1] - mu[i, 1]
-                zh0 = c * dx + s * dy
-                zh1 = -s * dx + c * dy
+                zh0, zh1, _, _, _, _, S00, S01, S10, S11 = _predict_obs(
+                    c, s, mu[i, 0], mu[i, 1], lm[i, sl, 0], lm[i, sl, 1], lm_cov[i, sl, 0, 0], lm_cov[i, sl, 0, 1],
+                    lm_cov[i, sl, 1, 0], lm_cov[i, sl, 1, 1], r00, r01, r10, r11)
                 nu0, nu1 = z0 - zh0, z1 - zh1
-                p00, p01, p10, p11 = lm_cov[i, sl, 0, 0], lm_cov[i, sl, 0, 1], lm_cov[i, sl, 1, 0], lm_cov[i, sl, 1, 1]
-                # S = Hm P Hm' + R, Hm = [[c, s], [-s, c]]
-                a00 = c * p00 + s * p10
-                a01 = c * p01 + s * p11
-                a10 = -s * p00 + c * p10
-                a11 = -s * p01 + c * p11
-                S00 = a00 * c + a01 * s + r00
-                S01 = -a00 * s + a01 * c + r01
-                S10 = a10 * c + a11 * s + r10
-                S11 = -a10 * s + a11 * c + r11
                 # L = S + Hx sig Hx', Hx = [[-c, -s, zh1], [s, -c, -zh0]]
                 h0 = (-c, -s, zh1)
                 h1 = (s, -c, -zh0)
@@ -130,7 +139,6 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
             if best_q >= 0 and best_d2 < gate:
                 sdet = b_s00 * b_s11 - b_s01 * b_s10
                 i00, i01, i10, i11 = b_s11 / sdet, -b_s01 / sdet, -b_s10 / sdet, b_s00 / sdet
-                h = np.empty((2, 3))
                 h[0, 0], h[0, 1], h[0, 2] = -c, -s, b_zh1
                 h[1, 0], h[1, 1], h[1, 2] = s, -c, -b_zh0
                 # Sigma^-1 + Hx' S^-1 Hx
@@ -138,7 +146,6 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
                 for u in range(3):
                     for w in range(3):
                         inv_sig[u, w] += (h[0, u] * (i00 * h[0, w] + i01 * h[1, w]) + h[1, u] * (i10 * h[0, w] + i11 * h[1, w]))
-                new_sig = np.empty((3, 3))
                 _inv3(inv_sig, new_sig)
                 # gain = new_sig Hx' S^-1 (3x2); mu += gain nu
                 sn0 = i00 * b_nu0 + i01 * b_nu1
@@ -189,20 +196,10 @@ def _update_landmarks(pose, lm, lm_cov, lm_colour, lm_seen, lm_exist, active, us
             z0, z1 = xy[j, 0], xy[j, 1]
             r00, r01, r10, r11 = cov[j, 0, 0], cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1]
             if k >= 0:
-                dx = lm[i, k, 0] - pose[i, 0]
-                dy = lm[i, k, 1] - pose[i, 1]
-                zh0 = c * dx + s * dy
-                zh1 = -s * dx + c * dy
                 p00, p01, p10, p11 = lm_cov[i, k, 0, 0], lm_cov[i, k, 0, 1], lm_cov[i, k, 1, 0], lm_cov[i, k, 1, 1]
-                # hm = R' = [[c, s], [-s, c]]; S = hm P hm' + r; K = P hm' S^-1
-                a00 = c * p00 + s * p10
-                a01 = c * p01 + s * p11
-                a10 = -s * p00 + c * p10
-                a11 = -s * p01 + c * p11
-                S00 = a00 * c + a01 * s + r00
-                S01 = -a00 * s + a01 * c + r01
-                S10 = a10 * c + a11 * s + r10
-                S11 = -a10 * s + a11 * c + r11
+                zh0, zh1, a00, a01, a10, a11, S00, S01, S10, S11 = _predict_obs(
+                    c, s, pose[i, 0], pose[i, 1], lm[i, k, 0], lm[i, k, 1], p00, p01, p10, p11, r00, r01, r10, r11)
+                # K = P Hm' S^-1
                 det = S00 * S11 - S01 * S10
                 i00, i01, i10, i11 = S11 / det, -S01 / det, -S10 / det, S00 / det
                 # P hm' = (hm P')' ; with P symmetric: b = P hm'
@@ -253,6 +250,7 @@ def _update_landmarks(pose, lm, lm_cov, lm_colour, lm_seen, lm_exist, active, us
 
 if HAVE_NUMBA:
     _inv3 = numba.njit(cache=True, fastmath=False)(_inv3)
+    _predict_obs = numba.njit(cache=True, fastmath=False, inline="always")(_predict_obs)
     associate = numba.njit(cache=True, fastmath=False)(_associate)
     update_landmarks = numba.njit(cache=True, fastmath=False)(_update_landmarks)
 else:  # pragma: no cover

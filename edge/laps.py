@@ -59,8 +59,10 @@ class LapCounter:
             self.travel += float(np.linalg.norm(xy - self.prev_xy))
         self.prev_xy = xy
         done = False
+        # the first crossing of a car that started behind the line only starts the timing
+        need = self.min_lap_m if self.crossings or not self.started_behind else 0.0
         if (self.prev_s is not None and self.prev_s < 0.0 <= s and lat < self.lateral_m
-                and self.travel - self.travel_at_crossing > (self.min_lap_m if self.crossings or not self.started_behind else 0.0)):  # noqa: E501
+                and self.travel - self.travel_at_crossing > need):
             self.crossings += 1
             self.travel_at_crossing = self.travel
             if self.timing_t is not None and (self.crossings > 1 or not self.started_behind):

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.detections import COLOUR_CODE
-from edge.pure_pursuit import PursuitParams
+from edge.polyline import to_car_frame, to_map_frame
+from edge.pure_pursuit import PursuitParams, path_curvature
 
 BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
 FULL_SIZE_WIDTH_M = 3.0  # nominal FS track width at scale 1
@@ -149,12 +150,9 @@ class MapPursuit:
         """With `map_version`, the centreline is rebuilt only when the map has changed; in between the
         last one (kept in the map frame) is followed from the current pose."""
         pp = self.p.pursuit
-        x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
-        c, s = math.cos(yaw), math.sin(yaw)
-        to_car = np.array([[c, -s], [s, c]])
         rear = np.array([-pp.cg_to_rear_m, 0.0])
         if map_version is None or map_version != self.map_version or len(self.last_path) < 2:
-            local = (np.asarray(xy, float) - [x, y]) @ to_car
+            local = to_car_frame(pose, xy)
             keep = np.linalg.norm(local, axis=1) < self.p.horizon_m
             if seen is not None:
                 keep &= np.asarray(seen) >= self.p.min_seen
@@ -162,12 +160,12 @@ class MapPursuit:
             pts, lr = centre_points(local, col, self.p.scale)
             cones = local[(col == BLUE) | (col == YELLOW)]
             path = chain(pts, rear, self.p.scale, cones=cones, lr=lr) if len(pts) else rear[None, :]
-            self.last_path = path @ np.array([[c, s], [-s, c]]) + [x, y]
+            self.last_path = to_map_frame(pose, path)
             self.map_version = map_version
             self.points = len(pts)
         else:
             # follow the kept path from where the car is now: drop what is behind the rear axle
-            path = (self.last_path - [x, y]) @ to_car
+            path = to_car_frame(pose, self.last_path)
             ahead = np.flatnonzero(path[:, 0] > rear[0])
             path = np.vstack([rear, path[ahead[0]:]]) if len(ahead) else rear[None, :]
         seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -185,17 +183,13 @@ class MapPursuit:
         # speed: curvature of the chain (least over the stretch ahead), then stopping before its end
         v_ref = pp.v_max_mps
         if len(path) >= 3:
-            a, b, cc = path[:-2], path[1:-1], path[2:]
-            ab, bc, ca = b - a, cc - b, a - cc
-            cross = np.abs(ab[:, 0] * bc[:, 1] - ab[:, 1] * bc[:, 0])
-            den = np.linalg.norm(ab, axis=1) * np.linalg.norm(bc, axis=1) * np.linalg.norm(ca, axis=1)
-            kappa = np.where(den > 1e-12, 2.0 * cross / np.maximum(den, 1e-12), 0.0)
+            kappa = np.abs(path_curvature(path))[1:-1]  # the open path: its interior vertices
             # each corner limits the speed now by what braking can shed before reaching it
             dist_to = cum[1:-1]
             v_corner = np.sqrt(pp.a_lat_mps2 / np.maximum(kappa, 1e-6))
             v_now = np.sqrt(v_corner**2 + 2.0 * pp.a_brake_mps2 * np.maximum(dist_to - ld * 0.5, 0.0))
             v_ref = min(v_ref, float(v_now.min()))
-        # steering rate: a sharp steer demand needs time the actuator does not have at speed
+        # and the car must be able to stop before the mapped path ends
         v_ref = min(v_ref, math.sqrt(2.0 * pp.a_brake_mps2 * max(length - self.p.stop_margin_m, 0.0)))
         accel = pp.speed_gain * (v_ref - speed)
         accel = max(-pp.a_brake_mps2 * 1.5, min(pp.a_accel_mps2, accel))

@@ -13,7 +13,6 @@ Both answer `decide(view) -> Decision` where `view` is a `PolicyView` (pose, map
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -152,4 +151,4 @@ def load_policy(kind: str, profile, model: str | Path | None = None):
 
 def model_info(policy) -> dict:
     return {"policy": policy.name, "model": str(getattr(policy, "path", "")) or None,
-            "model_sha256": policy.model_sha256, "metadata": json.loads(json.dumps(getattr(policy, "metadata", {})))}
+            "model_sha256": policy.model_sha256, "metadata": dict(getattr(policy, "metadata", {}))}

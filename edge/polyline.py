@@ -1,4 +1,4 @@
-"""Closed polylines (track boundaries, centrelines, racing lines): helpers the car and the world share."""
+"""Polylines (track boundaries, centrelines, racing lines) and frames: helpers the car and the world share."""
 
 from __future__ import annotations
 
@@ -20,3 +20,18 @@ def normals(path: np.ndarray) -> np.ndarray:
     t = np.roll(path, -1, axis=0) - np.roll(path, 1, axis=0)
     t /= np.maximum(np.linalg.norm(t, axis=1), 1e-12)[:, None]
     return np.column_stack([-t[:, 1], t[:, 0]])
+
+
+def _rot(pose) -> np.ndarray:
+    c, s = np.cos(float(pose[2])), np.sin(float(pose[2]))
+    return np.array([[c, -s], [s, c]])
+
+
+def to_car_frame(pose, xy: np.ndarray) -> np.ndarray:
+    """Map-frame points (N, 2) into the frame of a car at `pose` (x, y, yaw): x forward, y left."""
+    return (np.asarray(xy, float).reshape(-1, 2) - [float(pose[0]), float(pose[1])]) @ _rot(pose)
+
+
+def to_map_frame(pose, xy: np.ndarray) -> np.ndarray:
+    """The inverse of `to_car_frame`."""
+    return np.asarray(xy, float).reshape(-1, 2) @ _rot(pose).T + [float(pose[0]), float(pose[1])]

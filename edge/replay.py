@@ -26,9 +26,8 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import can
-
 from edge.core import CoreConfig, EdgeCore
+from edge.drivelog import INPUT_CHANNELS, PAYLOAD_INPUTS, can_doc, doc_message
 from edge.errors import ConeracerError
 from edge.policy import load_policy
 from edge.profile import load_profile
@@ -51,10 +50,6 @@ class ReadResult:
 
 def read_log(path: str | Path) -> ReadResult:
     """All records of a drive (a folder of segments, or one .mcap file), in file order."""
-    import struct
-    import zlib
-
-    from mcap.exceptions import McapError
     from mcap.stream_reader import StreamReader
 
     path = Path(path)
@@ -78,8 +73,7 @@ def read_log(path: str | Path) -> ReadResult:
                         channels[rec.id] = rec.topic
                     elif kind == "Message":
                         records.append(LogRecord(channels[rec.channel_id], json.loads(rec.data)))
-            except (McapError, EOFError, ValueError, KeyError, struct.error, zlib.error, json.JSONDecodeError,
-                    Exception) as e:  # noqa: BLE001 - any way a cut tail (e.g. a half zstd chunk) fails to parse
+            except Exception as e:  # noqa: BLE001 - any way a cut tail (a half record, a half zstd chunk) fails to parse
                 truncated = f"{seg.name} ends at byte {f.tell()} ({type(e).__name__}): replayed up to its last complete record"
     return ReadResult(records, len(segs), truncated)
 
@@ -187,25 +181,19 @@ def replay(path: str | Path, tolerance: float = 1e-9, overrides: dict | None = N
         if ch == "/meta/drive":
             continue  # the start of the next segment
         t = d.get("t")
-        if ch in ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop", "/loop/tick", "/loop/overrun"):
+        if ch in INPUT_CHANNELS:
             report.inputs += 1
             t_first = t if t_first is None else t_first
             t_last = t
             if ch == "/can/rx":
-                out = core.on_can(t, can.Message(arbitration_id=d["id"], data=bytes.fromhex(d["data"]), dlc=d["dlc"],
-                                                 is_extended_id=False, check=False))
-            elif ch == "/perception/cones":
-                out = core.on_detections(t, d["payload"].encode())
-            elif ch == "/sensors/imu":
-                out = core.on_imu(t, d["payload"].encode())
-            elif ch == "/control/estop":
-                out = core.on_estop(t, d["payload"].encode())
+                out = core.on_can(t, doc_message(d))
+            elif ch in PAYLOAD_INPUTS:
+                out = getattr(core, PAYLOAD_INPUTS[ch])(t, d["payload"].encode())
             elif ch == "/loop/overrun":
                 out = core.on_overrun(t, d["seconds"])
             else:
                 out = core.tick(t)
-            produced = [("/can/tx", {"t": t, "id": int(m.arbitration_id), "data": bytes(m.data).hex(), "dlc": int(m.dlc)})
-                        for m in out.frames] + [("/" + c, doc) for c, doc in out.records]
+            produced = [("/can/tx", can_doc(t, m)) for m in out.frames] + [("/" + c, doc) for c, doc in out.records]
         else:
             consume(ch, d)
         if report.mismatches and not ab:

@@ -65,7 +65,6 @@ class Supervisor:
         self.faults: list[tuple[float, str]] = []
         self.steer = 0.0
         self.last_t: float | None = None
-        self.clamped = 0
 
     def trip(self, t: float, why: str) -> None:
         if self.fault is None:
@@ -99,8 +98,6 @@ class Supervisor:
         want = max(-c.steer_max_rad, min(c.steer_max_rad, steer_rad))
         step = c.steer_rate_radps * dt
         steer = max(self.steer - step, min(self.steer + step, want))
-        if steer != steer_rad:
-            self.clamped += 1
         self.steer = steer
         if brake_pct > 0.0:
             torque_f = torque_r = 0.0

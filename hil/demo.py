@@ -21,7 +21,7 @@ import numpy as np
 from edge.config import EdgeConfig, ZenohConfig
 from edge.errors import ConeracerError
 
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "rc-1-10.onnx"
+MODELS = Path(__file__).resolve().parent.parent / "models"  # the shipped models, <profile>.onnx
 
 
 def free_port() -> int:
@@ -32,7 +32,7 @@ def free_port() -> int:
 
 def default_policy(profile_name: str) -> tuple[str, str | None]:
     """The shipped model when one exists for this profile, else pure pursuit on the SLAM map."""
-    model = DEFAULT_MODEL.with_name(f"{profile_name}.onnx")
+    model = MODELS / f"{profile_name}.onnx"
     return ("onnx", str(model)) if model.is_file() else ("pure-pursuit", None)
 
 

@@ -19,10 +19,9 @@ import numpy as np
 from edge.can.ai_half import AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS
 from edge.core import CoreConfig, EdgeCore
 from edge.imu import ImuSample
+from hil.lockstep import GO_DELAY_S
 from hil.vcu import Vcu
 from hil.world import World
-
-GO_DELAY_S = 5.2
 
 
 @dataclass

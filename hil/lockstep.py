@@ -23,12 +23,13 @@ from edge.can.codec import AI2VCU, Codec
 from edge.canbus import open_bus  # noqa: F401  (re-exported: hil.lockstep.open_bus)
 from edge.errors import ConeracerError
 from edge.imu import ImuSample
+from edge.longitudinal import PROTOCOL_TRQ_MAX_NM
 from edge.profile import Profile
 from edge.zenoh_io import Keys, decode_estop, make_config
 from hil.faults import CanFaults, FaultPlan
 from hil.sim import TruthDriver
 from hil.track import Track
-from hil.vcu import PROTOCOL_TRQ_MAX_NM, Vcu
+from hil.vcu import Vcu
 from hil.world import World
 
 GO_DELAY_S = 5.2  # after entering READY (the VCU needs >= 5 s)

@@ -31,10 +31,10 @@ import numpy as np
 from edge.can.ai_half import (AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, AS_OFF, AS_READY, FINISHED, NEUTRAL,
                               PERIOD_S, SELECTED, STANDSTILL_RPM)
 from edge.can.codec import AI2VCU, Codec, Frame
+from edge.longitudinal import PROTOCOL_TRQ_MAX_NM
 from edge.profile import Profile
 from hil.vehicle import Command
 
-PROTOCOL_TRQ_MAX_NM = 195.0
 COMMS_TIMEOUT_S = 10 * PERIOD_S
 HANDSHAKE_TIMEOUT_S = 0.100
 READY_MIN_S = 5.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -43,9 +44,7 @@ def test_every_command_has_help(args):
 
 
 def test_console_script_is_installed():
-    import shutil
-
-    exe = shutil.which("coneracer") or str(REPO / ".venv" / "bin" / "coneracer")
+    exe = Path(sys.executable).parent / "coneracer"  # beside the interpreter running the tests
     p = subprocess.run([exe, "--help"], capture_output=True, text=True)
     assert p.returncode == 0 and "sim" in p.stdout and "track" in p.stdout
 

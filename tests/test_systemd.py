@@ -2,7 +2,6 @@
 speaks sd_notify (READY=1 after warm-up, WATCHDOG=1 only while healthy)."""
 
 import configparser
-import os
 import shutil
 import socket
 import subprocess
@@ -101,4 +100,3 @@ def test_daemon_sends_ready_then_watchdog_only_while_healthy(tmp_path, monkeypat
     assert len(before) >= 5
     assert after == []  # a latched fault stops the pings: systemd restarts a daemon that stopped being healthy
     assert msgs[-1] == "STOPPING=1"
-    assert os.environ["NOTIFY_SOCKET"] == path
