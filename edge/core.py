@@ -103,6 +103,7 @@ class EdgeCore:
         self.yaw_rate = 0.0
         self.steer_meas = 0.0
         self.imu: tuple[float, float] | None = None  # (receive t, yaw rate)
+        self.imu_stamp = -math.inf  # capture stamp of the latest IMU sample
         self.last_detection_t: float | None = None
         self.last_vcu_t: float | None = None
         self.next_telemetry_t = 0.0
@@ -163,6 +164,7 @@ class EdgeCore:
             return self._bad_payload(t, "imu", e)
         self.count.imu += 1
         self.imu = (t, s.yaw_rate_radps)
+        self.imu_stamp = s.stamp_s
         return Out()
 
     def on_detections(self, t: float, payload: bytes) -> Out:

@@ -151,12 +151,31 @@ class EdgeDaemon:
     def _drain_zenoh(self) -> None:
         while True:
             try:
-                channel, payload = self.inbox.get_nowait()
+                self._handle(*self.inbox.get_nowait())
             except queue.Empty:
                 return
-            t = self._now()
-            self._input(channel, {"t": t, "payload": payload.decode("utf-8", "replace")}, t)
-            self._emit(getattr(self.core, PAYLOAD_INPUTS[channel])(t, payload), t)
+
+    def _handle(self, channel: str, payload: bytes) -> None:
+        t = self._now()
+        self._input(channel, {"t": t, "payload": payload.decode("utf-8", "replace")}, t)
+        self._emit(getattr(self.core, PAYLOAD_INPUTS[channel])(t, payload), t)
+
+    def _await_sensors(self, t: float, wait_s: float = 0.02) -> None:
+        """Lock-step: the HIL publishes a period's camera frames and IMU sample (last) before it
+        sends that period's VCU frames, but zenoh may deliver them a fraction of a millisecond
+        after the CAN frames. Wait (bounded) for the IMU sample of this period, so the core sees
+        the events in the order the simulation made them, as in the deterministic loop."""
+        if self.core.count.imu == 0:
+            return  # no IMU on this car: nothing to wait for
+        deadline = time.monotonic() + wait_s
+        while self.core.imu_stamp < t - 1e-9:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            try:
+                self._handle(*self.inbox.get(timeout=left))
+            except queue.Empty:
+                return
 
     def _tick(self, t: float) -> None:
         self._input("/loop/tick", {"t": t}, t)
@@ -192,6 +211,7 @@ class EdgeDaemon:
                                 self._tick(self._now())
                                 ticked = self.vcu_periods
                             self.vcu_periods += 1
+                            self._await_sensors(self._now())
                         t = self._now()
                         self._input("/can/rx", can_doc(t, msg), t)
                         self._emit(self.core.on_can(t, msg), t)

@@ -221,9 +221,9 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
             step = world.step(out.command)
             last_wheels = step.wheels
             if link is not None:
-                link.publish_imu(world.t, step.wheels)
                 for _, frame in step.detections:
                     link.publish(frame)
+                link.publish_imu(world.t, step.wheels)  # last: an AI in lock-step waits for it
             trace.append((world.t, world.state.x[0], world.state.y[0], world.state.vx[0]))
     finally:
         vcu_bus.shutdown()
