@@ -240,13 +240,14 @@ def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5):
     host = next(((a, n) for a, n in rest if n * ds > 45.0), None)
     if host is None and best * ds > 60.0:
         host = (start_best, best)
-    if host is not None and rng.uniform() < 0.9:
+    chicane = host is not None and rng.uniform() < 0.9
+    if chicane:
         Lc = rng.uniform(28.0, 40.0)
         A = rng.uniform(2.0, 3.5)
         a0 = host[0] + int(5.0 / ds)
         u = ((s_idx - a0) % len(centre)) * ds / Lc
         offset = np.where(u < 1.0, A * np.sin(2 * np.pi * u) * np.sin(np.pi * u) ** 2, 0.0)
-    if host is not None and host[0] == start_best:
+    if chicane and host[0] == start_best:
         start_k = (a0 + int((Lc + 0.6 * (best * ds - Lc - 5.0)) / ds)) % len(centre)
     else:
         start_k = (start_best + best // 2) % len(centre)
