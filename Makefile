@@ -6,29 +6,36 @@
 PYTHON ?= python3
 VENV ?= $(HOME)/.cache/coneracer/venv-$(shell printf '%s' "$(CURDIR)" | cksum | cut -d' ' -f1)
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.installed
+STAMP := $(VENV)/.installed-run
+STAMP_DEV := $(VENV)/.installed-dev
 
 .PHONY: demo test test-fast bench clean venv-path
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
+# the demo needs the car and the HIL only; the tests also need the trainer (torch, CPU build)
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -e '.[hil]'
 	touch $@
+
+$(STAMP_DEV): pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev,train]'
+	touch $@ $(STAMP)
 
 demo: $(STAMP)
 	@mkdir -p out
 	$(VENV)/bin/coneracer demo
 
-test: $(STAMP)
+test: $(STAMP_DEV)
 	$(PY) -m pytest
 
-test-fast: $(STAMP)
+test-fast: $(STAMP_DEV)
 	$(PY) -m pytest -m "not slow"
 
-bench: $(STAMP)
+bench: $(STAMP_DEV)
 	$(PY) bench/world.py
 
 venv-path:

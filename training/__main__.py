@@ -1,9 +1,13 @@
-"""`python -m training`: the trainer's commands (none yet: training lands with its own issue)."""
+"""`python -m training`: the trainer's commands (train, export, eval)."""
 
 import sys
 
 from edge.cli import build_parser, run
 
-parser = build_parser([])
+from training.cli import register_train
+from training.evaluate import register_eval
+from training.export import register_export
+
+parser = build_parser([register_train, register_export, register_eval])
 parser.prog = "python -m training"
 sys.exit(run(parser))

@@ -1,0 +1,246 @@
+"""The training side: the gymnasium env, the DQN learner, export parity, eval, and the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="the training tests need the train extra (torch)")
+gym = pytest.importorskip("gymnasium")
+
+from edge.policy import OnnxPolicy, PolicyError  # noqa: E402
+from training.dqn import DqnConfig, NStep, Replay  # noqa: E402
+from training.env import ENV_ID, ConeRacerEnv, circle_track, make_vec, register  # noqa: E402
+from training.train import Trainer  # noqa: E402
+
+SMALL = {"hidden": [32, 32], "total_steps": 300, "learning_starts": 100, "batch_size": 32, "buffer_size": 2000,
+         "checkpoint_every_steps": 10_000, "env": {"tracks": "circle", "max_episode_s": 10.0}}
+
+
+@pytest.mark.parametrize("encoder", ["boundary", "bitmap"])
+def test_env_passes_gymnasiums_checker(encoder):
+    from gymnasium.utils.env_checker import check_env
+
+    env = ConeRacerEnv({"encoder": encoder, "tracks": "hard", "track_pool": 5})
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=3)
+    assert obs.shape == env.encoder.shape and env.observation_space.contains(obs)
+    assert env.action_space.n == len(env.table) == 45
+
+
+def test_registered_id_and_vector_env_step_many_tracks():
+    register()
+    env = gym.make(ENV_ID, tracks="hard", track_pool=5)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (35,)
+    vec = make_vec(3, {"tracks": "hard", "track_pool": 50})
+    obs, infos = vec.reset(seed=[1, 2, 3])
+    assert obs.shape == (3, 35)
+    names = set(infos["track"])
+    assert len(names) >= 2, f"each sub-env draws its own track, got {names}"
+    obs, r, term, trunc, _ = vec.step(np.array([22, 22, 22]))
+    assert obs.shape == (3, 35) and r.shape == (3,)
+
+
+def test_reset_draws_a_new_training_track_and_seeds_replay():
+    env = ConeRacerEnv({"tracks": "hard", "track_pool": 1000})
+    names = {env.reset(seed=s)[1]["track"] for s in range(6)}
+    assert len(names) >= 5
+    assert all(int(n.split("-")[1].split("@")[0]) >= 100_000 for n in names), "training seeds only"
+    a = ConeRacerEnv({"tracks": "hard"})
+    b = ConeRacerEnv({"tracks": "hard"})
+    oa, ob = a.reset(seed=7)[0], b.reset(seed=7)[0]
+    for _ in range(20):
+        ra, rb = a.step(24), b.step(24)
+        assert np.array_equal(ra[0], rb[0]) and ra[1] == rb[1]
+    assert np.array_equal(oa, ob)
+
+
+def test_progress_reward_pays_for_driving_and_punishes_leaving_the_track():
+    env = ConeRacerEnv({"tracks": "circle", "random_start": False})
+    env.reset(seed=0)
+    gain = sum(env.step(env.expert_action())[1] for _ in range(40))
+    assert gain > 5.0, f"driving along the circle must pay, got {gain}"
+    env.reset(seed=0)
+    # full throttle, full right lock off a left-hand circle: out of the track, a penalty, the end
+    hard_right = env.nearest_action(-env.profile.steering.max_rad, 10.0)
+    for _ in range(400):
+        _, r, term, trunc, info = env.step(hard_right)
+        if term or trunc:
+            break
+    assert term and info["off_track"] and r < -10.0
+
+
+def test_checkpoint_reward_is_the_seeds():
+    env = ConeRacerEnv({"tracks": "circle", "reward": "checkpoint", "random_start": False})
+    env.reset(seed=0)
+    n = env.n_checkpoints
+    total, claimed = 0.0, 0
+    for _ in range(200):
+        _, r, term, trunc, info = env.step(env.expert_action())
+        if info["checkpoints"]:
+            assert r == pytest.approx(sum((n - (claimed + j)) / env.period for j in range(info["checkpoints"])))
+            claimed += info["checkpoints"]
+        total += r
+        if term or trunc:
+            break
+    assert claimed >= 3 and total > 0
+
+
+def test_nstep_returns_and_the_protected_demonstrations():
+    ns = NStep(3, 0.5)
+    assert ns.push("o0", 0, 1.0, "o1", False, False) == []
+    assert ns.push("o1", 1, 2.0, "o2", False, False) == []
+    (o, a, ret, nxt, disc), = ns.push("o2", 2, 4.0, "o3", False, False)
+    assert (o, a, nxt) == ("o0", 0, "o3") and ret == pytest.approx(1 + 0.5 * 2 + 0.25 * 4) and disc == 0.125
+    tail = ns.push("o3", 3, 8.0, "o4", True, True)  # terminal: the rest flush with no bootstrap
+    assert [t[0] for t in tail] == ["o1", "o2", "o3"] and all(t[4] == 0.0 for t in tail)
+    assert tail[-1][2] == 8.0
+    buf = Replay(10, (2,), np.random.default_rng(0))
+    for i in range(3):
+        buf.add(np.full(2, i), 0, 0.0, np.zeros(2), 1.0, demo=True)
+    for i in range(30):
+        buf.add(np.full(2, 100 + i), 1, 0.0, np.zeros(2), 1.0)
+    assert buf.n_demo == 3 and buf.size == 10
+    assert list(buf.obs[:3, 0]) == [0, 1, 2], "demonstrations are never overwritten"
+    idx, w = buf.sample(8, 0.5)
+    assert (idx < 3).sum() == 4 and np.all(w == 1.0)
+
+
+def test_seed_report_config_reproduces_the_seeds_setup():
+    from training.cli import config_path
+
+    c = DqnConfig.load(config_path("seed-report"))
+    assert c.hidden == [600] * 4 and c.optimizer == "sgd" and c.lr == 0.001 and c.buffer_size == 20000
+    assert c.eps_decay_per_episode == 0.995 and c.target_sync_episodes == 10 and c.target_sync_steps == 0
+    assert c.env["reward"] == "checkpoint" and not c.double and not c.dueling and c.demo_steps == 0
+
+
+def test_bad_config_is_named():
+    from edge.errors import ConeracerError
+
+    with pytest.raises(ConeracerError, match="unknown keys.*learning_rate"):
+        DqnConfig.from_dict({"learning_rate": 0.1})
+    with pytest.raises(ConeracerError, match="env config: unknown keys.*trakcs"):
+        ConeRacerEnv({"trakcs": "hard"})
+
+
+def _greedy_laps(trainer, episodes=3):
+    env = ConeRacerEnv(trainer.env_cfg)
+    laps = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=1000 + ep)
+        while True:
+            a = int(trainer.learner.act(obs[None])[0])
+            obs, _, term, trunc, info = env.step(a)
+            if term or trunc:
+                laps.append(info["episode_result"]["laps_completed"])
+                break
+    return laps
+
+
+def test_dqn_learns_a_lap_of_a_wide_circle(tmp_path):
+    """The tiny task: no demonstrations, a seeded budget of 10,000 steps (under a minute)."""
+    from training.cli import config_path
+
+    cfg = DqnConfig.load(config_path("circle"))
+    tr = Trainer(cfg, tmp_path / "run", progress=False)
+    before = _greedy_laps(tr)
+    res = tr.run()
+    assert res["steps"] == cfg.total_steps and not res["interrupted"]
+    after = _greedy_laps(tr)
+    assert sum(before) == 0, f"an untrained network does not lap ({before})"
+    assert min(after) >= 1, f"the trained greedy policy laps the circle every time, got {after}"
+    rows = (tmp_path / "run" / "episodes.csv").read_text().splitlines()
+    assert len(rows) > 10 and rows[0].startswith("episode,step,return")
+
+
+def test_training_is_deterministic_and_resumes(tmp_path):
+    cfg = DqnConfig.from_dict(SMALL)
+    a = Trainer(cfg, tmp_path / "a", progress=False)
+    a.run()
+    b = Trainer(cfg, tmp_path / "b", progress=False)
+    b.run()
+    for k, v in a.learner.q.state_dict().items():
+        assert torch.equal(v, b.learner.q.state_dict()[k]), f"{k} differs between two seeded runs"
+    more = DqnConfig.from_dict({**SMALL, "total_steps": 500})
+    c = Trainer(more, tmp_path / "a", progress=False)
+    c.resume()
+    assert c.step == 300 and c.learner.updates == a.learner.updates and c.buf.size == a.buf.size
+    c.run()
+    assert c.step == 500
+    other = DqnConfig.from_dict({**SMALL, "lr": 0.01})
+    from edge.errors import ConeracerError
+
+    with pytest.raises(ConeracerError, match="another config"):
+        Trainer(other, tmp_path / "a", progress=False).resume()
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    from training.export import export
+
+    d = tmp_path_factory.mktemp("exp")
+    tr = Trainer(DqnConfig.from_dict(SMALL), d / "run", progress=False)
+    tr.run()
+    res = export(d / "run" / "checkpoint.pt", d / "model.onnx")
+    return d, res
+
+
+def test_export_parity_and_metadata(exported, rc):
+    d, res = exported
+    assert res["parity_observations"] == 1000 and res["max_abs_diff"] <= 1e-5
+    meta = res["metadata"]
+    assert meta["encoder"] == "boundary/1" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
+    pol = OnnxPolicy(d / "model.onnx", rc)
+    assert pol.metadata["trained_steps"] == "300" and pol.metadata["action_table"] == pol.table.to_json()
+
+
+def test_the_car_refuses_an_exported_model_with_another_encoder(exported, rc):
+    import onnx
+
+    d, _ = exported
+    m = onnx.load(str(d / "model.onnx"))
+    for p in m.metadata_props:
+        if p.key == "encoder":
+            p.value = "bitmap/1"
+    onnx.save(m, str(d / "wrong.onnx"))
+    with pytest.raises(PolicyError, match="input shape"):
+        OnnxPolicy(d / "wrong.onnx", rc)
+    for p in m.metadata_props:
+        if p.key == "encoder":
+            p.value = "boundary/2"
+    onnx.save(m, str(d / "wrong2.onnx"))
+    with pytest.raises(PolicyError, match="boundary/2"):
+        OnnxPolicy(d / "wrong2.onnx", rc)
+
+
+def test_eval_cli_prints_the_documented_json(exported, tmp_path):
+    d, _ = exported
+    track = tmp_path / "circle.csv"
+    from hil.trackio import write_eufs_csv
+
+    write_eufs_csv(circle_track(), track)
+    out = subprocess.run([sys.executable, "-m", "training", "eval", "--model", str(d / "model.onnx"), "--tracks", str(track),
+                          "--jobs", "1", "--json"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout)
+    for k in ("completion_rate", "mean_lap_time_s", "off_track", "cones_hit", "baseline", "per_track"):
+        assert k in res
+    for k in ("completion_rate", "mean_lap_time_s", "off_track", "cones_hit"):
+        assert k in res["baseline"]
+    assert res["baseline"]["completion_rate"] == 1.0, "pure pursuit laps the wide circle"
+    assert res["tracks"] == 1 and len(res["per_track"]) == 2
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "training", "export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "m.onnx")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "no such file" in out.stderr and "Traceback" not in out.stderr
+    out = subprocess.run([sys.executable, "-m", "training", "train", "--config", "nope", "--out", str(tmp_path / "r")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "seed-report" in out.stderr

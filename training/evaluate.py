@@ -1,0 +1,162 @@
+"""`coneracer eval`: a model driven through the car's own runner, SLAM in the loop, on many tracks.
+
+Each track is driven twice in the deterministic HIL loop (hil/edge_loop.py: the edge core with
+its FastSLAM, encoder, supervisor and AI half, against the simulated VCU and world with stereo
+detections): once by the ONNX model, once by the car's pure pursuit as the baseline. Nothing
+here imports torch: a team can evaluate a model on the car's own install plus the HIL.
+
+Tracks: files or folders of them (EUFS .csv, fssim .yaml; open layouts are skipped and listed),
+or `generated:KIND:N`, the generator's seeds 0..N-1, which training never draws (training seeds
+start at training.env.TRAIN_SEED_BASE). Every track is scaled to the profile.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from edge.errors import ConeracerError
+from edge.profile import load_profile
+
+TRAIN_SEED_BASE = 100_000  # the same as training.env.TRAIN_SEED_BASE (kept here: no gymnasium import)
+
+
+def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str]]:
+    """(tracks, skipped) for the specs, scaled to the profile."""
+    from hil.generate import generate
+    from hil.trackio import load_track, track_files
+    from hil.validate import validate_track
+
+    out, skipped = [], []
+    for spec in specs:
+        if spec.startswith("generated:"):
+            parts = spec.split(":")
+            if len(parts) != 3 or not parts[2].isdigit():
+                raise ConeracerError(f"track spec {spec!r}: use generated:KIND:N, e.g. generated:hard:50")
+            kind, n = parts[1], int(parts[2])
+            if n >= TRAIN_SEED_BASE:
+                raise ConeracerError(f"{spec}: seeds from {TRAIN_SEED_BASE} up are training's; ask for fewer")
+            for s in range(n):
+                out.append(generate(kind, s).scaled(profile.track.scale))
+            continue
+        p = Path(spec)
+        paths = track_files(p) if p.is_dir() else [p]
+        if not paths:
+            raise ConeracerError(f"track folder {p}: no .csv or .yaml track files in it")
+        for path in paths:
+            if not path.is_file():
+                raise ConeracerError(f"track file {path}: no such file")
+            t = load_track(path).scaled(profile.track.scale)
+            errors = validate_track(t, profile.track.min_width_m)
+            if errors:
+                skipped.append(f"{path.name}: {errors[0][:80]}")
+                continue
+            out.append(t)
+    if not out:
+        raise ConeracerError(f"no drivable closed track in {specs} (skipped: {skipped})")
+    return out, skipped
+
+
+def _drive(job) -> dict:
+    track, profile_name, kind, model, laps, seed = job
+    from edge.policy import load_policy
+    from hil.edge_loop import run_edge_direct
+
+    profile = load_profile(profile_name)
+    policy = load_policy(kind, profile, model)
+    t0 = time.perf_counter()
+    r = run_edge_direct(track, profile, policy, laps=laps, seed=seed).result
+    return {"track": track.name, "policy": kind, "laps_completed": r["laps_completed"], "lap_times_s": r["lap_times_s"],
+            "off_track": r["off_track"], "cones_hit": r["cones_hit"], "dnf_reason": r["dnf_reason"],
+            "final_state": r["final_state"], "edge_fault": r["edge_fault"], "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def summarise(rows: list[dict], laps: int) -> dict:
+    done = [r for r in rows if r["laps_completed"] >= laps]
+    times = [t for r in rows for t in r["lap_times_s"]]
+    return {"tracks": len(rows), "completed": len(done), "completion_rate": round(len(done) / max(len(rows), 1), 4),
+            "mean_lap_time_s": round(float(np.mean(times)), 3) if times else None,
+            "off_track": int(sum(r["off_track"] for r in rows)), "cones_hit": int(sum(r["cones_hit"] for r in rows)),
+            "failed": [f"{r['track']}: {r['dnf_reason'] or r['edge_fault'] or r['final_state']}" for r in rows if r not in done]}
+
+
+def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, seed: int = 0, jobs: int = 1,
+             baseline: bool = True, progress=None) -> dict:
+    from edge.policy import OnnxPolicy
+
+    profile = load_profile(profile_name)
+    pol = OnnxPolicy(model, profile)  # refuses a model that does not fit the car before any drive
+    tracks, skipped = resolve_tracks(specs, profile)
+    todo = [(t, profile_name, "onnx", model, laps, seed) for t in tracks]
+    if baseline:
+        todo += [(t, profile_name, "pure-pursuit", None, laps, seed) for t in tracks]
+    t0 = time.perf_counter()
+    if jobs > 1:
+        with ProcessPoolExecutor(jobs, mp_context=get_context("fork")) as ex:
+            rows = []
+            for r in ex.map(_drive, todo):
+                rows.append(r)
+                if progress:
+                    progress(r)
+    else:
+        rows = []
+        for j in todo:
+            rows.append(_drive(j))
+            if progress:
+                progress(rows[-1])
+    mine = [r for r in rows if r["policy"] == "onnx"]
+    res = {"model": str(model), "model_sha256": pol.model_sha256, "encoder": pol.encoder.name, "profile": profile_name,
+           "laps": laps, "seed": seed, **summarise(mine, laps), "skipped": skipped,
+           "wall_s": round(time.perf_counter() - t0, 1)}
+    if baseline:
+        base = summarise([r for r in rows if r["policy"] == "pure-pursuit"], laps)
+        res["baseline"] = {"policy": "pure-pursuit", **base}
+        if res["mean_lap_time_s"] and base["mean_lap_time_s"]:
+            res["lap_time_ratio"] = round(res["mean_lap_time_s"] / base["mean_lap_time_s"], 4)
+    res["per_track"] = rows
+    return res
+
+
+def register_eval(sub) -> None:
+    p = sub.add_parser("eval", help="a model through the car's own runner with SLAM in the loop, on many tracks",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", required=True, help="the ONNX model (exported with `coneracer export`)")
+    p.add_argument("--tracks", nargs="+", default=["generated:hard:50"],
+                   help="track files, folders, or generated:KIND:N (default generated:hard:50)")
+    p.add_argument("--profile", default="rc-1-10")
+    p.add_argument("--laps", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0, help="the simulation's noise seed")
+    p.add_argument("--jobs", type=int, default=max(1, min(os.cpu_count() or 1, 4)), help="parallel drives")
+    p.add_argument("--no-baseline", action="store_true", help="skip the pure-pursuit drives")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--out", default=None, help="also write the JSON to this file")
+    p.set_defaults(func=cmd_eval)
+
+
+def cmd_eval(args) -> int:
+    def tick(r):
+        print(f"  {r['policy']:>12} {r['track']:<28} laps {r['laps_completed']} {r['lap_times_s']} off {r['off_track']} "
+              f"cones {r['cones_hit']} {r['dnf_reason'] or ''}", file=sys.stderr, flush=True)
+    res = evaluate(args.model, args.tracks, args.profile, laps=args.laps, seed=args.seed, jobs=args.jobs,
+                   baseline=not args.no_baseline, progress=tick)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    b = res.get("baseline", {})
+    print(f"{res['model']} on {res['tracks']} tracks ({args.profile}, {args.laps} lap(s), SLAM in the loop)")
+    print(f"  model:        completion {res['completion_rate']:.1%}, mean lap {res['mean_lap_time_s']} s, "
+          f"off-track {res['off_track']}, cones hit {res['cones_hit']}")
+    if b:
+        print(f"  pure pursuit: completion {b['completion_rate']:.1%}, mean lap {b['mean_lap_time_s']} s, "
+              f"off-track {b['off_track']}, cones hit {b['cones_hit']}")
+    return 0

@@ -1,0 +1,134 @@
+"""`coneracer export`: a training checkpoint to the ONNX model the car runs.
+
+The graph has one float input `obs` [batch, *encoder shape] and one output `q` [batch, actions].
+Metadata (what the car checks before it drives, edge/policy.py): `encoder` (id/version),
+`action_table` (JSON), `profile`; and for the record `config_digest`, `config_name`,
+`decision_period_s`, `trained_steps`, `commit` (git HEAD of the tree that exported it).
+
+Parity: the exported model and the torch network are run on 1000 observations the training
+environment produces (its own encoder on generated tracks, under random actions); the largest
+absolute difference of any Q-value is printed and must be <= 1e-5, or the export fails and the
+file is removed. The model is then loaded by the car's own runner (`OnnxPolicy`) as a last check.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from edge.errors import ConeracerError
+from edge.policy import INPUT_NAME, OUTPUT_NAME
+
+PARITY_TOL = 1e-5
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+
+
+def parity_observations(env_cfg: dict, n: int = 1000, seed: int = 12345) -> np.ndarray:
+    from training.env import ConeRacerEnv
+
+    env = ConeRacerEnv(env_cfg)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    out = []
+    while len(out) < n:
+        out.append(obs)
+        a = env.expert_action() if rng.random() < 0.7 else int(rng.integers(env.action_space.n))
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            obs, _ = env.reset()
+    return np.stack(out).astype(np.float32)
+
+
+def export(checkpoint: str | Path, out: str | Path, *, parity_n: int = 1000) -> dict:
+    import onnx
+    import onnxruntime as ort
+    import torch
+
+    from edge.profile import load_profile
+    from edge.policy import OnnxPolicy
+    from training.dqn import QNet
+    from training.train import load_checkpoint
+
+    ck = load_checkpoint(checkpoint)
+    meta = ck["meta"]
+    net = QNet.from_spec(ck["learner"]["spec"])
+    net.load_state_dict(ck["learner"]["q"])
+    net.eval()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dummy = torch.zeros(1, *net.obs_shape)
+    tmp = out.with_suffix(".tmp.onnx")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(net, (dummy,), str(tmp), input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                          dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}}, opset_version=17,
+                          dynamo=False)
+    model = onnx.load(str(tmp))
+    props = {"encoder": meta["encoder"], "action_table": meta["action_table"], "profile": meta["profile"],
+             "config_digest": meta["config_digest"], "config_name": meta.get("config_name", ""),
+             "decision_period_s": str(meta["decision_period_s"]), "trained_steps": str(ck["step"]),
+             "commit": _commit(), "producer": "coneracer export"}
+    del model.metadata_props[:]
+    for k, v in props.items():
+        e = model.metadata_props.add()
+        e.key, e.value = k, v
+    model.doc_string = f"coneracer Q-network ({meta['encoder']}, {meta['profile']}, {ck['step']} steps)"
+    onnx.checker.check_model(model)
+    onnx.save(model, str(tmp))
+    obs = parity_observations(ck["config"]["env"], parity_n)
+    sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
+    got = sess.run([OUTPUT_NAME], {INPUT_NAME: obs})[0]
+    with torch.no_grad():
+        want = net(torch.as_tensor(obs)).numpy()
+    diff = float(np.max(np.abs(got - want)))
+    agree = float(np.mean(got.argmax(1) == want.argmax(1)))
+    if not diff <= PARITY_TOL:
+        tmp.unlink(missing_ok=True)
+        raise ConeracerError(f"export parity failed: max |onnxruntime - torch| = {diff:.3g} > {PARITY_TOL} "
+                             f"over {len(obs)} observations; nothing written")
+    tmp.replace(out)
+    OnnxPolicy(out, load_profile(meta["profile"]))  # the car's own checks
+    return {"model": str(out), "bytes": out.stat().st_size, "parity_observations": len(obs),
+            "max_abs_diff": diff, "argmax_agreement": agree, "metadata": props}
+
+
+def register_export(sub) -> None:
+    p = sub.add_parser("export", help="a training checkpoint to the ONNX model the car runs (with a parity check)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoint", help="checkpoint.pt (or the run folder that holds it)")
+    p.add_argument("--out", required=True, help="the .onnx file to write")
+    p.add_argument("--parity", type=int, default=1000, help="observations for the parity check (default 1000)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_export(args) -> int:
+    from training.cli import need_torch
+
+    need_torch("export")
+    ck = Path(args.checkpoint)
+    if ck.is_dir():
+        ck = ck / "checkpoint.pt"
+    res = export(ck, args.out, parity_n=args.parity)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"wrote {res['model']} ({res['bytes']} bytes): {res['metadata']['encoder']}, {res['metadata']['profile']}, "
+              f"{res['metadata']['trained_steps']} steps")
+        print(f"parity over {res['parity_observations']} observations: max |onnxruntime - torch| = {res['max_abs_diff']:.2e} "
+              f"(limit {PARITY_TOL:g}), same action on {res['argmax_agreement']:.1%}")
+    sys.stdout.flush()
+    return 0
