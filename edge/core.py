@@ -246,7 +246,7 @@ class EdgeCore:
             # copy from the last lap a few decimetres off
             recent = m["last_seen_s"] >= (self.slam.t or 0.0) - self.cfg.recent_s
             view = PolicyView(pose, m["xy"][recent], m["colour"][recent], m["seen"][recent], self.speed,
-                              self.yaw_rate, self.steer_meas, self.slam.health.updates)
+                              self.yaw_rate, self.steer_meas, self.slam.health.updates, t)
             try:
                 decision = self.policy.decide(view)
                 self.count.policy_runs += 1

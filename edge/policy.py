@@ -4,7 +4,9 @@
   checks the model against what the car would feed it and refuses a mismatch with an error naming
   both sides: the input name, shape and dtype; the output shape (one Q-value per action); and the
   metadata `encoder` (id/version), `action_table` (JSON) and `profile`. It runs a warm-up inference
-  before it reports ready. A non-finite Q-value is a `PolicyFault`.
+  before it reports ready. A non-finite Q-value is a `PolicyFault`. A model whose metadata has
+  `decision_period_s` (the trainer's: each action held that long) holds each action that long on
+  the car too, so it drives at the rate it was trained at.
 - `PurePursuitPolicy`: pure pursuit on the SLAM map (edge/map_pursuit.py), the fallback and baseline.
 
 Both answer `decide(view) -> Decision` where `view` is a `PolicyView` (pose, map, motion).
@@ -45,6 +47,7 @@ class PolicyView:
     yaw_rate_radps: float
     steer_rad: float
     map_version: int | None = None  # changes whenever the map does (SLAM's update count)
+    t: float | None = None  # the core's clock (s); a model trained to hold its action uses it
 
 
 @dataclass
@@ -124,19 +127,36 @@ class OnnxPolicy:
         if not isinstance(outs[0].shape[-1], int) or outs[0].shape[-1] != len(self.table):
             raise PolicyError(f"model output shape {outs[0].shape}, the action table has {len(self.table)} actions")
         self.metadata = dict(meta)
+        try:
+            self.period = float(meta.get("decision_period_s", 0.0))
+        except ValueError:
+            raise PolicyError(f"model {path}: decision_period_s metadata {meta['decision_period_s']!r} is not a number") from None
+        if not (0.0 <= self.period <= 0.5):
+            raise PolicyError(f"model {path}: decision_period_s {self.period} is outside 0..0.5 s")
         self.q(np.zeros(self.encoder.shape, np.float32))  # warm-up before the car reports ready
+        self.reset()
+
+    def reset(self) -> None:
+        self._held: tuple[float, Decision] | None = None
 
     def q(self, obs: np.ndarray) -> np.ndarray:
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: obs[None, ...]})[0][0]
 
     def decide(self, v: PolicyView) -> Decision:
+        if self._held is not None and v.t is not None and self.period > 0.0:
+            t0, d = self._held
+            if 0.0 <= v.t - t0 < self.period - 1e-6:
+                return d
         obs = self.encoder.encode(v.pose, v.map_xy, v.map_colour, v.map_seen, v.speed_mps, v.yaw_rate_radps, v.steer_rad)
         q = self.q(obs)
         if not np.all(np.isfinite(q)):
             raise PolicyFault(f"model returned non-finite Q-values ({int((~np.isfinite(q)).sum())} of {len(q)})")
         k = int(np.argmax(q))
         steer, accel = self.table[k]
-        return Decision(steer, accel, k, {"q_max": round(float(q[k]), 4)})
+        d = Decision(steer, accel, k, {"q_max": round(float(q[k]), 4)})
+        if v.t is not None:
+            self._held = (v.t, d)
+        return d
 
 
 def load_policy(kind: str, profile, model: str | Path | None = None):

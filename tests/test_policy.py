@@ -82,3 +82,28 @@ def test_pure_pursuit_on_a_straight_map_drives_straight_and_accelerates(rc):
     d = PurePursuitPolicy(rc).decide(view(rc))
     assert abs(d.steer_rad) < 0.05
     assert d.accel_mps2 > 0
+
+
+def test_a_model_trained_to_hold_its_action_holds_it_on_the_car(tmp_path, rc):
+    """decision_period_s in the metadata: the car decides at the rate the model was trained at."""
+    import dataclasses
+
+    table = ActionTable.for_profile(rc)
+    d_in = 4 * 8 + 3
+    w = np.zeros((d_in, len(table)), np.float32)
+    w[d_in - 3, 3] = 10.0  # the speed input picks action 3 ...
+    b = np.zeros(len(table), np.float32)
+    b[5] = 5.0  # ... over action 5 once speed / v_max > 0.5
+    m = linear_q_model(tmp_path / "hold.onnx", rc, w=w, b=b, meta_over={"decision_period_s": "0.05"})
+    pol = OnnxPolicy(m, rc)
+    slow, fast = view(rc), dataclasses.replace(view(rc), speed_mps=0.9 * rc.max_speed_mps)
+    assert pol.decide(dataclasses.replace(slow, t=1.00)).action == 5
+    assert pol.decide(dataclasses.replace(fast, t=1.03)).action == 5, "held for the 50 ms period"
+    assert pol.decide(dataclasses.replace(fast, t=1.05)).action == 3, "a new decision once the period is up"
+    pol.reset()
+    assert pol.decide(dataclasses.replace(slow, t=1.06)).action == 5, "reset forgets the held action"
+    free = OnnxPolicy(linear_q_model(tmp_path / "free.onnx", rc, w=w, b=b), rc)  # no period: every call decides
+    assert free.decide(dataclasses.replace(slow, t=1.0)).action == 5
+    assert free.decide(dataclasses.replace(fast, t=1.001)).action == 3
+    with pytest.raises(PolicyError, match="decision_period_s"):
+        OnnxPolicy(linear_q_model(tmp_path / "bad.onnx", rc, meta_over={"decision_period_s": "soon"}), rc)

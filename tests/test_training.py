@@ -61,7 +61,7 @@ def test_reset_draws_a_new_training_track_and_seeds_replay():
 
 
 def test_progress_reward_pays_for_driving_and_punishes_leaving_the_track():
-    env = ConeRacerEnv({"tracks": "circle", "random_start": False})
+    env = ConeRacerEnv({"tracks": "circle", "random_start": False, "reward_scale": 1.0})
     env.reset(seed=0)
     gain = sum(env.step(env.expert_action())[1] for _ in range(40))
     assert gain > 5.0, f"driving along the circle must pay, got {gain}"
@@ -76,7 +76,7 @@ def test_progress_reward_pays_for_driving_and_punishes_leaving_the_track():
 
 
 def test_checkpoint_reward_is_the_seeds():
-    env = ConeRacerEnv({"tracks": "circle", "reward": "checkpoint", "random_start": False})
+    env = ConeRacerEnv({"tracks": "circle", "reward": "checkpoint", "random_start": False, "reward_scale": 1.0})
     env.reset(seed=0)
     n = env.n_checkpoints
     total, claimed = 0.0, 0
@@ -117,7 +117,7 @@ def test_seed_report_config_reproduces_the_seeds_setup():
     c = DqnConfig.load(config_path("seed-report"))
     assert c.hidden == [600] * 4 and c.optimizer == "sgd" and c.lr == 0.001 and c.buffer_size == 20000
     assert c.eps_decay_per_episode == 0.995 and c.target_sync_episodes == 10 and c.target_sync_steps == 0
-    assert c.env["reward"] == "checkpoint" and not c.double and not c.dueling and c.demo_steps == 0
+    assert c.env["reward"] == "checkpoint" and c.env["reward_scale"] == 1.0 and not c.double and not c.dueling and c.demo_steps == 0
 
 
 def test_bad_config_is_named():

@@ -18,6 +18,7 @@ Rewards (`reward`):
   `cone_penalty` per cone hit, minus a small cost per step.
 - `checkpoint` (the seed report's): (N - i) / dt for each checkpoint claimed, i the number already
   claimed, N their count; -100 and the end when the car leaves the track.
+Either is multiplied by `reward_scale` (0.1 by default, 1 in the seed-report config).
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ class EnvConfig:
     off_track_penalty: float = 20.0
     cone_penalty: float = 2.0
     step_cost: float = 0.01
+    reward_scale: float = 0.1  # every reward times this (Q-values near 1, which float32 parity needs)
     stall_s: float = 4.0
     start_speed_frac: float = 0.0  # start rolling at up to this fraction of the speed cap
     random_start: bool = True  # start anywhere on the lap (not only the start line)
@@ -247,6 +249,7 @@ class ConeRacerEnv(gym.Env):
                 reward -= self.cfg.off_track_penalty
         elif off:
             reward -= 100.0
+        reward *= self.cfg.reward_scale
         terminated = off or bool(r.dnf[0] and r.dnf_reason[0] in ("left the track", "wrong way"))
         truncated = not terminated and bool(w.done[0])
         info = {"progress_m": progress, "cones_hit": hits, "off_track": off, "lap": lap,
