@@ -75,7 +75,9 @@ class EdgeDaemon:
         if config.log_dir:
             meta = {"config": config.as_dict(), "profile": self.profile.name, **model_info(self.policy),
                     "seed": config.seed, "coneracer": __version__, "core": self.core.cfg.as_dict()}
-            self.log = DriveLog(config.log_dir, meta, segment_s=config.segment_s, name=log_name)
+            tr = self.profile.track
+            self.log = DriveLog(config.log_dir, meta, segment_s=config.segment_s, name=log_name,
+                                cone_size_m=(2.0 * tr.cone_radius_m, tr.cone_height_m))
         self.ready = False
         self.warm_up()
         self._open_zenoh()  # before run(): opening a session takes a while, the loop must not wait on it
@@ -155,10 +157,19 @@ class EdgeDaemon:
             except queue.Empty:
                 return
 
+    def _timed(self, what: str, fn, t: float, *args):
+        """Run one core step and log its compute time (`/loop/latency`, for the drive report)."""
+        t0 = time.perf_counter()
+        out = fn(t, *args)
+        if self.log:
+            self.log.write("/loop/latency", {"t": t, "what": what, "ms": round((time.perf_counter() - t0) * 1e3, 4)}, t)
+        return out
+
     def _handle(self, channel: str, payload: bytes) -> None:
         t = self._now()
         self._input(channel, {"t": t, "payload": payload.decode("utf-8", "replace")}, t)
-        self._emit(getattr(self.core, PAYLOAD_INPUTS[channel])(t, payload), t)
+        what = "detections" if channel == "/perception/cones" else channel.rsplit("/", 1)[-1]
+        self._emit(self._timed(what, getattr(self.core, PAYLOAD_INPUTS[channel]), t, payload), t)
 
     def _await_sensors(self, t: float, wait_s: float = 0.02) -> None:
         """Lock-step: the HIL publishes a period's camera frames and IMU sample (last) before it
@@ -179,7 +190,7 @@ class EdgeDaemon:
 
     def _tick(self, t: float) -> None:
         self._input("/loop/tick", {"t": t}, t)
-        self._emit(self.core.tick(t), t)
+        self._emit(self._timed("tick", self.core.tick, t), t)
 
     def run(self, duration_s: float | None = None, until=None) -> DaemonResult:
         """Loop until stopped (`stop()`, `until()` true, or `duration_s` of wall time)."""

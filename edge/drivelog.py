@@ -23,6 +23,8 @@ Channels (message encoding `json`, schema encoding `jsonschema`; `t` is the core
 | `/state/map` | output | `t`, `x`, `y`, `colour`, `seen` (1 Hz) |
 | `/state/health` | output | `t`, `ok`, `fault`, `as_state`, `laps`, counters (10 Hz) |
 | `/state/lap`, `/state/as`, `/health/*` | output | events |
+| `/loop/latency` | adapter | `t`, `what` (`tick`, `detections`, `imu`, `can`), `ms`: the core's compute time for that event |
+| `/foxglove/tf`, `/foxglove/pose`, `/foxglove/cones` | derived | Foxglove's FrameTransform, PoseInFrame, SceneUpdate (edge/foxglove.py) |
 
 Inputs are written before the core sees them, outputs right after, so the file's order is the
 order the core consumed and produced them: replay feeds the inputs back in that order.
@@ -36,6 +38,8 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
+from edge import foxglove
+
 INPUT_CHANNELS = ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop", "/loop/overrun", "/loop/tick")
 # the payload inputs (logged as received) and the core method each goes to
 PAYLOAD_INPUTS = {"/perception/cones": "on_detections", "/sensors/imu": "on_imu", "/control/estop": "on_estop"}
@@ -44,7 +48,7 @@ LOG_VERSION = 1
 
 class DriveLog:
     def __init__(self, log_dir: str | Path, meta: dict, segment_s: float = 60.0, flush_s: float = 1.0,
-                 name: str | None = None):
+                 name: str | None = None, cone_size_m: tuple[float, float] | None = (0.228, 0.325)):
         stamp = time.strftime("%Y%m%d-%H%M%S")
         self.dir = Path(log_dir) / (name or f"drive-{stamp}")
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -58,6 +62,7 @@ class DriveLog:
         self.records = 0
         self.paths: list[Path] = []
         self.closed = False  # the first segment opens with the first record (its time starts the clock)
+        self.cone_size = cone_size_m  # (diameter, height) for the Foxglove scene; None: no Foxglove channels
 
     def _open(self, t: float) -> None:
         self._close()
@@ -76,8 +81,12 @@ class DriveLog:
     def _channel(self, name: str) -> int:
         cid = self.channels.get(name)
         if cid is None:
-            sid = self.writer.register_schema(name=f"coneracer{name}", encoding="jsonschema",
-                                              data=json.dumps({"type": "object", "title": f"coneracer{name}"}).encode())
+            fox = foxglove.CHANNELS.get(name)
+            if fox is not None:
+                sid = self.writer.register_schema(name=fox, encoding="jsonschema", data=foxglove.schema_bytes(fox))
+            else:
+                sid = self.writer.register_schema(name=f"coneracer{name}", encoding="jsonschema",
+                                                  data=json.dumps({"type": "object", "title": f"coneracer{name}"}).encode())
             cid = self.writer.register_channel(topic=name, message_encoding="json", schema_id=sid)
             self.channels[name] = cid
         return cid
@@ -94,6 +103,10 @@ class DriveLog:
         if self.writer is None or t - self.seg_start_t >= self.segment_s:
             self._open(t)
         self._write(channel, doc, t)
+        if self.cone_size is not None and channel in ("/state/pose", "/state/map"):
+            derived = foxglove.from_pose(doc) if channel == "/state/pose" else foxglove.from_map(doc, *self.cone_size)
+            for ch, m in derived.items():
+                self._write(ch, m, t)
         if t - self.last_flush_t >= self.flush_s:
             self.writer.flush()
             self.last_flush_t = t

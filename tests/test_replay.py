@@ -84,3 +84,43 @@ def test_csv_export_has_every_detection_and_pose(drive, tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "pose.csv")))
     assert len(rows) == res["poses"] > 50 and res["detections"] > 1000
     assert {"t", "x", "y", "yaw", "speed_mps"} <= set(rows[0])
+
+
+def test_report_draws_the_drive_from_its_log(drive, tmp_path):
+    import json
+
+    from hil.report import report
+
+    s = report(drive, tmp_path / "rep")
+    for name in ("trajectory.png", "timeseries.png", "laps.png", "latency.png", "report.json", "index.html"):
+        f = tmp_path / "rep" / name
+        assert f.is_file() and f.stat().st_size > 500, name
+    recs = replay.__globals__["read_log"](drive).records
+    assert s["laps"] == sum(r.channel == "/state/lap" for r in recs)
+    assert [st for _, st in s["as_states"]][:1] and "AS_DRIVING" in [st for _, st in s["as_states"]]
+    assert s["latency"]["tick"]["n"] > 100 and s["latency"]["detections"]["p50_ms"] > 0
+    page = (tmp_path / "rep" / "index.html").read_text()
+    assert all(f"src='{n}'" in page for n in s["figures"])
+    assert json.loads((tmp_path / "rep" / "report.json").read_text())["duration_s"] == s["duration_s"]
+
+
+def test_the_log_carries_foxglove_schemas_for_a_3d_view(drive):
+    import json
+
+    from mcap.reader import make_reader
+
+    seg = sorted(Path(drive).glob("seg-*.mcap"))[0]
+    with open(seg, "rb") as f:
+        reader = make_reader(f)
+        schemas = {ch.topic: reader.get_summary().schemas[ch.schema_id].name for ch in reader.get_summary().channels.values()}
+        assert schemas["/foxglove/tf"] == "foxglove.FrameTransform"
+        assert schemas["/foxglove/pose"] == "foxglove.PoseInFrame"
+        assert schemas["/foxglove/cones"] == "foxglove.SceneUpdate"
+        last = {}
+        for _, ch, msg in reader.iter_messages(topics=["/state/map", "/foxglove/cones", "/state/pose", "/foxglove/tf"]):
+            last[ch.topic] = json.loads(msg.data)
+    tf, pose = last["/foxglove/tf"], last["/state/pose"]
+    assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("map", "base_link")
+    assert tf["translation"]["x"] == pose["x"] and abs(tf["rotation"]["z"] ** 2 + tf["rotation"]["w"] ** 2 - 1) < 1e-9
+    (entity,) = last["/foxglove/cones"]["entities"]
+    assert len(entity["cylinders"]) == len(last["/state/map"]["x"]) > 50
