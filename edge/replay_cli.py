@@ -17,6 +17,13 @@ def register_replay(sub) -> None:
     p.add_argument("--config", metavar="TOML", help="core parameters to change, e.g. recent_s = 2.0 (A/B)")
     p.add_argument("--export-can", metavar="FILE", help="write every CAN frame instead: .log (candump), .asc (Vector), .blf, .csv")
     p.add_argument("--export-csv", metavar="DIR", help="write detections.csv and pose.csv instead")
+    p.add_argument("--to-bus", metavar="SPEC", help="re-inject the logged inputs instead: VCU2AI frames onto this CAN bus "
+                                                    "(socketcan:vcan0, virtual:NAME), detections/IMU/e-stop over zenoh")
+    p.add_argument("--realtime", action="store_true", help="with --to-bus: at the logged timing (else as fast as possible)")
+    p.add_argument("--speed", type=float, default=1.0, help="with --realtime: time factor (2 = twice as fast)")
+    p.add_argument("--car", default="sim", help="with --to-bus: zenoh keys car/<car>/... (default sim)")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="EP", help="with --to-bus: e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="EP", help="with --to-bus: e.g. tcp/127.0.0.1:7447")
     p.set_defaults(func=cmd_replay)
 
 
@@ -24,6 +31,19 @@ def cmd_replay(args) -> int:
     from edge.errors import ConeracerError
     from edge.replay import replay
 
+    if args.to_bus:
+        from edge.reinject import reinject
+
+        res = reinject(args.log, args.to_bus, realtime=args.realtime, speed=args.speed, car=args.car,
+                       zenoh_listen=args.zenoh_listen, zenoh_connect=args.zenoh_connect)
+        if args.json:
+            print(json.dumps(res))
+        else:
+            print(f"re-injected {res['can_frames']} CAN frames onto {res['bus']} and {res['zenoh_messages']} zenoh messages "
+                  f"({res['log_span_s']} s of drive in {res['wall_s']} s)"
+                  + (f"; {res['zenoh_skipped']} detection/IMU payloads not sent (no --zenoh-listen/--zenoh-connect)"
+                     if res["zenoh_skipped"] else ""))
+        return 0
     if args.export_can or args.export_csv:
         from edge.export import export_can, export_csv
 

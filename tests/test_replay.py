@@ -124,3 +124,52 @@ def test_the_log_carries_foxglove_schemas_for_a_3d_view(drive):
     assert tf["translation"]["x"] == pose["x"] and abs(tf["rotation"]["z"] ** 2 + tf["rotation"]["w"] ** 2 - 1) < 1e-9
     (entity,) = last["/foxglove/cones"]["entities"]
     assert len(entity["cylinders"]) == len(last["/state/map"]["x"]) > 50
+
+
+def test_to_bus_reinjects_the_logged_inputs_with_their_timing(drive):
+    """The logged VCU2AI frames onto a CAN bus and the detections and IMU over zenoh, in real time."""
+    import queue
+    import socket
+    import time
+
+    import can
+    import zenoh
+
+    from edge.reinject import reinject
+    from edge.zenoh_io import Keys, make_config
+
+    recs = replay.__globals__["read_log"](drive).records
+    s0 = next(r.doc["t"] for r in recs if r.channel in ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop"))
+    window = [r for r in recs if r.channel in ("/can/rx", "/perception/cones", "/sensors/imu") and s0 + 5.0 <= r.doc["t"] < s0 + 7.0]
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    got = queue.Queue()
+    sub_sess = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    keys = Keys("bench")
+    subs = [sub_sess.declare_subscriber(k, lambda s: got.put((str(s.key_expr), bytes(s.payload.to_bytes()), time.perf_counter())))
+            for k in (keys.cones, keys.imu)]
+    rx = can.Bus(interface="virtual", channel="reinject-test", receive_own_messages=False)
+    try:
+        time.sleep(0.5)
+        res = reinject(drive, "virtual:reinject-test", realtime=True, car="bench", zenoh_connect=[f"tcp/127.0.0.1:{port}"],
+                       start_s=5.0, duration_s=2.0)
+        frames = []
+        while (m := rx.recv(timeout=0.2)) is not None:
+            frames.append(m)
+    finally:
+        rx.shutdown()
+        for sb in subs:
+            sb.undeclare()
+        sub_sess.close()
+    want_can = [r.doc for r in window if r.channel == "/can/rx"]
+    assert res["can_frames"] == len(want_can) == len(frames) > 1000
+    assert [(m.arbitration_id, m.data.hex()) for m in frames[:50]] == [(d["id"], d["data"]) for d in want_can[:50]]
+    assert 1.9 <= res["wall_s"] <= 3.0, "2 s of drive take about 2 s in real time"
+    time.sleep(0.3)
+    n_z = got.qsize()
+    want_z = [r for r in window if r.channel != "/can/rx"]
+    assert res["zenoh_messages"] == len(want_z) and n_z >= 0.95 * len(want_z)
+    first = got.get()
+    sent = next(r for r in want_z if (keys.cones if r.channel == "/perception/cones" else keys.imu) == first[0])
+    assert first[1] == sent.doc["payload"].encode()
