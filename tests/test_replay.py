@@ -173,3 +173,28 @@ def test_to_bus_reinjects_the_logged_inputs_with_their_timing(drive):
     first = got.get()
     sent = next(r for r in want_z if (keys.cones if r.channel == "/perception/cones" else keys.imu) == first[0])
     assert first[1] == sent.doc["payload"].encode()
+
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def test_the_committed_drive_replays_exactly_and_a_change_is_caught():
+    """tests/data/drive-rc-fsg: a full lap recorded by the demo (re-record: tests/data/record_drive.py)."""
+    import json
+    import sys
+
+    sys.path.insert(0, str(DATA))
+    from record_drive import build_id
+
+    log = DATA / "drive-rc-fsg"
+    assert sum(p.stat().st_size for p in log.iterdir()) < 2_000_000
+    recorded = json.loads((DATA / "recorded_on.json").read_text())
+    here = build_id()
+    if recorded != here:
+        diff = {k: (recorded.get(k), here[k]) for k in here if recorded.get(k) != here[k]}
+        pytest.skip(f"exact replay is promised on the build that recorded the drive; this one differs: {str(diff)[:300]}")
+    rep = replay(log)
+    assert rep.mismatches == 0, f"the core's behaviour changed (re-record if deliberate): {rep.first_mismatch}"
+    assert rep.inputs > 20_000 and rep.outputs_compared > 15_000
+    changed = replay(log, overrides={"model": None, "core": {"recent_s": 0.5}})
+    assert changed.mismatches > 0 and changed.first_mismatch["t"] > 5.0
