@@ -1,14 +1,18 @@
 """Observation encoders: the SLAM map and the car's motion as the Q-network's input.
 
-Versioned; the id and version travel in the ONNX metadata (`encoder`, e.g. `boundary/1`) and the
+Versioned; the id and version travel in the ONNX metadata (`encoder`, e.g. `boundary/2`) and the
 car refuses a model trained on another encoding. Both take the same inputs: the SLAM pose, the
 most likely particle's map (positions, colours, sighting counts), speed, yaw rate and the measured
 steering angle, and the profile (for scale and limits).
 
-- `boundary/1` (the seed report's own future-work idea): the left (blue) and right (yellow) track
+- `boundary/2` (the seed report's own future-work idea): the left (blue) and right (yellow) track
   boundaries ahead, each ordered from the car and resampled to K points at a fixed spacing, in the
   car frame, divided by the horizon; then speed / v_max, yaw rate / 2 rad/s, steer / steer_max.
   Shape (4K + 3,), float32. A boundary that is mapped for less than K points repeats its last one.
+  Each side is ordered on its own cones (`order_boundary`): from the one nearest the car (one just
+  behind it allowed), then cone to cone along the boundary, each step at most ~1.2 rad off the last,
+  so the inner boundary of a hairpin stays one boundary. (Version 1 chained from a fixed point
+  beside the car within a cone of its heading and lost a side whenever the car was turning hard.)
 - `bitmap/1` (the seed's input, at a size a small network can use): an egocentric raster, the car
   at the bottom centre facing up, 0.5 m cells at full scale; blue cones 1, yellow 2, car 3.
   Shape (1, H, W), float32.
@@ -20,8 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import math
+
 from edge.detections import COLOUR_CODE
-from edge.map_pursuit import chain
 from edge.polyline import to_car_frame
 
 BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
@@ -38,6 +43,36 @@ def _resample(path: np.ndarray, k: int, ds: float) -> np.ndarray:
     return np.column_stack([np.interp(s, cum, path[:, 0]), np.interp(s, cum, path[:, 1])])
 
 
+def order_boundary(pts: np.ndarray, scale: float, max_turn_rad: float = 1.2) -> np.ndarray:
+    """One side's cones (car frame) ordered along the boundary, starting near the car."""
+    if len(pts) == 0:
+        return pts
+    step_max = 6.0 * scale
+    # the first: the nearest, with cones behind the car counted farther than they are
+    k0 = int(np.argmin(np.hypot(pts[:, 0], pts[:, 1]) + 3.0 * np.maximum(-pts[:, 0], 0.0)))
+    path = [pts[k0]]
+    used = np.zeros(len(pts), bool)
+    used[k0] = True
+    heading = np.array([1.0, 0.0])  # the first step is judged against the car's heading
+    first = True
+    while len(path) < 200:
+        cur = path[-1]
+        d = pts - cur
+        dist = np.hypot(d[:, 0], d[:, 1])
+        cosang = (d @ heading) / np.maximum(dist, 1e-9)
+        lim = math.cos(1.6 if first else max_turn_rad)
+        ok = ~used & (dist < step_max) & (dist > 1e-6) & (cosang > lim)
+        if not ok.any():
+            break
+        k = int(np.argmin(np.where(ok, dist * (2.0 - cosang), np.inf)))
+        new_heading = d[k] / dist[k]
+        used |= ~used & (dist < dist[k]) & (((pts - pts[k]) @ new_heading) < 0)  # passed by
+        used[k] = True
+        heading, first = new_heading, False
+        path.append(pts[k])
+    return np.array(path)
+
+
 @dataclass(frozen=True)
 class BoundaryEncoder:
     scale: float
@@ -48,7 +83,7 @@ class BoundaryEncoder:
     horizon_m: float = 20.0  # at full scale
     min_seen: int = 2
     id: str = "boundary"
-    version: int = 1
+    version: int = 2
 
     @classmethod
     def for_profile(cls, profile, **kw) -> "BoundaryEncoder":
@@ -71,10 +106,10 @@ class BoundaryEncoder:
             keep &= np.asarray(seen) >= self.min_seen
         out = []
         w = 1.5 * self.scale
-        for code, start in ((BLUE, (0.0, w)), (YELLOW, (0.0, -w))):
+        for code, default in ((BLUE, (0.0, w)), (YELLOW, (0.0, -w))):
             pts = local[keep & (colour == code)]
-            side = chain(pts, np.array(start), self.scale) if len(pts) else np.array([start], float)
-            out.append(_resample(side[1:] if len(side) > 1 else side, self.k, self.spacing_m * self.scale) / h)
+            side = order_boundary(pts, self.scale) if len(pts) else np.array([default], float)
+            out.append(_resample(side, self.k, self.spacing_m * self.scale) / h)
         v = np.concatenate([out[0].ravel(), out[1].ravel(),
                             [speed_mps / self.v_max, yaw_rate_radps / 2.0, steer_rad / self.steer_max]])
         return np.clip(v, -5.0, 5.0).astype(np.float32)
@@ -123,7 +158,7 @@ ENCODERS = {"boundary": BoundaryEncoder, "bitmap": BitmapEncoder}
 
 
 def make_encoder(name: str, profile):
-    """`boundary`, `boundary/1`, `bitmap` or `bitmap/1` for this profile."""
+    """`boundary`, `boundary/2`, `bitmap` or `bitmap/1` for this profile."""
     from edge.errors import ConeracerError
 
     ident, _, ver = name.partition("/")

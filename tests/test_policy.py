@@ -38,7 +38,7 @@ def test_a_fitting_model_loads_and_picks_from_the_action_table(tmp_path, rc):
 
 @pytest.mark.parametrize("over, needle", [
     ({"profile": "ads-dv"}, "trained for profile ads-dv, the car runs rc-1-10"),
-    ({"encoder": "boundary/9"}, "model expects encoder boundary/9, this car gives boundary/1"),
+    ({"encoder": "boundary/9"}, "model expects encoder boundary/9, this car gives boundary/2"),
     ({"encoder": "bitmap/1"}, "model input shape"),
     ({"encoder": None}, "metadata has no 'encoder'"),
     ({"action_table": '{"profile": "rc-1-10", "steer_rad": [0.0], "accel_mps2": [1.0]}'}, "action table of 1 actions"),

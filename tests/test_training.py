@@ -195,7 +195,7 @@ def test_export_parity_and_metadata(exported, rc):
     d, res = exported
     assert res["parity_observations"] == 1000 and res["max_abs_diff"] <= 1e-5
     meta = res["metadata"]
-    assert meta["encoder"] == "boundary/1" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
+    assert meta["encoder"] == "boundary/2" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
     pol = OnnxPolicy(d / "model.onnx", rc)
     assert pol.metadata["trained_steps"] == "300" and pol.metadata["action_table"] == pol.table.to_json()
 
@@ -213,9 +213,9 @@ def test_the_car_refuses_an_exported_model_with_another_encoder(exported, rc):
         OnnxPolicy(d / "wrong.onnx", rc)
     for p in m.metadata_props:
         if p.key == "encoder":
-            p.value = "boundary/2"
+            p.value = "boundary/1"  # the old ordering: same shape, different meaning
     onnx.save(m, str(d / "wrong2.onnx"))
-    with pytest.raises(PolicyError, match="boundary/2"):
+    with pytest.raises(PolicyError, match="expects encoder boundary/1, this car gives boundary/2"):
         OnnxPolicy(d / "wrong2.onnx", rc)
 
 
