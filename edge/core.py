@@ -33,6 +33,7 @@ from edge.can.codec import Codec
 from edge.detections import COLOUR_CODE, PayloadError
 from edge.detections import decode as decode_detections
 from edge.fastslam import FastSlam, SlamConfig
+from edge.imu import GyroBias
 from edge.imu import decode as decode_imu
 from edge.laps import LapCounter
 from edge.longitudinal import accel_to_request
@@ -41,6 +42,8 @@ from edge.stereo import StereoTriangulator
 from edge.supervisor import Supervisor, SupervisorConfig
 from edge.zenoh_io import decode_estop
 from edge.errors import ConeracerError
+
+STANDSTILL_RPM = 10.0  # the VCU's own standstill threshold (ADS-DV)
 
 ORANGE = COLOUR_CODE["orange"]
 
@@ -104,6 +107,7 @@ class EdgeCore:
         self.steer_meas = 0.0
         self.imu: tuple[float, float] | None = None  # (receive t, yaw rate)
         self.imu_stamp = -math.inf  # capture stamp of the latest IMU sample
+        self.gyro = GyroBias()  # the gyro's bias, learnt at standstill (AS_READY, stops)
         self.last_detection_t: float | None = None
         self.last_vcu_t: float | None = None
         self.next_telemetry_t = 0.0
@@ -135,7 +139,11 @@ class EdgeCore:
         rpm = 0.5 * (float(v["rl_wheel_speed_rpm"]) + float(v["rr_wheel_speed_rpm"]))
         speed = rpm * 2.0 * math.pi / 60.0 * veh.wheel_radius_m
         if self.imu is not None and t - self.imu[0] <= self.cfg.imu_stale_s + 1e-9:
-            w = self.imu[1]
+            # standing: not yet (or no longer) driving, and every wheel below the VCU's 10 rpm
+            still = self.ai.as_state != AS_DRIVING and max(float(v[k]) for k in (
+                "fl_wheel_speed_rpm", "fr_wheel_speed_rpm", "rl_wheel_speed_rpm", "rr_wheel_speed_rpm")) < STANDSTILL_RPM
+            self.gyro.update(self.imu[1], standstill=still)
+            w = self.gyro.correct(self.imu[1])
         else:
             w = speed * math.tan(self.steer_meas) / veh.wheelbase_m
         beta = math.atan(veh.cg_to_rear_m / veh.wheelbase_m * math.tan(self.steer_meas))

@@ -48,3 +48,35 @@ def decode(payload: bytes) -> ImuSample:
             raise PayloadError(f"imu: {k} must be a finite number (got {v!r})")
         vals.append(float(v))
     return ImuSample(*vals)
+
+
+class GyroBias:
+    """The yaw-rate gyro's zero-rate bias, learnt whenever the car stands still.
+
+    A MEMS gyro reads a small constant rate at rest (the profiles' `yaw_rate_bias_radps`, drawn per
+    car in the HIL); integrated over a lap it bends the whole map. While the wheels report no motion
+    the true yaw rate is zero, so the mean reading is the bias: `update(rate, standstill)` averages
+    the standstill readings (the latest `window` of them), `correct(rate)` subtracts the estimate
+    once `min_samples` are in (before that it returns the reading unchanged). An FS car waits in
+    AS_READY for at least 5 s before it may drive: about 500 samples at 100 Hz.
+    """
+
+    def __init__(self, min_samples: int = 50, window: int = 3000):
+        self.min_samples, self.window = min_samples, window
+        self.samples: list[float] = []
+        self.total = 0.0
+
+    def update(self, yaw_rate_radps: float, standstill: bool) -> None:
+        if not standstill or not math.isfinite(yaw_rate_radps):
+            return
+        self.samples.append(yaw_rate_radps)
+        self.total += yaw_rate_radps
+        if len(self.samples) > self.window:
+            self.total -= self.samples.pop(0)
+
+    @property
+    def bias(self) -> float:
+        return self.total / len(self.samples) if len(self.samples) >= self.min_samples else 0.0
+
+    def correct(self, yaw_rate_radps: float) -> float:
+        return yaw_rate_radps - self.bias

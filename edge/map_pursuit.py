@@ -136,6 +136,10 @@ def chain(points: np.ndarray, start: np.ndarray, scale: float, max_turn_rad: flo
     return np.array(path)
 
 
+def _length(path: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0
+
+
 class MapPursuit:
     """`command(pose, speed, map_xy, map_colour, map_seen)` -> (steer_rad, accel_mps2, info)."""
 
@@ -144,6 +148,16 @@ class MapPursuit:
         self.last_path = np.zeros((0, 2))
         self.map_version: int | None = None
         self.points = 0
+        self.kept = 0  # rebuilds that kept the previous, longer path
+        self.last_steer = 0.0
+
+    def _ahead(self, pose: np.ndarray, rear: np.ndarray) -> np.ndarray:
+        """The kept path (map frame) in the car frame from the rear axle on."""
+        if len(self.last_path) < 2:
+            return rear[None, :]
+        path = to_car_frame(pose, self.last_path)
+        ahead = np.flatnonzero(path[:, 0] > rear[0])
+        return np.vstack([rear, path[ahead[0]:]]) if len(ahead) else rear[None, :]
 
     def command(self, pose: np.ndarray, speed: float, xy: np.ndarray, colour: np.ndarray,
                 seen: np.ndarray | None = None, map_version: int | None = None) -> tuple[float, float, dict]:
@@ -151,6 +165,7 @@ class MapPursuit:
         last one (kept in the map frame) is followed from the current pose."""
         pp = self.p.pursuit
         rear = np.array([-pp.cg_to_rear_m, 0.0])
+        kept = self._ahead(pose, rear)
         if map_version is None or map_version != self.map_version or len(self.last_path) < 2:
             local = to_car_frame(pose, xy)
             keep = np.linalg.norm(local, axis=1) < self.p.horizon_m
@@ -160,19 +175,22 @@ class MapPursuit:
             pts, lr = centre_points(local, col, self.p.scale)
             cones = local[(col == BLUE) | (col == YELLOW)]
             path = chain(pts, rear, self.p.scale, cones=cones, lr=lr) if len(pts) else rear[None, :]
-            self.last_path = to_map_frame(pose, path)
             self.map_version = map_version
             self.points = len(pts)
+            # a chain that breaks off early (a cone pairing the planner cannot place this frame)
+            # does not replace a longer path it had a moment ago: that one is followed on
+            if _length(path) < 0.5 * _length(kept) and _length(kept) > self.p.stop_margin_m:
+                path = kept
+                self.kept += 1
+            else:
+                self.last_path = to_map_frame(pose, path)
         else:
-            # follow the kept path from where the car is now: drop what is behind the rear axle
-            path = to_car_frame(pose, self.last_path)
-            ahead = np.flatnonzero(path[:, 0] > rear[0])
-            path = np.vstack([rear, path[ahead[0]:]]) if len(ahead) else rear[None, :]
+            path = kept  # follow the kept path from where the car is now
         seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
         length = float(seg.sum())
         ld = pp.lookahead_min_m + pp.lookahead_gain_s * max(speed, 0.0)
-        if len(path) < 2:
-            return 0.0, -pp.a_brake_mps2, {"path_m": 0.0, "points": self.points, "v_ref": 0.0}
+        if len(path) < 2:  # nothing to follow: brake, steering held
+            return self.last_steer, -pp.a_brake_mps2, {"path_m": 0.0, "points": self.points, "v_ref": 0.0}
         cum = np.concatenate([[0.0], np.cumsum(seg)])
         target = np.array([np.interp(min(ld, length), cum, path[:, 0]), np.interp(min(ld, length), cum, path[:, 1])])
         dx, dy = target - rear
@@ -193,4 +211,5 @@ class MapPursuit:
         v_ref = min(v_ref, math.sqrt(2.0 * pp.a_brake_mps2 * max(length - self.p.stop_margin_m, 0.0)))
         accel = pp.speed_gain * (v_ref - speed)
         accel = max(-pp.a_brake_mps2 * 1.5, min(pp.a_accel_mps2, accel))
+        self.last_steer = steer
         return steer, accel, {"path_m": round(length, 3), "points": int(self.points), "v_ref": round(v_ref, 3)}

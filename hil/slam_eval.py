@@ -1,8 +1,10 @@
 """SLAM against the truth: drive with ground-truth pure pursuit, run the car's FastSLAM on the
 simulated sensors, and measure pose and map errors (what `coneracer slam eval` prints).
 
-Odometry for SLAM: speed from the rear (unsteered) wheels' rpm, yaw rate from the IMU (or
-v tan(steer) / L without one). Camera frames arrive after their latency; SLAM is advanced through
+Odometry for SLAM: speed from the rear (unsteered) wheels' rpm, yaw rate from the IMU less its
+bias (learnt while the car stands for `standstill_s` at the start, as an FS car waits in
+AS_READY; edge.imu.GyroBias, the car's own), or v tan(steer) / L without an IMU. Errors are
+measured from the moment the car moves. Camera frames arrive after their latency; SLAM is advanced through
 the odometry up to each frame's capture stamp before the frame is applied, so the filter never
 mixes a late frame with a newer pose. Dead reckoning integrates the same odometry alone.
 """
@@ -15,6 +17,7 @@ import time
 import numpy as np
 
 from edge.fastslam import FastSlam, SlamConfig
+from edge.imu import GyroBias
 from edge.profile import Profile
 from edge.stereo import StereoTriangulator
 from hil.sim import TruthDriver
@@ -23,13 +26,17 @@ from hil.vehicle import Command
 from hil.world import World
 
 
-def odometry(profile: Profile, wheels: dict) -> tuple[float, float, float]:
+def odometry(profile: Profile, wheels: dict, gyro: GyroBias | None = None,
+             standstill: bool = False) -> tuple[float, float, float]:
     """(speed, yaw rate, side slip) from the wheel sensors, the IMU and the measured steering."""
     veh = profile.vehicle
     v = float(np.mean(wheels["wheel_rpm"][0, 2:])) * 2 * math.pi / 60.0 * veh.wheel_radius_m
     steer = float(wheels["steer_rad"][0])
     if "yaw_rate_radps" in wheels:
         w = float(wheels["yaw_rate_radps"][0])
+        if gyro is not None:
+            gyro.update(w, standstill)
+            w = gyro.correct(w)
     else:
         w = v * math.tan(steer) / veh.wheelbase_m
     beta = math.atan(veh.cg_to_rear_m / veh.wheelbase_m * math.tan(steer))
@@ -37,7 +44,7 @@ def odometry(profile: Profile, wheels: dict) -> tuple[float, float, float]:
 
 
 def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, particles: int = 100,
-                  record: bool = True) -> dict:
+                  record: bool = True, standstill_s: float = 5.0) -> dict:
     world = World(track, profile, laps=laps, seed=seed, stereo=True)
     driver = TruthDriver(track, profile)
     start = world.state.pose()[0].copy()
@@ -54,21 +61,30 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
     slam_path, dr_path, true_path = [], [], []
     wall = time.perf_counter()
     slam_wall = 0.0
+    gyro = GyroBias()
+    world.race.stall_s += standstill_s
+    if world.race.max_time_s is not None:
+        world.race.max_time_s += standstill_s
     while not world.done[0]:
         st = world.state
-        steer, accel = driver(st.pose()[0], float(st.vx[0]))
-        torque, brake = world.vehicle.accel_to_command(np.array([accel]), st.vx)
+        still = world.t < standstill_s
+        if still:  # AS_READY: brakes on, the car sees the cones and learns its gyro's bias
+            steer, torque, brake = 0.0, np.zeros(1), np.ones(1)
+        else:
+            steer, accel = driver(st.pose()[0], float(st.vx[0]))
+            torque, brake = world.vehicle.accel_to_command(np.array([accel]), st.vx)
         out = world.step(Command(steer_rad=steer, torque_nm=torque, brake=brake))
         k = world.steps
         truth[k] = world.state.pose()[0].copy()
-        v, w, beta = odometry(profile, out.wheels)
+        v, w, beta = odometry(profile, out.wheels, gyro, standstill=still)
         odo.append((out.t, v, w, beta))
         # dead reckoning with the same odometry
         dr[0] += v * world.dt * math.cos(dr[2] + 0.5 * w * world.dt + beta)
         dr[1] += v * world.dt * math.sin(dr[2] + 0.5 * w * world.dt + beta)
         dr[2] += w * world.dt
         true_now = truth[k]
-        dr_err.append(math.hypot(dr[0] - true_now[0], dr[1] - true_now[1]))
+        if not still:
+            dr_err.append(math.hypot(dr[0] - true_now[0], dr[1] - true_now[1]))
         dr_hist[k] = dr.copy()
         for _, frame in out.detections:
             t0 = time.perf_counter()
@@ -78,6 +94,8 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
             obs = tri.observe(frame)
             slam.update(obs.xy, obs.cov, obs.colour, t=frame.stamp_s)
             slam_wall += time.perf_counter() - t0
+            if frame.stamp_s < standstill_s:
+                continue  # errors count from the moment the car moves
             est, _ = slam.estimate()
             ks = int(round(frame.stamp_s / world.dt))
             tp = truth[ks]
@@ -136,6 +154,7 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
         "slam_ms_per_frame": round(1e3 * slam_wall / max(len(errs), 1), 3),
         "wall_s": round(wall, 2),
         "health": slam.health.as_dict(),
+        "gyro_bias_radps": round(gyro.bias, 6), "gyro_bias_true_radps": round(float(world.wheels.bias[0]), 6),
     }
     if record:
         res["_paths"] = {"slam": np.array(slam_path), "truth": np.array(true_path), "dead_reckoning": np.array(dr_path),
