@@ -53,7 +53,7 @@ def test_a_mismatched_model_is_refused_naming_both_sides(tmp_path, rc, over, nee
 def test_wrong_shapes_and_names_are_refused(tmp_path, rc):
     with pytest.raises(PolicyError, match="model input shape"):
         OnnxPolicy(linear_q_model(tmp_path / "a.onnx", rc, in_shape=(20,)), rc)
-    with pytest.raises(PolicyError, match="the action table has 45 actions"):
+    with pytest.raises(PolicyError, match="the action table has 105 actions"):
         OnnxPolicy(linear_q_model(tmp_path / "b.onnx", rc, n_actions=9), rc)
     with pytest.raises(PolicyError, match="one input 'obs'"):
         OnnxPolicy(linear_q_model(tmp_path / "c.onnx", rc, input_name="x"), rc)
@@ -71,7 +71,7 @@ def test_a_corrupt_or_missing_file_is_a_clear_error(tmp_path, rc):
 
 
 def test_a_nan_q_value_is_a_policy_fault(tmp_path, rc):
-    b = np.zeros(45, np.float32)
+    b = np.zeros(len(ActionTable.for_profile(rc)), np.float32)
     b[3] = np.nan
     pol = OnnxPolicy(linear_q_model(tmp_path / "nan.onnx", rc, b=b), rc)
     with pytest.raises(PolicyFault, match="non-finite"):

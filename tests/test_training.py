@@ -29,7 +29,7 @@ def test_env_passes_gymnasiums_checker(encoder):
     check_env(env, skip_render_check=True)
     obs, info = env.reset(seed=3)
     assert obs.shape == env.encoder.shape and env.observation_space.contains(obs)
-    assert env.action_space.n == len(env.table) == 45
+    assert env.action_space.n == len(env.table) == 105
 
 
 def test_registered_id_and_vector_env_step_many_tracks():

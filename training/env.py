@@ -14,8 +14,8 @@ uses (training seeds start at TRAIN_SEED_BASE).
 
 Rewards (`reward`):
 - `progress` (default): progress along the centreline in full-scale metres per step, minus
-  `off_track_penalty` (and the episode ends) when any wheel leaves the track, minus
-  `cone_penalty` per cone hit, minus a small cost per step.
+  `off_track_penalty` (and the episode ends) when any wheel leaves the track or the car makes no
+  progress for `stall_s`, minus `cone_penalty` per cone hit, minus a small cost per step.
 - `checkpoint` (the seed report's): (N - i) / dt for each checkpoint claimed, i the number already
   claimed, N their count; -100 and the end when the car leaves the track.
 Either is multiplied by `reward_scale` (0.1 by default, 1 in the seed-report config).
@@ -250,7 +250,10 @@ class ConeRacerEnv(gym.Env):
         elif off:
             reward -= 100.0
         reward *= self.cfg.reward_scale
-        terminated = off or bool(r.dnf[0] and r.dnf_reason[0] in ("left the track", "wrong way"))
+        stalled = bool(r.dnf[0] and r.dnf_reason[0] == "no progress")
+        if stalled and self.cfg.reward == "progress":
+            reward -= self.cfg.off_track_penalty * self.cfg.reward_scale  # stopping out there is no way out
+        terminated = off or stalled or bool(r.dnf[0] and r.dnf_reason[0] in ("left the track", "wrong way"))
         truncated = not terminated and bool(w.done[0])
         info = {"progress_m": progress, "cones_hit": hits, "off_track": off, "lap": lap,
                 "laps": int(r.laps[0]), "checkpoints": cps}
