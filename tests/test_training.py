@@ -80,11 +80,14 @@ def test_checkpoint_reward_is_the_seeds():
     env.reset(seed=0)
     n = env.n_checkpoints
     total, claimed = 0.0, 0
+    last = 0.0
     for _ in range(200):
         _, r, term, trunc, info = env.step(env.expert_action())
         if info["checkpoints"]:
-            assert r == pytest.approx(sum((n - (claimed + j)) / env.period for j in range(info["checkpoints"])))
+            dt = max(env.t - last, env.period)  # time since the last claim
+            assert r == pytest.approx(sum((n - (claimed + j)) / dt for j in range(info["checkpoints"])))
             claimed += info["checkpoints"]
+            last = env.t
         total += r
         if term or trunc:
             break

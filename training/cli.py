@@ -34,6 +34,31 @@ def config_path(name_or_path: str) -> Path:
     raise ConeracerError(f"training config {name_or_path!r}: no such file, and not one of the shipped {names}")
 
 
+def apply_overrides(cfg, items: list[str]):
+    """`KEY=VALUE` pairs (VALUE in TOML syntax; a bare word is taken as a string) onto a config."""
+    import tomllib
+
+    from training.dqn import DqnConfig
+
+    d = cfg.as_dict()
+    for item in items:
+        key, eq, raw = item.partition("=")
+        if not eq or not key:
+            raise ConeracerError(f"--set {item!r}: use KEY=VALUE, e.g. env.encoder=bitmap")
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        *path, last = key.split(".")
+        node = d
+        for part in path:
+            if not isinstance(node.get(part), dict):
+                node[part] = {}
+            node = node[part]
+        node[last] = value
+    return DqnConfig.from_dict(d, "--set")
+
+
 def register_train(sub) -> None:
     p = sub.add_parser("train", help="train the Q-network (DQN) in the simulated world",
                        description="DQN on generated tracks with the car's own encoder and action table; "
@@ -43,6 +68,8 @@ def register_train(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     p.add_argument("--steps", type=int, default=None, help="override total_steps")
     p.add_argument("--seed", type=int, default=None, help="override seed")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value (TOML syntax; a bare word is a string), e.g. --set env.encoder=bitmap --set lr=0.001")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when torch sees a GPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (CI logs)")
     p.set_defaults(func=cmd_train)
@@ -54,6 +81,8 @@ def cmd_train(args) -> int:
     from training.train import Trainer
 
     cfg = DqnConfig.load(config_path(args.config))
+    if args.set:
+        cfg = apply_overrides(cfg, args.set)
     if args.steps is not None:
         cfg.total_steps = args.steps
     if args.seed is not None:

@@ -17,7 +17,8 @@ Rewards (`reward`):
   `off_track_penalty` (and the episode ends) when any wheel leaves the track or the car makes no
   progress for `stall_s`, minus `cone_penalty` per cone hit, minus a small cost per step.
 - `checkpoint` (the seed report's): (N - i) / dt for each checkpoint claimed, i the number already
-  claimed, N their count; -100 and the end when the car leaves the track.
+  claimed, N their count, dt the time since the last claim; -100 and the end when the car leaves
+  the track.
 Either is multiplied by `reward_scale` (0.1 by default, 1 in the seed-report config).
 """
 
@@ -172,6 +173,7 @@ class ConeRacerEnv(gym.Env):
         self.steer_cmd = 0.0
         self.t = 0.0
         self.n_checkpoints = self.world.race.claimed.shape[1]
+        self.last_claim_t = 0.0
         self._episodes += 1
         self._observe_cones()
         return self._obs(), {"track": track.name}
@@ -238,7 +240,9 @@ class ConeRacerEnv(gym.Env):
         cps = int(ev["checkpoints"][0].sum())
         if cps and self.cfg.reward == "checkpoint":
             before = int(w.race.claimed[0].sum()) - cps
-            reward += sum(self.n_checkpoints - (before + j) for j in range(cps)) / self.period
+            dt = max(w.t - self.last_claim_t, self.period)  # the seed's delta t: time since the last claim
+            reward += sum(self.n_checkpoints - (before + j) for j in range(cps)) / dt
+            self.last_claim_t = w.t
         lap = bool(ev["lap_done"][0])
         off = bool(r.off[0])
         self._observe_cones()
