@@ -30,10 +30,28 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def default_policy(profile_name: str) -> tuple[str, str | None]:
-    """The shipped model when one exists for this profile, else pure pursuit on the SLAM map."""
+# The demo's default driver. The shipped Q-network (models/rc-1-10.onnx) does not yet finish the
+# demo's two laps reliably (README, "Training": its eval), so the main job drives pure pursuit on
+# the SLAM map until a model does; `--policy onnx` drives the shipped model.
+DEFAULT_POLICY = "pure-pursuit"
+
+
+def shipped_model(profile_name: str) -> str | None:
     model = MODELS / f"{profile_name}.onnx"
-    return ("onnx", str(model)) if model.is_file() else ("pure-pursuit", None)
+    return str(model) if model.is_file() else None
+
+
+def default_policy(profile_name: str, policy: str | None = None) -> tuple[str, str | None]:
+    """(policy, model) for the demo: `onnx` means the shipped model for this profile."""
+    policy = policy or DEFAULT_POLICY
+    if policy == "onnx":
+        model = shipped_model(profile_name)
+        if model is None:
+            from edge.errors import ConeracerError
+
+            raise ConeracerError(f"no shipped model for {profile_name} under {MODELS} (give --model FILE)")
+        return "onnx", model
+    return policy, None
 
 
 def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | None = None, model: str | None = None,
@@ -42,9 +60,10 @@ def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | N
     from edge.daemon import EdgeDaemon
     from hil.lockstep import run_lockstep
 
-    if policy is None:
-        policy, dmodel = default_policy(profile.name)
-        model = model or dmodel
+    if model is None:
+        policy, model = default_policy(profile.name, policy)
+    elif policy is None:
+        policy = "onnx"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     channel = f"coneracer-demo-{os.getpid()}-{threading.get_ident()}"
     cfg = replace(EdgeConfig(), profile=profile_arg, policy=policy, model=model, laps=laps, particles=particles,
@@ -127,7 +146,7 @@ def register_demo(sub) -> None:
     p.add_argument("--profile", default=None, help="vehicle profile (default: rc-1-10)")
     p.add_argument("--laps", type=int, default=2)
     p.add_argument("--policy", choices=("onnx", "pure-pursuit"), default=None,
-                   help="default: the shipped model for the profile if there is one, else pure pursuit")
+                   help="default pure-pursuit; onnx without --model: the shipped model (models/<profile>.onnx)")
     p.add_argument("--model", default=None, help="an ONNX model (implies --policy onnx)")
     p.add_argument("--log-dir", default="out/logs", help="drive log folder ('' for none)")
     p.add_argument("--plot", default="out/demo.png", help="PNG of the drive ('' for none)")

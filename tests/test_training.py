@@ -247,3 +247,18 @@ def test_cli_errors_are_one_line(tmp_path):
     out = subprocess.run([sys.executable, "-m", "training", "train", "--config", "nope", "--out", str(tmp_path / "r")],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "seed-report" in out.stderr
+
+
+def test_the_shipped_model_fits_the_car_and_says_how_it_was_made(rc):
+    """models/rc-1-10.onnx: loads in the car's runner, and its metadata names its training."""
+    from hil.demo import default_policy, shipped_model
+
+    path = shipped_model("rc-1-10")
+    assert path is not None, "models/rc-1-10.onnx is shipped"
+    pol = OnnxPolicy(path, rc)
+    assert pol.metadata["config_name"] == "default" and int(pol.metadata["trained_steps"]) > 0
+    assert float(pol.metadata["decision_period_s"]) == pytest.approx(0.05)
+    from pathlib import Path
+
+    assert Path(path).stat().st_size < 5_000_000
+    assert default_policy("rc-1-10", "onnx") == ("onnx", path)

@@ -13,6 +13,7 @@ A run directory (`--out runs/NAME`) holds:
 from __future__ import annotations
 
 import csv
+import json
 import math
 import signal
 import time
@@ -142,14 +143,16 @@ class Trainer:
     def run(self) -> dict:
         c = self.cfg
         fresh = self.step == 0
+        t_all = time.perf_counter()
+        demo_s = 0.0
         if fresh and c.demo_steps > 0 and self.buf.n_demo == 0:
             t0 = time.perf_counter()
             n = self.collect_demos()
             for _ in range(c.pretrain_updates):
                 self.learner.update(self.buf, c.batch_size, 1.0, c.per_beta0, demo_only=True)
             self.learner.sync()
-            print(f"demonstrations: {n} transitions, {c.pretrain_updates} pre-training updates, "
-                  f"{time.perf_counter() - t0:.0f} s")
+            demo_s = time.perf_counter() - t0
+            print(f"demonstrations: {n} transitions, {c.pretrain_updates} pre-training updates, {demo_s:.0f} s")
         (self.out / "config.toml").write_text(f"# digest {c.digest()}\n" + _to_toml(c.as_dict()))
         ep_path, m_path = self.out / "episodes.csv", self.out / "metrics.csv"
         ep_new, m_new = not ep_path.exists() or fresh, not m_path.exists() or fresh
@@ -228,10 +231,13 @@ class Trainer:
             finally:
                 signal.signal(signal.SIGINT, old)
         rr = self.recent
-        return {"checkpoint": str(path), "steps": self.step, "episodes": self.episodes, "interrupted": interrupted,
-                "wall_s": round(time.perf_counter() - t_start, 1),
-                "mean_return_50": round(float(np.mean([x["return"] for x in rr])), 2) if rr else None,
-                "mean_laps_50": round(float(np.mean([x["laps"] for x in rr])), 3) if rr else None}
+        res = {"checkpoint": str(path), "steps": self.step, "episodes": self.episodes, "interrupted": interrupted,
+               "wall_s": round(time.perf_counter() - t_start, 1), "demo_s": round(demo_s, 1),
+               "total_wall_s": round(time.perf_counter() - t_all, 1),
+               "mean_return_50": round(float(np.mean([x["return"] for x in rr])), 2) if rr else None,
+               "mean_laps_50": round(float(np.mean([x["laps"] for x in rr])), 3) if rr else None}
+        (self.out / "result.json").write_text(json.dumps(res) + "\n")
+        return res
 
 
 def load_checkpoint(path: str | Path) -> dict:
