@@ -15,7 +15,7 @@ import numpy as np
 
 # 15 x 7 = 105 actions. Finer near the centre, where a car on a lap steers most of the time: on 12
 # hard tracks the car's own pure pursuit, rounded to the table and held 50 ms, laps 10 where the
-# earlier 9 x 5 table let it lap 7 (continuous: 11).
+# earlier 9 x 5 table let it lap 7 (unrounded, it lapped 9 of the first 10).
 STEER_FRACS = (-1.0, -0.7, -0.5, -0.35, -0.22, -0.12, -0.05, 0.0, 0.05, 0.12, 0.22, 0.35, 0.5, 0.7, 1.0)
 ACCEL_FRACS = (-1.0, -0.5, -0.2, 0.0, 0.2, 0.5, 1.0)
 

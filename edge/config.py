@@ -74,16 +74,22 @@ _FLAT = {("vehicle", "profile"): "profile", ("policy", "kind"): "policy", ("poli
          ("log", "dir"): "log_dir", ("log", "segment_s"): "segment_s", ("loop", "clock"): "clock"}
 
 
+def read_toml(path: str | Path, what: str) -> dict:
+    """A TOML file as a dict, or one ConeracerError naming `what`, the file and the problem."""
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConeracerError(f"{what} {p}: no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConeracerError(f"{what} {p}: not valid TOML ({e})") from None
+
+
 def load_config(path: str | Path | None) -> EdgeConfig:
     if path is None:
         return EdgeConfig()
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConeracerError(f"edge config {p}: no such file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConeracerError(f"edge config {p}: not valid TOML ({e})") from None
+    raw = read_toml(p, "edge config")
     over: dict = {}
     for section, body in raw.items():
         if not isinstance(body, dict):

@@ -24,24 +24,39 @@ from edge.replay import read_log
 COLOUR = {0: "#1f4fff", 1: "#f0c800", 2: "#ff8000", 3: "#888888"}
 
 
-def _series(records, channel, *keys):
-    rows = [r.doc for r in records if r.channel == channel]
+def _by_channel(records) -> dict[str, list[dict]]:
+    """One pass over the drive: each channel's documents, in order."""
+    by: dict[str, list[dict]] = {}
+    for r in records:
+        by.setdefault(r.channel, []).append(r.doc)
+    return by
+
+
+def _series(by, channel, *keys):
+    rows = by.get(channel, [])
     return {k: np.array([d.get(k) if d.get(k) is not None else np.nan for d in rows], float) for k in keys}
 
 
-def summarise(records) -> dict:
-    meta = next((r.doc for r in records if r.channel == "/meta/drive"), {})
+def _latency(by) -> dict[str, np.ndarray]:
+    out: dict[str, list[float]] = {}
+    for d in by.get("/loop/latency", []):
+        out.setdefault(d.get("what"), []).append(d["ms"])
+    return {k: np.array(v, float) for k, v in out.items()}
+
+
+def summarise(records, by: dict | None = None) -> dict:
+    by = _by_channel(records) if by is None else by
+    meta = (by.get("/meta/drive") or [{}])[0]
     ts = [r.doc["t"] for r in records if isinstance(r.doc, dict) and isinstance(r.doc.get("t"), (int, float))]
-    laps = [r.doc for r in records if r.channel == "/state/lap"]
-    states = [[round(r.doc["t"], 3), r.doc["as_state"]] for r in records if r.channel == "/state/as"]
+    laps = by.get("/state/lap", [])
+    states = [[round(d["t"], 3), d["as_state"]] for d in by.get("/state/as", [])]
     faults = [{"t": round(r.doc.get("t", float("nan")), 3), "channel": r.channel, **{k: v for k, v in r.doc.items() if k != "t"}}
               for r in records if r.channel.startswith("/health/")]
-    health = [r.doc for r in records if r.channel == "/state/health"]
+    health = by.get("/state/health", [])
     latched = sorted({f for h in health for f in (h.get("faults") or [])} | ({health[-1]["fault"]} if health and health[-1].get("fault") else set()))
     lat = {}
-    for what in ("tick", "detections"):
-        ms = np.array([r.doc["ms"] for r in records if r.channel == "/loop/latency" and r.doc.get("what") == what], float)
-        if len(ms):
+    for what, ms in _latency(by).items():
+        if what in ("tick", "detections") and len(ms):
             lat[what] = {"n": int(len(ms)), "p50_ms": round(float(np.percentile(ms, 50)), 3),
                          "p99_ms": round(float(np.percentile(ms, 99)), 3), "max_ms": round(float(ms.max()), 3)}
     return {"profile": meta.get("profile"), "policy": meta.get("policy"), "model_sha256": meta.get("model_sha256"),
@@ -70,11 +85,13 @@ def report(log: str | Path, out: str | Path) -> dict:
         raise ConeracerError(f"drive log {log}: no records")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    s = summarise(recs)
+    by = _by_channel(recs)
+    s = summarise(recs, by)
     s["log"], s["truncated"] = str(log), rr.truncated
-    pose = _series(recs, "/state/pose", "t", "x", "y", "yaw", "speed_mps")
-    act = _series(recs, "/control/action", "t", "steer_rad", "accel_mps2", "torque_front_nm", "torque_rear_nm", "brake_pct")
-    maps = [r.doc for r in recs if r.channel == "/state/map"]
+    pose = _series(by, "/state/pose", "t", "x", "y", "yaw", "speed_mps")
+    act = _series(by, "/control/action", "t", "steer_rad", "accel_mps2", "torque_front_nm", "torque_rear_nm", "brake_pct")
+    maps = by.get("/state/map", [])
+    latency = _latency(by)
     figs = []
 
     fig, ax = plt.subplots(figsize=(8, 7))
@@ -119,8 +136,8 @@ def report(log: str | Path, out: str | Path) -> dict:
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for what in ("tick", "detections"):
-        ms = [r.doc["ms"] for r in recs if r.channel == "/loop/latency" and r.doc.get("what") == what]
-        if ms:
+        ms = latency.get(what)
+        if ms is not None and len(ms):
             st = s["latency"][what]
             ax.hist(ms, bins=60, alpha=0.6, label=f"{what}: p50 {st['p50_ms']} ms, p99 {st['p99_ms']} ms")
     if s["latency"]:

@@ -8,7 +8,7 @@ import pytest
 
 from edge.errors import ConeracerError
 from edge.profile import load_profile
-from edge.replay import replay
+from edge.replay import read_log, replay
 from hil.cli import DEFAULT_TRACK
 from hil.demo import run_demo
 from hil.trackio import load_track
@@ -64,7 +64,6 @@ def test_can_export_reads_back_with_python_can(drive, tmp_path, ext):
     import can
 
     from edge.export import export_can
-    from edge.replay import read_log
 
     out = tmp_path / f"drive.{ext}"
     n = export_can(drive, out)
@@ -95,7 +94,7 @@ def test_report_draws_the_drive_from_its_log(drive, tmp_path):
     for name in ("trajectory.png", "timeseries.png", "laps.png", "latency.png", "report.json", "index.html"):
         f = tmp_path / "rep" / name
         assert f.is_file() and f.stat().st_size > 500, name
-    recs = replay.__globals__["read_log"](drive).records
+    recs = read_log(drive).records
     assert s["laps"] == sum(r.channel == "/state/lap" for r in recs)
     assert [st for _, st in s["as_states"]][:1] and "AS_DRIVING" in [st for _, st in s["as_states"]]
     assert s["latency"]["tick"]["n"] > 100 and s["latency"]["detections"]["p50_ms"] > 0
@@ -138,7 +137,7 @@ def test_to_bus_reinjects_the_logged_inputs_with_their_timing(drive):
     from edge.reinject import reinject
     from edge.zenoh_io import Keys, make_config
 
-    recs = replay.__globals__["read_log"](drive).records
+    recs = read_log(drive).records
     s0 = next(r.doc["t"] for r in recs if r.channel in ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop"))
     window = [r for r in recs if r.channel in ("/can/rx", "/perception/cones", "/sensors/imu") and s0 + 5.0 <= r.doc["t"] < s0 + 7.0]
     with socket.socket() as sk:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -71,14 +70,9 @@ class DqnConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> "DqnConfig":
-        p = Path(path)
-        try:
-            d = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise ConeracerError(f"training config {p}: no such file") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConeracerError(f"training config {p}: not valid TOML ({e})") from None
-        return cls.from_dict(d, str(p))
+        from edge.config import read_toml
+
+        return cls.from_dict(read_toml(path, "training config"), str(path))
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "config") -> "DqnConfig":
@@ -161,6 +155,7 @@ class Replay:
         self.demo = np.zeros(self.cap, bool)
         self.prio = np.zeros(self.cap, np.float64)
         self.rng, self.prioritized, self.alpha = rng, prioritized, alpha
+        self.max_prio = 1.0
         self.n_demo = 0  # [0, n_demo) holds demonstrations
         self.pos = 0
         self.size = 0
@@ -178,11 +173,16 @@ class Replay:
             i = self.pos
             self.pos += 1
         self.obs[i], self.action[i], self.ret[i], self.next_obs[i], self.disc[i], self.demo[i] = obs, action, ret, next_obs, disc, demo
-        self.prio[i] = self.prio[:max(self.size, 1)].max() if self.size else 1.0
+        self.prio[i] = self.max_prio  # new transitions are replayed at least once soon
         self.size = max(self.size, i + 1)
 
     def sample(self, batch: int, demo_fraction: float = 0.0, beta: float = 0.4):
-        n_demo = int(round(batch * demo_fraction)) if self.n_demo and self.size > self.n_demo else (batch if self.n_demo and self.size == self.n_demo else 0)
+        if not self.n_demo:
+            n_demo = 0
+        elif self.size == self.n_demo:  # only demonstrations so far (pre-training)
+            n_demo = batch
+        else:
+            n_demo = int(round(batch * demo_fraction))
         parts, weights = [], []
         for lo, hi, k in ((0, self.n_demo, n_demo), (self.n_demo, self.size, batch - n_demo)):
             if k <= 0 or hi <= lo:
@@ -202,6 +202,7 @@ class Replay:
 
     def update_priorities(self, idx, td_abs) -> None:
         self.prio[idx] = np.abs(td_abs) + 1e-3 + np.where(self.demo[idx], 0.1, 0.0)
+        self.max_prio = max(self.max_prio, float(self.prio[idx].max()))
 
     def state(self) -> dict:
         n = self.size
@@ -214,6 +215,7 @@ class Replay:
         for k in ("obs", "next_obs", "action", "ret", "disc", "demo", "prio"):
             getattr(self, k)[:n] = d[k]
         self.n_demo, self.pos, self.size = (int(v) for v in d["meta"])
+        self.max_prio = float(self.prio[:self.size].max()) if self.size else 1.0
 
 
 class NStep:

@@ -24,13 +24,12 @@ Either is multiplied by `reward_scale` (0.1 by default, 1 in the seed-report con
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 
 import gymnasium as gym
 import numpy as np
 
 from edge.actions import ActionTable
-from edge.detections import COLOUR_CODE
 from edge.encoder import make_encoder
 from edge.errors import ConeracerError
 from edge.policy import PolicyView, PurePursuitPolicy
@@ -41,8 +40,8 @@ from hil.sensors import StereoRig
 from hil.track import Track, TrackError
 from hil.vehicle import Command
 from hil.world import World
+from training.evaluate import TRAIN_SEED_BASE  # evaluation's generated tracks use seeds below it
 
-TRAIN_SEED_BASE = 100_000  # evaluation's generated tracks use seeds below this
 ENV_ID = "coneracer/ConeRacer-v0"
 _TRACKS: dict = {}  # (generator, seed, scale) -> Track with its geometry built, or None (refused)
 
@@ -98,9 +97,8 @@ class ConeRacerEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, config: EnvConfig | dict | None = None, track: Track | None = None, **kw):
-        cfg = config if isinstance(config, EnvConfig) else EnvConfig.from_dict({**(config or {}), **kw})
-        if kw and isinstance(config, EnvConfig):
-            cfg = EnvConfig.from_dict({**config.as_dict(), **kw})
+        base = config.as_dict() if isinstance(config, EnvConfig) else (config or {})
+        cfg = EnvConfig.from_dict({**base, **kw})
         if cfg.reward not in ("progress", "checkpoint"):
             raise ConeracerError(f"env reward {cfg.reward!r}: use progress or checkpoint")
         self.cfg = cfg
@@ -117,7 +115,6 @@ class ConeRacerEnv(gym.Env):
         self.speed_cap = 0.8 * self.profile.max_speed_mps  # the supervisor's cap
         self.world: World | None = None
         self.expert = PurePursuitPolicy(self.profile)
-        self._episodes = 0
 
     # -- episode set-up ---------------------------------------------------------------------
     def _draw_track(self) -> Track:
@@ -174,7 +171,6 @@ class ConeRacerEnv(gym.Env):
         self.t = 0.0
         self.n_checkpoints = self.world.race.claimed.shape[1]
         self.last_claim_t = 0.0
-        self._episodes += 1
         self._observe_cones()
         return self._obs(), {"track": track.name}
 
@@ -195,9 +191,7 @@ class ConeRacerEnv(gym.Env):
         rng = self.np_random
         noise = np.array([*rng.normal(0.0, self.cfg.pose_noise_m * self.scale, 2), rng.normal(0.0, self.cfg.pose_noise_rad)])
         pose = st.pose()[0] + noise
-        recent = self.last_seen >= self.t - self.cfg.recent_s
-        cols = np.isin(self.colour, (COLOUR_CODE["blue"], COLOUR_CODE["yellow"], COLOUR_CODE["orange"]))
-        keep = recent & cols
+        keep = self.last_seen >= self.t - self.cfg.recent_s
         return PolicyView(pose, (self.cones + self.cone_err)[keep], self.colour[keep], self.seen[keep],
                           float(st.vx[0]), float(st.r[0]), float(st.steer[0]), None)
 

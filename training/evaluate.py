@@ -25,7 +25,7 @@ import numpy as np
 from edge.errors import ConeracerError
 from edge.profile import load_profile
 
-TRAIN_SEED_BASE = 100_000  # the same as training.env.TRAIN_SEED_BASE (kept here: no gymnasium import)
+TRAIN_SEED_BASE = 100_000  # training draws generated tracks from here up (training/env.py imports it)
 
 
 def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str]]:
