@@ -77,6 +77,31 @@ def test_fsg_scaled_rc_1_10_mission_through_the_bus_and_zenoh(tmp_path):
     assert log["/state/lap"][0]["lap"] == 1
 
 
+EUFS_COMP = Path(DEFAULT_TRACK).parent / "eufs_comp_2021.csv"  # shipped beside FSG (MIT, hil/tracks/SOURCES.md)
+
+
+@pytest.mark.slow
+def test_eufs_comp_2021_ads_dv_full_mission_on_the_slam_map_deterministic():
+    """The full-size car on the layout with six 3 m hairpins, SLAM in the loop, deterministic."""
+    from edge.policy import PurePursuitPolicy
+    from hil.edge_loop import run_edge_direct
+
+    prof = load_profile("ads-dv")
+    res = run_edge_direct(load_track(EUFS_COMP), prof, PurePursuitPolicy(prof), laps=2, seed=1).result
+    assert_mission_done(res)
+    # the hairpins are about as narrow as the car's swept width at full lock: the truth driver on the
+    # ground-truth centreline clips cones there too (README, "Edge daemon"); a regression shows as more
+    assert res["cones_hit"] <= 20, res["cones_hit"]
+
+
+@pytest.mark.slow
+def test_eufs_comp_2021_ads_dv_mission_through_the_bus_and_zenoh(tmp_path):
+    """The same through python-can virtual and zenoh on loopback, the daemon in its own thread."""
+    res = mission(EUFS_COMP, "ads-dv", tmp_path)
+    assert_mission_done(res)
+    assert res["policy"] == "pure-pursuit" and res["profile"] == "ads-dv"
+
+
 @pytest.mark.slow
 def test_wall_clock_daemon_with_a_real_time_hil_reaches_driving():
     """The separate-process arrangement (edge on the car's clock, HIL in real time), in one process."""
