@@ -4,8 +4,9 @@
 off), loads the policy (refusing a model that does not fit), warms it up, tells systemd READY=1,
 and loops:
 
-- CAN frames from the bus and zenoh samples (detections, IMU, e-stop; queued by zenoh's
-  callback threads) are stamped with the clock and handed to the core in arrival order;
+- CAN frames from the bus and zenoh samples (detections, IMU, e-stop; queued by one zenoh
+  subscriber, so in publication order) are stamped with the clock and handed to the core in
+  arrival order;
 - every 10 ms the core ticks and its AI2VCU frames go on the bus; telemetry (pose, map, health)
   goes out over zenoh at ~10 Hz; everything in and out goes to the drive log;
 - WATCHDOG=1 goes to systemd only while the loop is healthy (ticking on time, no fault latched);
@@ -71,6 +72,7 @@ class EdgeDaemon:
         self.stop_event = threading.Event()
         self.frames_sent = 0
         self.vcu_periods = 0
+        self.sensor_wait_timeouts = 0
         self.log = None
         if config.log_dir:
             meta = {"config": config.as_dict(), "profile": self.profile.name, **model_info(self.policy),
@@ -81,6 +83,7 @@ class EdgeDaemon:
         self.ready = False
         self.warm_up()
         self._open_zenoh()  # before run(): opening a session takes a while, the loop must not wait on it
+        self.expect_imu = self.profile.sensors.imu and self.session is not None
 
     def warm_up(self, ticks: int = 30) -> None:
         """Run a scratch core through a few driving periods with synthetic detections so that every
@@ -118,9 +121,18 @@ class EdgeDaemon:
         import zenoh
 
         self.session = zenoh.open(make_config(listen=list(z.listen), connect=list(z.connect)))
-        for key, channel in ((self.keys.cones, "/perception/cones"), (self.keys.imu, "/sensors/imu"),
-                             (self.keys.estop, "/control/estop")):
-            self.session.declare_subscriber(key, lambda s, ch=channel: self.inbox.put((ch, s.payload.to_bytes())))
+        # One subscriber for every input key, not one per key: zenoh runs each subscriber's callback
+        # on its own, so samples on two keys (a camera frame, then the IMU sample after it) can reach
+        # the inbox swapped; through one callback they arrive in the order they were published.
+        channels = {self.keys.cones: "/perception/cones", self.keys.imu: "/sensors/imu",
+                    self.keys.estop: "/control/estop"}
+
+        def on_sample(sample) -> None:
+            ch = channels.get(str(sample.key_expr))
+            if ch is not None:  # anything else under the car's prefix (our own telemetry) is not an input
+                self.inbox.put((ch, sample.payload.to_bytes()))
+
+        self.session.declare_subscriber(f"car/{self.keys.car}/**", on_sample)
         for ch, name in TELEMETRY_CHANNELS.items():
             self.pubs[ch] = self.session.declare_publisher(getattr(self.keys, name))
 
@@ -171,22 +183,35 @@ class EdgeDaemon:
         what = "detections" if channel == "/perception/cones" else channel.rsplit("/", 1)[-1]
         self._emit(self._timed(what, getattr(self.core, PAYLOAD_INPUTS[channel]), t, payload), t)
 
-    def _await_sensors(self, t: float, wait_s: float = 0.02) -> None:
-        """Lock-step: the HIL publishes a period's camera frames and IMU sample (last) before it
-        sends that period's VCU frames, but zenoh may deliver them a fraction of a millisecond
-        after the CAN frames. Wait (bounded) for the IMU sample of this period, so the core sees
-        the events in the order the simulation made them, as in the deterministic loop."""
-        if self.core.count.imu == 0:
-            return  # no IMU on this car: nothing to wait for
+    def _ordered(self) -> bool:
+        """Lock-step with a car that has an IMU: zenoh inputs are taken only at the start of each
+        VCU period, up to that period's IMU sample (see `_await_sensors`)."""
+        return self.cfg.clock == "vcu" and self.expect_imu
+
+    def _await_sensors(self, t: float, wait_s: float = 0.05) -> None:
+        """Lock-step: the HIL publishes a period's camera frames and then its IMU sample before it
+        sends that period's VCU frames, but zenoh delivers them on its own threads, possibly after
+        the CAN frames. At the start of each period, take the inbox in order up to and including
+        this period's IMU sample (waiting for it, bounded), and nothing after it: then every input
+        is handed to the core in the order the simulation made it and stamped with the period it
+        belongs to, the same on every run, so a lock-step drive repeats exactly. If the sample
+        does not come in time (a fault), whatever is queued is taken and the wait is counted in
+        `sensor_wait_timeouts`; a HIL that never sends one is stopped being waited for."""
+        if not self.expect_imu or t <= 0.0:
+            return  # no IMU on this car, or the first period (the world has not stepped yet)
         deadline = time.monotonic() + wait_s
         while self.core.imu_stamp < t - 1e-9:
             left = deadline - time.monotonic()
             if left <= 0:
+                self.sensor_wait_timeouts += 1
+                if self.core.count.imu == 0 and self.sensor_wait_timeouts >= 20:
+                    self.expect_imu = False  # this HIL publishes no IMU: take inputs as they come
+                self._drain_zenoh()
                 return
             try:
                 self._handle(*self.inbox.get(timeout=left))
             except queue.Empty:
-                return
+                continue
 
     def _tick(self, t: float) -> None:
         self._input("/loop/tick", {"t": t}, t)
@@ -215,7 +240,8 @@ class EdgeDaemon:
                     # lock-step: a period is the VCU's burst of frames, status first, wheel counts
                     # last; the core ticks once it has them all (or when the next burst begins)
                     msg = self.bus.recv(timeout=0.05)
-                    self._drain_zenoh()
+                    if not self._ordered():
+                        self._drain_zenoh()
                     if msg is not None:
                         if msg.arbitration_id == status_id:
                             if ticked < self.vcu_periods:
@@ -227,7 +253,8 @@ class EdgeDaemon:
                         self._input("/can/rx", can_doc(t, msg), t)
                         self._emit(self.core.on_can(t, msg), t)
                         if msg.arbitration_id == last_id and ticked < self.vcu_periods:
-                            self._drain_zenoh()
+                            if not self._ordered():
+                                self._drain_zenoh()
                             self._tick(t)
                             ticked = self.vcu_periods
                 else:

@@ -92,7 +92,8 @@ def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | N
     core = daemon.core
     res.update(policy=daemon.policy.name, model=getattr(daemon.policy, "path", None) and str(daemon.policy.path),
                log=str(daemon.log.dir) if daemon.log else None, edge=core.health(round(hil.world.t, 3)),
-               edge_laps=core.laps.laps, edge_lap_times_s=core.laps.lap_times, edge_fault=core.sup.fault)
+               edge_laps=core.laps.laps, edge_lap_times_s=core.laps.lap_times, edge_fault=core.sup.fault,
+               sensor_wait_timeouts=daemon.sensor_wait_timeouts)
     start = hil.world.geometry.start_pose
     res["_plot"] = {"path": hil.path, "map": core.slam.best_map(), "start": start}
     return res
@@ -171,7 +172,8 @@ def cmd_demo(args) -> int:
     res.pop("_plot")
     if args.json:
         keep = ("laps_completed", "lap_times_s", "off_track", "cones_hit", "final_state", "policy", "model", "log",
-                "track", "profile", "state_log", "faults", "x_realtime", "edge_laps", "edge_fault", "sim_time_s")
+                "track", "profile", "state_log", "faults", "x_realtime", "edge_laps", "edge_fault", "sim_time_s",
+                "sensor_wait_timeouts")
         print(json.dumps({k: res.get(k) for k in keep}, default=float))
         return 0 if res["final_state"] == "AS_FINISHED" else 1
     print(f"{track.name} ({profile.name}), policy {res['policy']}: {res['final_state']}")

@@ -8,6 +8,11 @@ wall clock, so a run is deterministic and as fast as the CPU allows.
 The built-in AI (`--driver truth`) is `edge.can.ai_half.AiHalf` driven by pure pursuit on the
 ground truth, so the whole protocol is exercised before the edge daemon exists. A scripted
 operator selects the mission, switches AS/TS on, arms the EBS and gives GO 5 s after READY.
+
+With an external AI and zenoh, the first period waits (up to 5 s) until the AI's subscriber is
+matched, and each period's camera frames and IMU sample are published before its VCU frames; an
+AI that takes them in that order (the edge daemon with `--clock vcu`) drives the same drive on
+every run.
 """
 
 from __future__ import annotations
@@ -33,7 +38,8 @@ from hil.vcu import Vcu
 from hil.world import World
 
 GO_DELAY_S = 5.2  # after entering READY (the VCU needs >= 5 s)
-REALTIME_SLIP_S = 0.02  # a real-time HIL this far behind the wall clock slips instead of catching up
+REALTIME_SLIP_S = 0.02
+ZENOH_MATCH_TIMEOUT_S = 5.0  # an external AI's zenoh subscriber must show up within this (else go on)  # a real-time HIL this far behind the wall clock slips instead of catching up
 
 
 class TruthAi:
@@ -108,6 +114,17 @@ class ZenohLink:
         self.imu_pub = self.session.declare_publisher(self.keys.imu)
         self.imu_published = 0
 
+    def wait_matched(self, timeout_s: float) -> bool:
+        """Wait (bounded) until a subscriber takes both the detections and the IMU: samples put
+        before the route to the AI is up are lost, and in lock-step which ones would depend on
+        the wall clock."""
+        deadline = time.monotonic() + timeout_s
+        while not (self.pub.matching_status.matching and self.imu_pub.matching_status.matching):
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.002)
+        return True
+
     def publish(self, frame) -> None:
         self.pub.put(frame.encode())
         self.published += 1
@@ -157,6 +174,9 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
     ai_bus = open_bus(can_spec) if ai is not None else None
     if on_ready is not None:
         on_ready()  # the bus and zenoh are up: an AI in this process may connect now
+    matched = None
+    if link is not None and driver == "external":
+        matched = link.wait_matched(ZENOH_MATCH_TIMEOUT_S)  # the AI's subscriber, before the first period
     op = vcu.operator
     op.as_switch = op.ts_switch = op.ebs_armed = True
     op.mission = MISSIONS[mission]
@@ -242,6 +262,6 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
         driver=driver, clock=clock, realtime_slips=slips,
         reached_driving=any(AS_NAMES[AS_DRIVING] in s for _, s in vcu.log),
         injected=plan.describe(), injected_counts=can_faults.counts,
-        zenoh=link.stats() if link is not None else None,
+        zenoh={**link.stats(), "subscriber_matched": matched} if link is not None else None,
     )
     return HilResult(result=res, path=np.array(trace).reshape(-1, 4), world=world)

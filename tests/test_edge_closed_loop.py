@@ -19,7 +19,6 @@ from edge.profile import load_profile
 from hil.cli import DEFAULT_TRACK
 from hil.demo import free_port, run_demo
 from hil.trackio import load_track
-from tests.conftest import SHARED_TRACKS
 
 
 def read_log(folder: Path) -> dict:
@@ -46,28 +45,35 @@ def assert_mission_done(res):
     assert res["edge_laps"] == 2  # the car counted its own laps from SLAM, and agreed
 
 
-@pytest.mark.slow
-def test_fsg_scaled_rc_1_10_full_mission_on_the_slam_map_deterministic():
-    """The full mission, SLAM in the loop, in the deterministic loop (same events, no bus/zenoh)."""
+@pytest.fixture(scope="module")
+def rc_fsg_direct():
+    """rc-1-10 on FSG scaled, 2 laps, seed 0, in the deterministic loop (same events, no bus/zenoh)."""
     from edge.policy import PurePursuitPolicy
     from hil.edge_loop import run_edge_direct
 
     prof = load_profile("rc-1-10")
     track = load_track(DEFAULT_TRACK).scaled(prof.track.scale)
-    res = run_edge_direct(track, prof, PurePursuitPolicy(prof), laps=2, seed=0).result
-    assert_mission_done(res)
-    assert res["cones_hit"] == 0
+    return run_edge_direct(track, prof, PurePursuitPolicy(prof), laps=2, seed=0).result
 
 
 @pytest.mark.slow
-def test_fsg_scaled_rc_1_10_mission_through_the_bus_and_zenoh(tmp_path):
+def test_fsg_scaled_rc_1_10_full_mission_on_the_slam_map_deterministic(rc_fsg_direct):
+    """The full mission, SLAM in the loop, in the deterministic loop."""
+    assert_mission_done(rc_fsg_direct)
+    assert rc_fsg_direct["cones_hit"] == 0
+
+
+@pytest.mark.slow
+def test_fsg_scaled_rc_1_10_mission_through_the_bus_and_zenoh(tmp_path, rc_fsg_direct):
     """The same mission through the real adapters: python-can virtual bus, zenoh on loopback, the
-    daemon in its own thread, the drive log on disk. Zenoh delivers asynchronously, so this run is
-    not bit-for-bit repeatable; it must drive the mission and log it whole."""
+    daemon in its own thread, the drive log on disk. In lock-step the daemon takes each period's
+    zenoh inputs in publication order, up to that period's IMU sample, so the drive is the
+    deterministic loop's, lap for lap, whatever the scheduling."""
     res = mission(DEFAULT_TRACK, "rc-1-10", tmp_path)
-    assert res["reached_driving"] and res["edge_fault"] is None, (res["state_log"], res["edge_fault"])
-    assert res["laps_completed"] >= 1, res
-    assert res["edge_laps"] >= res["laps_completed"] - 1
+    assert_mission_done(res)
+    assert res["zenoh"]["subscriber_matched"] and res["sensor_wait_timeouts"] == 0
+    assert res["lap_times_s"] == rc_fsg_direct["lap_times_s"], (res["lap_times_s"], rc_fsg_direct["lap_times_s"])
+    assert (res["off_track"], res["cones_hit"]) == (rc_fsg_direct["off_track"], rc_fsg_direct["cones_hit"])
     assert res["zenoh"]["detections_published"] > 1000 and res["zenoh"]["imu_published"] > 4000
     log = read_log(Path(res["log"]))
     meta = log["/meta/drive"][0]
