@@ -7,8 +7,8 @@ and loops:
 - CAN frames from the bus and zenoh samples (detections, IMU, e-stop; queued by one zenoh
   subscriber, so in publication order) are stamped with the clock and handed to the core in
   arrival order;
-- every 10 ms the core ticks and its AI2VCU frames go on the bus; telemetry (pose, map, health)
-  goes out over zenoh at ~10 Hz; everything in and out goes to the drive log;
+- every 10 ms the core ticks and its AI2VCU frames go on the bus; telemetry (pose, action and
+  health at 10 Hz, the map at 1 Hz) goes out over zenoh; everything in and out goes to the drive log;
 - WATCHDOG=1 goes to systemd only while the loop is healthy (ticking on time, no fault latched);
 - a tick that comes later than 50 ms after its due time is reported to the core as an overrun.
 
@@ -42,7 +42,8 @@ from edge.profile import load_profile
 from edge.sdnotify import Notifier
 from edge.zenoh_io import Keys, make_config
 
-TELEMETRY_CHANNELS = {"state/pose": "pose", "state/map": "map", "state/health": "health"}
+TELEMETRY_CHANNELS = {"state/pose": "pose", "state/map": "map", "state/health": "health", "control/action": "action"}
+TELEMETRY_EVERY = {"control/action": "state/pose"}  # 100 Hz in the log: over zenoh the latest, with each pose (10 Hz)
 OVERRUN_S = 0.05
 
 
@@ -68,6 +69,7 @@ class EdgeDaemon:
         self.inbox: queue.Queue = queue.Queue()
         self.session = None
         self.pubs: dict = {}
+        self.latest: dict = {}  # the newest record of each decimated telemetry channel
         self.notifier = notifier or Notifier()
         self.stop_event = threading.Event()
         self.frames_sent = 0
@@ -154,9 +156,18 @@ class EdgeDaemon:
         for ch, doc in out.records:
             if self.log:
                 self.log.write("/" + ch, doc, t)
-            pub = self.pubs.get(ch)
-            if pub is not None:
-                pub.put(json.dumps(doc, separators=(",", ":")).encode())
+            if ch in TELEMETRY_EVERY:
+                self.latest[ch] = doc
+                continue
+            self._publish(ch, doc)
+            for slow, with_ch in TELEMETRY_EVERY.items():
+                if ch == with_ch and slow in self.latest:
+                    self._publish(slow, self.latest.pop(slow))
+
+    def _publish(self, ch: str, doc: dict) -> None:
+        pub = self.pubs.get(ch)
+        if pub is not None:
+            pub.put(json.dumps(doc, separators=(",", ":")).encode())
 
     def _input(self, channel: str, doc: dict, t: float) -> None:
         if self.log:

@@ -51,6 +51,10 @@ class Keys:
         return f"car/{self.car}/state/map"
 
     @property
+    def action(self) -> str:
+        return f"car/{self.car}/control/action"
+
+    @property
     def health(self) -> str:
         return f"car/{self.car}/health"
 

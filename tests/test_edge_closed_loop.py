@@ -175,3 +175,43 @@ def test_demo_command_prints_the_documented_json_and_writes_log_and_plot(tmp_pat
     assert (p.returncode == 0) == (out["final_state"] == "AS_FINISHED")
     assert Path(out["log"]).is_dir() and list(Path(out["log"]).glob("seg-*.mcap"))
     assert (tmp_path / "demo.png").stat().st_size > 10_000
+
+
+def test_telemetry_over_zenoh_pose_action_health_map():
+    """A ground-station session on the same zenoh network sees the car's pose, action and health at
+    about 10 Hz and its map at about 1 Hz, as JSON with the documented fields."""
+    import zenoh
+
+    from edge.zenoh_io import Keys, make_config
+    from hil.lockstep import run_lockstep
+
+    prof = load_profile("rc-1-10")
+    track = load_track(DEFAULT_TRACK).scaled(prof.track.scale)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # the HIL listens here, the car connects
+    car_ep = f"tcp/127.0.0.1:{free_port()}"  # the car listens here, the ground station connects
+    keys = Keys("sim")
+    got: dict[str, list] = {k: [] for k in (keys.pose, keys.action, keys.health, keys.map)}
+    station = zenoh.open(make_config(listen=[], connect=[car_ep]))
+    try:
+        for k in got:
+            station.declare_subscriber(k, lambda s, k=k: got[k].append(json.loads(s.payload.to_bytes())))
+        cfg = EdgeConfig(profile="rc-1-10", log_dir=None, clock="vcu",
+                         zenoh=ZenohConfig(car="sim", connect=(endpoint,), listen=(car_ep,)))
+        d = EdgeDaemon(cfg, can_spec="virtual:telemetry")
+        th = threading.Thread(target=d.run, daemon=True)
+        res = run_lockstep(track, prof, can_spec="virtual:telemetry", driver="external", zenoh_listen=endpoint,
+                           car="sim", max_time_s=8.0, on_ready=th.start)
+        time.sleep(0.3)  # the last samples in flight
+        d.stop()
+        th.join(5)
+    finally:
+        station.close()
+    assert res.result["reached_driving"], res.result["state_log"]
+    sim_s = res.result["sim_time_s"]
+    for k, hz in ((keys.pose, 10), (keys.action, 10), (keys.health, 10), (keys.map, 1)):
+        assert 0.7 * hz * sim_s <= len(got[k]) <= 1.2 * hz * sim_s + 2, (k, len(got[k]), sim_s)
+    assert {"t", "x", "y", "yaw", "speed_mps", "cov_xy"} <= set(got[keys.pose][-1])
+    act = got[keys.action][-1]
+    assert {"t", "steer_rad", "accel_mps2", "torque_front_nm", "brake_pct", "safe_stop"} <= set(act)
+    assert max(a["torque_front_nm"] + a["torque_rear_nm"] for a in got[keys.action]) > 0.0  # it drove
+    assert got[keys.health][-1]["as_state"] and len(got[keys.map][-1]["x"]) > 10
