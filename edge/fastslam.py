@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.detections import COLOUR_CODE
-from edge.fastslam_kernel import associate, update_landmarks
+from edge.fastslam_kernel import associate, existence, update_landmarks
 
 UNKNOWN = COLOUR_CODE["unknown"]
 
@@ -207,17 +207,17 @@ class FastSlam:
         slots = np.flatnonzero((near & self.active[:, :m_used]).any(axis=0))
         m_near = len(slots)
         kk = min(4, m_near)
-        lm_x, lm_y = self.lm[:, slots, 0], self.lm[:, slots, 1]
-        # availability per observed colour, computed once per frame; a used landmark leaves them all
-        avail = {None: self.active[:, slots].copy()}
-        unknown_lm = self.lm_colour[:, slots] == UNKNOWN
-        for code in np.unique(colour):
-            if code != UNKNOWN:
-                avail[int(code)] = avail[None] & ((self.lm_colour[:, slots] == code) | unknown_lm)
         if self.kernels:
             associate(mu, sig, self.lm, self.lm_cov, self.lm_colour, self.active, slots.astype(np.int64), xy, cov,
                       colour.astype(np.int8), UNKNOWN, c.gate_chi2, c.new_landmark_chi2, kk, self.logw, matched, used)
         else:  # the numpy reference: one pass over all particles per observation
+            lm_x, lm_y = self.lm[:, slots, 0], self.lm[:, slots, 1]
+            # availability per observed colour, computed once per frame; a used landmark leaves them all
+            avail = {None: self.active[:, slots].copy()}
+            unknown_lm = self.lm_colour[:, slots] == UNKNOWN
+            for code in np.unique(colour):
+                if code != UNKNOWN:
+                    avail[int(code)] = avail[None] & ((self.lm_colour[:, slots] == code) | unknown_lm)
             for j in range(len(xy)):
                 z, r = xy[j], cov[j]
                 cth, sth = _rot(mu[:, 2])
@@ -306,9 +306,6 @@ class FastSlam:
     def _update_landmarks(self, xy, cov, colour, matched, used, slots) -> None:
         c = self.cfg
         n = c.particles
-        cth, sth = _rot(self.pose[:, 2])
-        rot = np.empty((n, 2, 2))
-        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = cth, -sth, sth, cth
         if self.kernels:
             need = int((matched == -2).sum(axis=0).max()) if len(xy) else 0
             while need and int((~self.active).sum(axis=1).min()) < need:
@@ -317,8 +314,14 @@ class FastSlam:
             self.health.new_landmarks += update_landmarks(
                 self.pose, self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, used,
                 xy, cov, colour.astype(np.int8), UNKNOWN, matched, c.existence_seen)
-        else:
-            used = self._ekf_numpy(xy, cov, colour, matched, used, rot)
+            self.health.deleted_landmarks += existence(
+                self.pose, self.lm, self.active, used, self.lm_exist, self.lm_last, slots, 0.0 if self.t is None else self.t,
+                self.t is not None, 0.9 * c.max_range_m, c.min_range_m, c.half_fov_rad, c.existence_missed, c.existence_min)
+            return
+        cth, sth = _rot(self.pose[:, 2])
+        rot = np.empty((n, 2, 2))
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = cth, -sth, sth, cth
+        used = self._ekf_numpy(xy, cov, colour, matched, used, rot)
         # existence: landmarks in view that nothing matched lose some; delete the exhausted. Only
         # the slots near the car can be in view (the rest of the map is left alone)
         d = self.lm[:, slots] - self.pose[:, None, :2]

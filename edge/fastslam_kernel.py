@@ -57,13 +57,27 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
     inv_sig = np.empty((3, 3))
     new_sig = np.empty((3, 3))
     h = np.empty((2, 3))
+    # this particle's near landmarks, gathered once into contiguous arrays for the per-observation scan
+    nx = np.empty(ns)
+    ny = np.empty(ns)
+    ncol = np.empty(ns, np.int64)
+    nact = np.empty(ns, np.bool_)
+    miss_ws = np.empty(nobs)  # the new-landmark weight of each observation (the same in every particle)
+    for j in range(nobs):
+        r_det = cov[j, 0, 0] * cov[j, 1, 1] - cov[j, 0, 1] * cov[j, 1, 0]
+        miss_ws[j] = -0.5 * (new_chi2 + LOG_2PI_SQ + math.log(r_det))
     for i in range(n):
         taken[:] = False
+        for q in range(ns):
+            sl = slots[q]
+            nx[q] = lm[i, sl, 0]
+            ny[q] = lm[i, sl, 1]
+            ncol[q] = lm_colour[i, sl]
+            nact[q] = active[i, sl]
         for j in range(nobs):
             z0, z1 = xy[j, 0], xy[j, 1]
             r00, r01, r10, r11 = cov[j, 0, 0], cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1]
-            r_det = r00 * r11 - r01 * r10
-            miss_w = -0.5 * (new_chi2 + LOG_2PI_SQ + math.log(r_det))
+            miss_w = miss_ws[j]
             if kk == 0:
                 matched[j, i] = -2
                 logw[i] += miss_w
@@ -73,11 +87,10 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
             zwy = mu[i, 1] + s * z0 + c * z1
             oc = colour[j]
             for q in range(ns):
-                sl = slots[q]
-                lc = lm_colour[i, sl]
-                if active[i, sl] and not taken[q] and (oc == unknown or lc == oc or lc == unknown):
-                    dx = lm[i, sl, 0] - zwx
-                    dy = lm[i, sl, 1] - zwy
+                lc = ncol[q]
+                if nact[q] and not taken[q] and (oc == unknown or lc == oc or lc == unknown):
+                    dx = nx[q] - zwx
+                    dy = ny[q] - zwy
                     e2[q] = dx * dx + dy * dy
                 else:
                     e2[q] = np.inf
@@ -248,10 +261,41 @@ def _update_landmarks(pose, lm, lm_cov, lm_colour, lm_seen, lm_exist, active, us
     return added
 
 
+def _existence(pose, lm, active, used, lm_exist, lm_last, slots, t, has_t, max_view_m, min_range_m, half_fov_rad,
+               missed_cost, exist_min):  # pragma: no cover - compiled
+    """Existence counts after a frame: near landmarks in view that nothing matched lose
+    `missed_cost`, those below `exist_min` are deleted (returns how many); matched ones get the
+    frame time. The same as the numpy lines in `FastSlam._update_landmarks`."""
+    n = pose.shape[0]
+    m = lm.shape[1]
+    deleted = 0
+    for i in range(n):
+        c, s = math.cos(pose[i, 2]), math.sin(pose[i, 2])
+        if has_t:
+            for k in range(m):
+                if used[i, k]:
+                    lm_last[i, k] = t
+        for q in range(slots.shape[0]):
+            sl = slots[q]
+            if not active[i, sl]:
+                continue
+            dx, dy = lm[i, sl, 0] - pose[i, 0], lm[i, sl, 1] - pose[i, 1]
+            fwd = c * dx + s * dy
+            left = -s * dx + c * dy
+            rng_m = math.hypot(fwd, left)
+            if (not used[i, sl]) and rng_m < max_view_m and rng_m > min_range_m and abs(math.atan2(left, fwd)) < half_fov_rad:
+                lm_exist[i, sl] -= missed_cost
+            if lm_exist[i, sl] < exist_min:
+                active[i, sl] = False
+                deleted += 1
+    return deleted
+
+
 if HAVE_NUMBA:
+    existence = numba.njit(cache=True, fastmath=False)(_existence)
     _inv3 = numba.njit(cache=True, fastmath=False)(_inv3)
     _predict_obs = numba.njit(cache=True, fastmath=False, inline="always")(_predict_obs)
     associate = numba.njit(cache=True, fastmath=False)(_associate)
     update_landmarks = numba.njit(cache=True, fastmath=False)(_update_landmarks)
 else:  # pragma: no cover
-    associate = update_landmarks = None
+    associate = update_landmarks = existence = None

@@ -164,10 +164,14 @@ def test_the_numba_kernel_and_the_numpy_path_agree():
         rel = (cones - pose[:2]) @ np.array([[c, -s], [s, c]])
         vis = (rel[:, 0] > 0) & (np.hypot(rel[:, 0], rel[:, 1]) < 12)
         z = rel[vis] + rng.normal(0, 0.05, (int(vis.sum()), 2))
-        cov = np.tile(np.array([[0.01, 0.002], [0.002, 0.02]]), (int(vis.sum()), 1, 1))
+        col = colour[vis]
+        if k % 5 == 0:  # false positives, seen once: in view later and never matched, so deleted
+            z = np.vstack([z, rng.uniform([2.0, -3.0], [6.0, 3.0], (2, 2))])
+            col = np.concatenate([col, [0, 1]]).astype(np.int8)
+        cov = np.tile(np.array([[0.01, 0.002], [0.002, 0.02]]), (len(z), 1, 1))
         for f in (fast, ref):
-            f.update(z, cov, colour[vis], t=t)
-    assert ref.health.new_landmarks > 500 and ref.health.resamples > 0
+            f.update(z, cov, col, t=t)
+    assert ref.health.new_landmarks > 500 and ref.health.resamples > 0 and ref.health.deleted_landmarks > 0
     assert np.abs(fast.pose - ref.pose).max() < 1e-9
     assert np.abs(fast.logw - ref.logw).max() < 1e-9
     assert fast.active.sum() == ref.active.sum()
@@ -175,3 +179,7 @@ def test_the_numba_kernel_and_the_numpy_path_agree():
     assert np.abs(fast.lm_cov[fast.active] - ref.lm_cov[ref.active]).max() < 1e-12
     assert (fast.lm_colour[fast.active] == ref.lm_colour[ref.active]).all()
     assert fast.health.new_landmarks == ref.health.new_landmarks
+    # existence counts, deletions and last-seen times (the compiled existence step)
+    assert fast.health.deleted_landmarks == ref.health.deleted_landmarks
+    assert np.abs(fast.lm_exist[fast.active] - ref.lm_exist[ref.active]).max() < 1e-12
+    assert (fast.lm_last[fast.active] == ref.lm_last[ref.active]).all()
