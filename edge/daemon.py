@@ -43,7 +43,6 @@ from edge.sdnotify import Notifier
 from edge.zenoh_io import Keys, make_config
 
 TELEMETRY_CHANNELS = {"state/pose": "pose", "state/map": "map", "state/health": "health", "control/action": "action"}
-TELEMETRY_EVERY = {"control/action": "state/pose"}  # 100 Hz in the log: over zenoh the latest, with each pose (10 Hz)
 OVERRUN_S = 0.05
 
 
@@ -69,7 +68,7 @@ class EdgeDaemon:
         self.inbox: queue.Queue = queue.Queue()
         self.session = None
         self.pubs: dict = {}
-        self.latest: dict = {}  # the newest record of each decimated telemetry channel
+        self.latest_action: dict | None = None  # not yet published over zenoh
         self.notifier = notifier or Notifier()
         self.stop_event = threading.Event()
         self.frames_sent = 0
@@ -156,13 +155,13 @@ class EdgeDaemon:
         for ch, doc in out.records:
             if self.log:
                 self.log.write("/" + ch, doc, t)
-            if ch in TELEMETRY_EVERY:
-                self.latest[ch] = doc
+            if ch == "control/action":  # 100 Hz in the log; over zenoh the latest one goes with each pose (10 Hz)
+                self.latest_action = doc
                 continue
             self._publish(ch, doc)
-            for slow, with_ch in TELEMETRY_EVERY.items():
-                if ch == with_ch and slow in self.latest:
-                    self._publish(slow, self.latest.pop(slow))
+            if ch == "state/pose" and self.latest_action is not None:
+                self._publish("control/action", self.latest_action)
+                self.latest_action = None
 
     def _publish(self, ch: str, doc: dict) -> None:
         pub = self.pubs.get(ch)

@@ -38,8 +38,8 @@ from hil.vcu import Vcu
 from hil.world import World
 
 GO_DELAY_S = 5.2  # after entering READY (the VCU needs >= 5 s)
-REALTIME_SLIP_S = 0.02
-ZENOH_MATCH_TIMEOUT_S = 5.0  # an external AI's zenoh subscriber must show up within this (else go on)  # a real-time HIL this far behind the wall clock slips instead of catching up
+REALTIME_SLIP_S = 0.02  # a real-time HIL this far behind the wall clock slips instead of catching up
+ZENOH_MATCH_TIMEOUT_S = 5.0  # an external AI's zenoh subscriber must show up within this (else go on)
 
 
 class TruthAi:
