@@ -37,12 +37,14 @@ class MapPursuitParams:
     horizon_m: float  # plan this far around the car
     min_seen: int = 2  # landmarks seen fewer times are not trusted yet
     stop_margin_m: float = 1.0  # keep this much chain in hand when braking for its end
+    first_step_m: float | None = None  # the chain's first step may reach this far (the cameras' range)
 
     @classmethod
     def for_profile(cls, profile, aggressiveness: float = 0.45) -> "MapPursuitParams":
         s = profile.track.scale
         return cls(pursuit=PursuitParams.for_profile(profile, aggressiveness), scale=s,
-                   horizon_m=max(2.0 * profile.sensors.max_range_m, 25.0 * s), stop_margin_m=1.0 * s)
+                   horizon_m=max(2.0 * profile.sensors.max_range_m, 25.0 * s), stop_margin_m=1.0 * s,
+                   first_step_m=profile.sensors.max_range_m)
 
 
 def centre_points(xy: np.ndarray, colour: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -99,10 +101,15 @@ def _clear_of(cur: np.ndarray, pts: np.ndarray, cones: np.ndarray, clearance: fl
 
 
 def chain(points: np.ndarray, start: np.ndarray, scale: float, max_turn_rad: float = 1.0,
-          cones: np.ndarray | None = None, lr: np.ndarray | None = None) -> np.ndarray:
+          cones: np.ndarray | None = None, lr: np.ndarray | None = None,
+          first_step_m: float | None = None) -> np.ndarray:
     """Order centre points into a path from `start` heading +x (car frame), greedily. With `cones`,
-    a step that would pass closer than a fifth of the track width to a cone is not taken."""
+    a step that would pass closer than a fifth of the track width to a cone is not taken.
+    `first_step_m` (default: a step's length) bounds the first step: the cameras do not see the
+    cones beside the car, so the nearest mapped pair can lie further ahead than a step (a car
+    standing on the start line with its first pair out of view)."""
     step_max = 8.0 * scale
+    first = max(first_step_m or step_max, step_max)
     path = [np.asarray(start, float)]
     heading = np.array([1.0, 0.0])
     used = np.zeros(len(points), bool)
@@ -111,7 +118,7 @@ def chain(points: np.ndarray, start: np.ndarray, scale: float, max_turn_rad: flo
         d = points - cur
         dist = np.linalg.norm(d, axis=1)
         cosang = (d @ heading) / np.maximum(dist, 1e-9)
-        ok = ~used & (dist < step_max) & (dist > 1e-6) & (cosang > math.cos(max_turn_rad))
+        ok = ~used & (dist < (first if len(path) == 1 else step_max)) & (dist > 1e-6) & (cosang > math.cos(max_turn_rad))
         if lr is not None and ok.any():
             # blue must lie left of travel, yellow right: cross(step, yellow->blue) > 0
             side = d[:, 0] * lr[:, 1] - d[:, 1] * lr[:, 0]
@@ -174,7 +181,8 @@ class MapPursuit:
             local, col = local[keep], np.asarray(colour)[keep]
             pts, lr = centre_points(local, col, self.p.scale)
             cones = local[(col == BLUE) | (col == YELLOW)]
-            path = chain(pts, rear, self.p.scale, cones=cones, lr=lr) if len(pts) else rear[None, :]
+            path = chain(pts, rear, self.p.scale, cones=cones, lr=lr, first_step_m=self.p.first_step_m) \
+                if len(pts) else rear[None, :]
             self.map_version = map_version
             self.points = len(pts)
             # a chain that breaks off early (a cone pairing the planner cannot place this frame)

@@ -107,3 +107,22 @@ def test_a_model_trained_to_hold_its_action_holds_it_on_the_car(tmp_path, rc):
     assert free.decide(dataclasses.replace(fast, t=1.001)).action == 3
     with pytest.raises(PolicyError, match="decision_period_s"):
         OnnxPolicy(linear_q_model(tmp_path / "bad.onnx", rc, meta_over={"decision_period_s": "soon"}), rc)
+
+
+def test_pure_pursuit_starts_when_the_first_mapped_pair_is_beyond_a_step(rc):
+    """On a start line the cones beside the car are outside the cameras' view: the nearest mapped
+    pair can lie further ahead than one step of the centreline chain (within the cameras' range).
+    The car must still drive off (it once stood on the line until race control gave up)."""
+    s = rc.track.scale
+    first = 0.9 * rc.sensors.max_range_m  # beyond a chain step (8 m at full scale), within range
+    assert first > 8.0 * s
+    xs = first + np.arange(0, 6) * 2.0 * s
+    xy = np.concatenate([np.column_stack([xs, np.full_like(xs, 1.5 * s)]), np.column_stack([xs, np.full_like(xs, -1.5 * s)])])
+    colour = np.array([0] * len(xs) + [1] * len(xs))
+    d = PurePursuitPolicy(rc).decide(PolicyView(np.zeros(3), xy, colour, np.full(len(xy), 5), 0.0, 0.0, 0.0, 1))
+    assert abs(d.steer_rad) < 0.05
+    assert d.accel_mps2 > 0
+    # and a pair beyond the cameras' range is still not jumped to
+    d = PurePursuitPolicy(rc).decide(PolicyView(np.zeros(3), xy + [rc.sensors.max_range_m, 0.0], colour,
+                                                np.full(len(xy), 5), 0.0, 0.0, 0.0, 1))
+    assert d.accel_mps2 <= 0
