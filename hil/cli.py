@@ -9,7 +9,7 @@ from pathlib import Path
 
 from edge.errors import ConeracerError
 
-GENERATORS = ("seed", "seed-simple", "hard")
+GENERATORS = ("seed", "seed-simple", "hard", "tight")
 DEFAULT_TRACK = Path(__file__).parent / "tracks" / "FSG.yaml"
 
 

@@ -9,7 +9,11 @@
   0, and so the start, in the middle of the longest edge rather than on a corner).
 - `hard_track`: a star polygon whose corners are filleted with arcs (long straights, corners of
   every radius, one forced hairpin), a chicane on the longest straight and a width that varies
-  along the lap, inside FS rules (width >= 3 m, cone spacing <= 5 m, hairpin outer radius >= 9 m).
+  along the lap, inside FS rules (width >= 3 m, cone spacing <= 5 m) and a stricter hairpin bound
+  (outer radius >= 9 m, where the rules ask for a 9 m outer diameter).
+- `tight`: the same construction on a compact lap (120-200 m) with 6-10 corners and hairpins down
+  to the rules' minimum (outer radius 4.5 m): what real autocross layouts look like (FSG, the EUFS
+  and QUT test tracks have a quarter to a half of their lap under 10 m radius; `hard` has a tenth).
 
 Every candidate is checked (`hil.validate`); a failed draw is redrawn from the same generator, so a
 seed always gives the same track. All lengths are full scale: profiles scale them (`Track.scaled`).
@@ -197,12 +201,13 @@ def _straight_runs(straight: np.ndarray) -> list[tuple[int, int]]:
     return sorted(runs, key=lambda r: -r[1])
 
 
-def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5):
+def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5, size_m: tuple = (60.0, 80.0),
+                    corners: tuple = (5, 9), inner_clear_m: float = 2.0, spread: float = 2.2):
     w_min = rules.min_width_m + 0.3
     w_max = w_min + rng.uniform(0.5, 2.0)
-    r_min = max(rules.min_outer_radius_m - w_min / 2.0, w_max / 2.0 + 2.0) + 0.5
-    nv = int(rng.integers(5, 9))
-    R = rng.uniform(60.0, 80.0)
+    r_min = max(rules.min_outer_radius_m - w_min / 2.0, w_max / 2.0 + inner_clear_m) + 0.5
+    nv = int(rng.integers(*corners))
+    R = rng.uniform(*size_m)
     ang = (np.arange(nv) + rng.uniform(-0.3, 0.3, nv)) * 2 * np.pi / nv + rng.uniform(0, 2 * np.pi)
     rad = R * rng.uniform(0.45, 1.0, nv)
     # one forced hairpin: a far vertex with its neighbours pulled in and close by in angle
@@ -215,7 +220,7 @@ def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5):
     ang, rad = ang[order] % (2 * np.pi), rad[order]
     h = int(np.flatnonzero(order == h)[0])
     verts = np.column_stack([rad * np.cos(ang), rad * np.sin(ang)])
-    radii = r_min * rng.uniform(1.0, 2.2, nv)
+    radii = r_min * rng.uniform(1.0, spread, nv)
     radii[h] = r_min
     radii = _fit_radii(verts, radii)
     if radii is None or np.any(radii < r_min):
@@ -297,12 +302,30 @@ def hard_track(seed: int, rules: FsRules = FsRules()) -> Track:
     raise GenerationError(f"hard generator found no valid track for seed {seed} in {MAX_ATTEMPTS} draws")
 
 
+# FS rules allow hairpins down to a 9 m outside diameter; `tight` goes there
+TIGHT_RULES = FsRules(min_outer_radius_m=4.5)
+
+
+def tight_track(seed: int, rules: FsRules = TIGHT_RULES) -> Track:
+    """A compact track of many tight corners (see module docstring), inside `rules`."""
+    rng = np.random.default_rng([seed, 0x5449])
+    for _ in range(MAX_ATTEMPTS):
+        t = _hard_candidate(rng, rules, size_m=(22.0, 40.0), corners=(6, 11), inner_clear_m=1.0, spread=3.0)
+        if t is None:
+            continue
+        if not check_fs_rules(t, rules):
+            return _with_name(t, f"tight-{seed}")
+    raise GenerationError(f"tight generator found no valid track for seed {seed} in {MAX_ATTEMPTS} draws")
+
+
 def generate(kind: str, seed: int) -> Track:
-    """`seed`, `seed-simple` or `hard`."""
+    """`seed`, `seed-simple`, `hard` or `tight`."""
     if kind == "seed":
         return seed_track(seed)
     if kind in ("seed-simple", "simple"):
         return seed_track(seed, simple=True)
     if kind == "hard":
         return hard_track(seed)
-    raise ValueError(f"unknown generator {kind!r}: use seed, seed-simple or hard")
+    if kind == "tight":
+        return tight_track(seed)
+    raise ValueError(f"unknown generator {kind!r}: use seed, seed-simple, hard or tight")

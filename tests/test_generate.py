@@ -5,23 +5,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.generate import generate, hard_track, seed_track
+from hil.generate import TIGHT_RULES, generate, hard_track, seed_track, tight_track
 from hil.validate import FsRules, check_fs_rules, validate_track
 
 SEEDS = range(100)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard"])
+@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard", "tight"])
 def test_hundred_seeded_tracks_validate(kind):
     for seed in SEEDS:
         t = generate(kind, seed)
         assert validate_track(t, FsRules().min_width_m) == [], (kind, seed)
         if kind == "hard":
             assert check_fs_rules(t) == [], seed
+        if kind == "tight":
+            assert check_fs_rules(t, TIGHT_RULES) == [], seed
 
 
-@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard"])
+@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard", "tight"])
 def test_same_seed_same_track_other_seed_other_track(kind):
     a, b, c = generate(kind, 11), generate(kind, 11), generate(kind, 12)
     np.testing.assert_array_equal(a.blue, b.blue)
@@ -87,3 +89,20 @@ def test_hard_tracks_have_hairpins_chicanes_straights_and_varying_width():
     assert chicanes >= 0.6 * n
     assert straights >= 0.8 * n
     assert np.median(width_span) > 0.5
+
+
+def test_tight_tracks_are_compact_with_hairpins_down_to_the_fs_minimum():
+    """`tight` covers what real autocross layouts have and `hard` does not: a short lap with many
+    corners, hairpins down to the rules' 9 m outside diameter (hard keeps a 9 m outer radius)."""
+    lengths, tight_frac, r_min, r_min_hard = [], [], [], []
+    for seed in range(20):
+        g = tight_track(seed).geometry()
+        assert check_fs_rules(tight_track(seed), TIGHT_RULES) == []
+        lengths.append(g.length_m)
+        tight_frac.append(np.mean(np.abs(g.curvature) > 0.1))  # radius under 10 m
+        r_min.append(1.0 / np.abs(g.curvature).max())
+        r_min_hard.append(1.0 / np.abs(hard_track(seed).geometry().curvature).max())
+    assert np.median(lengths) < 220.0
+    assert np.median(tight_frac) > 0.15
+    assert np.median(r_min) < 0.6 * np.median(r_min_hard)
+    assert min(r_min) > TIGHT_RULES.min_outer_radius_m - 0.5 * 5.0  # inner edge never folds

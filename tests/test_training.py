@@ -46,6 +46,51 @@ def test_registered_id_and_vector_env_step_many_tracks():
     assert obs.shape == (3, 35) and r.shape == (3,)
 
 
+def test_a_joined_track_spec_draws_from_each_generator():
+    env = ConeRacerEnv({"tracks": "hard+tight", "track_pool": 1000})
+    kinds = {env.reset(seed=s)[1]["track"].split("-")[0] for s in range(12)}
+    assert kinds == {"hard", "tight"}
+
+
+def test_slam_like_map_errors():
+    """Missed cones, flipped colours and false landmarks change what the map holds; the drifting
+    pose error keeps a cone consistent with the pose of its first sighting and off once the drift
+    has moved on."""
+    from edge.polyline import to_car_frame
+
+    base = {"tracks": "hard", "track_pool": 5, "map_noise_m": 0.0}
+    clean = ConeRacerEnv(base)
+    clean.reset(seed=4)
+    n = len(clean.world.cones)
+    env = ConeRacerEnv({**base, "miss_prob": 0.5})
+    env.reset(seed=4)
+    assert 0.3 * n < len(env.cones) < 0.7 * n
+    env = ConeRacerEnv({**base, "colour_flip": 1.0})
+    env.reset(seed=4)
+    by = np.isin(clean.world.cone_colour, (0, 1))
+    assert np.all(env.colour[by] != clean.world.cone_colour[by]) and np.isin(env.colour[by], (0, 1)).all()
+    env = ConeRacerEnv({**base, "false_per_100m": 10.0})
+    env.reset(seed=4)
+    assert len(env.cones) > n + 5
+    assert np.array_equal(env.cones[:n], clean.world.cones)
+
+    env = ConeRacerEnv({**base, "drift_m": 1.0, "drift_rad": 0.05, "drift_tau_s": 2.0, "pose_noise_m": 0.0,
+                        "pose_noise_rad": 0.0, "recent_s": 1000.0})
+    env.reset(seed=4)
+    assert np.abs(env.drift).max() > 0
+    first = np.flatnonzero(env.seen > 0)
+    assert len(first)
+    v = env._view()
+    true_local = to_car_frame(env.world.state.pose()[0], env.cones[first])
+    seen_local = to_car_frame(v.pose, env.mapped[first])
+    # locally consistent (to the small-angle rotation the env applies: 0.5 drift_rad^2 x range)
+    np.testing.assert_allclose(seen_local, true_local, atol=0.5 * np.abs(env.drift[2]) ** 2 * 5.0 + 1e-9)
+    for _ in range(200):  # 10 s: the drift has moved on
+        env.step(52)
+    later = to_car_frame(env._view().pose, env.mapped[first]) - to_car_frame(env.world.state.pose()[0], env.cones[first])
+    assert np.abs(later).max() > 0.05  # rc metres; the drift's std is 0.3 m here
+
+
 def test_reset_draws_a_new_training_track_and_seeds_replay():
     env = ConeRacerEnv({"tracks": "hard", "track_pool": 1000})
     names = {env.reset(seed=s)[1]["track"] for s in range(6)}

@@ -30,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 
 from edge.actions import ActionTable
+from edge.detections import COLOUR_CODE
 from edge.encoder import make_encoder
 from edge.errors import ConeracerError
 from edge.policy import PolicyView, PurePursuitPolicy
@@ -43,6 +44,7 @@ from hil.world import World
 from training.evaluate import TRAIN_SEED_BASE  # evaluation's generated tracks use seeds below it
 
 ENV_ID = "coneracer/ConeRacer-v0"
+BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
 _TRACKS: dict = {}  # (generator, seed, scale) -> Track with its geometry built, or None (refused)
 
 
@@ -51,7 +53,7 @@ class EnvConfig:
     profile: str = "rc-1-10"
     encoder: str = "boundary"
     reward: str = "progress"  # progress | checkpoint
-    tracks: str = "hard"  # hard | seed | seed-simple | mixed | circle
+    tracks: str = "hard"  # hard | tight | seed | seed-simple | mixed | circle, or several joined by "+"
     track_pool: int = 2000  # draw from this many training seeds (each built once per process)
     decision_period_s: float = 0.05
     max_episode_s: float = 60.0
@@ -67,6 +69,17 @@ class EnvConfig:
     stall_s: float = 4.0
     start_speed_frac: float = 0.0  # start rolling at up to this fraction of the speed cap
     random_start: bool = True  # start anywhere on the lap (not only the start line)
+    # SLAM-like map errors (all off by default; full-scale metres): a pose error that drifts
+    # (an Ornstein-Uhlenbeck process with this stationary std and time constant; each cone enters
+    # the map through the pose of its first sighting, so the map is consistent with the pose
+    # locally and off where the car comes back), cones the map never gets, false landmarks near
+    # the track, and cones mapped with the wrong colour
+    drift_m: float = 0.0
+    drift_rad: float = 0.0
+    drift_tau_s: float = 5.0
+    miss_prob: float = 0.0  # per cone per episode
+    false_per_100m: float = 0.0  # false landmarks per 100 m of lap
+    colour_flip: float = 0.0  # per cone per episode: the other side's colour
 
     @classmethod
     def from_dict(cls, d: dict) -> "EnvConfig":
@@ -125,6 +138,9 @@ class ConeRacerEnv(gym.Env):
             return circle_track().scaled(self.scale)
         if kind == "mixed":
             kind = ("hard", "seed")[int(self.np_random.integers(2))]
+        elif "+" in kind:
+            kinds = kind.split("+")
+            kind = kinds[int(self.np_random.integers(len(kinds)))]
         for _ in range(20):
             seed = TRAIN_SEED_BASE + int(self.np_random.integers(0, self.cfg.track_pool))
             key = (kind, seed, self.scale)
@@ -161,9 +177,7 @@ class ConeRacerEnv(gym.Env):
             rr.best_progress[:] = 0.0
             rr.timing[:] = True
         self.rig = StereoRig(self.profile, self.world.rng)
-        self.cones = self.world.cones
-        self.colour = self.world.cone_colour
-        self.cone_err = self.np_random.normal(0.0, self.cfg.map_noise_m * self.scale, self.cones.shape)
+        self._map_errors()
         self.last_seen = np.full(len(self.cones), -1e9)
         self.seen = np.zeros(len(self.cones), np.int32)
         self.expert.reset()
@@ -174,6 +188,38 @@ class ConeRacerEnv(gym.Env):
         self._observe_cones()
         return self._obs(), {"track": track.name}
 
+    def _map_errors(self) -> None:
+        """The cones as this episode's map will hold them: each with a fixed error, some missing,
+        some with the wrong colour, and false landmarks beside the track."""
+        cfg, rng, s = self.cfg, self.np_random, self.scale
+        cones, colour = self.world.cones, self.world.cone_colour.copy()
+        # (each draw only where its option is on: the default episode's random stream is unchanged)
+        if cfg.colour_flip > 0:
+            flip = (rng.uniform(size=len(cones)) < cfg.colour_flip) & np.isin(colour, (BLUE, YELLOW))
+            colour[flip] = np.where(colour[flip] == BLUE, YELLOW, BLUE)
+        if cfg.miss_prob > 0:
+            keep = rng.uniform(size=len(cones)) >= cfg.miss_prob
+            cones, colour = cones[keep], colour[keep]
+        n_false = int(rng.poisson(cfg.false_per_100m * self.world.geometry.length_m / (100.0 * s))) if cfg.false_per_100m > 0 else 0
+        if n_false and len(cones):
+            base = cones[rng.integers(len(cones), size=n_false)]
+            fake = base + rng.normal(0.0, 1.5 * s, (n_false, 2))
+            cones = np.vstack([cones, fake])
+            colour = np.concatenate([colour, rng.choice(np.array([BLUE, YELLOW], colour.dtype), n_false)])
+        self.cones, self.colour = cones, colour
+        self.mapped = cones + rng.normal(0.0, cfg.map_noise_m * s, cones.shape)
+        self.drift = np.zeros(3)
+        if cfg.drift_m > 0 or cfg.drift_rad > 0:  # start from the stationary distribution
+            self.drift = rng.normal(0.0, [cfg.drift_m * s, cfg.drift_m * s, cfg.drift_rad])
+
+    def _step_drift(self) -> None:
+        cfg = self.cfg
+        if cfg.drift_m <= 0 and cfg.drift_rad <= 0:
+            return
+        a = float(np.exp(-self.period / cfg.drift_tau_s))
+        sd = np.array([cfg.drift_m * self.scale, cfg.drift_m * self.scale, cfg.drift_rad]) * np.sqrt(1.0 - a * a)
+        self.drift = a * self.drift + self.np_random.normal(0.0, 1.0, 3) * sd
+
     # -- sensing ----------------------------------------------------------------------------
     def _observe_cones(self) -> None:
         pose = self.world.state.pose()[0]
@@ -183,6 +229,14 @@ class ConeRacerEnv(gym.Env):
             pts = np.column_stack([local[near], np.zeros(len(near))])
             ok = self.rig._in_view(*self.rig._project(pts))
             vis = near[ok]
+            new = vis[self.seen[vis] == 0]
+            if len(new) and self.drift.any():
+                # a cone enters the map through the pose estimate of the moment it is first seen:
+                # consistent with the pose while the drift lasts, off once it has moved on (a
+                # part of the track seen again later, the next lap)
+                dx, dy, dth = self.drift
+                rel = self.cones[new] - pose[:2]
+                self.mapped[new] += np.column_stack([dx - dth * rel[:, 1], dy + dth * rel[:, 0]])
             self.last_seen[vis] = self.t
             self.seen[vis] += 1
 
@@ -190,9 +244,9 @@ class ConeRacerEnv(gym.Env):
         st = self.world.state
         rng = self.np_random
         noise = np.array([*rng.normal(0.0, self.cfg.pose_noise_m * self.scale, 2), rng.normal(0.0, self.cfg.pose_noise_rad)])
-        pose = st.pose()[0] + noise
+        pose = st.pose()[0] + noise + self.drift
         keep = self.last_seen >= self.t - self.cfg.recent_s
-        return PolicyView(pose, (self.cones + self.cone_err)[keep], self.colour[keep], self.seen[keep],
+        return PolicyView(pose, self.mapped[keep], self.colour[keep], self.seen[keep],
                           float(st.vx[0]), float(st.r[0]), float(st.steer[0]), None)
 
     def _obs(self) -> np.ndarray:
@@ -240,6 +294,7 @@ class ConeRacerEnv(gym.Env):
         lap = bool(ev["lap_done"][0])
         off = bool(r.off[0])
         self._observe_cones()
+        self._step_drift()
         progress = (float(r.progress[0]) - p0) / self.scale
         if self.cfg.reward == "progress":
             reward += progress - self.cfg.cone_penalty * hits - self.cfg.step_cost
