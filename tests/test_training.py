@@ -239,6 +239,34 @@ def exported(tmp_path_factory):
     return d, res
 
 
+def test_a_run_can_start_from_another_runs_network(exported, tmp_path, rc):
+    """--init (fine-tuning): the network starts as the other run's, the rest fresh; the source is
+    recorded and travels into the exported model; a network of another shape is refused."""
+    from edge.errors import ConeracerError
+    from training.export import export
+
+    d, _ = exported
+    src = torch.load(d / "run" / "checkpoint.pt", weights_only=False)["learner"]["q"]
+    cfg = DqnConfig.from_dict({**SMALL, "total_steps": 200, "demo_steps": 0, "env": {**SMALL["env"], "tracks": "circle"}})
+    tr = Trainer(cfg, tmp_path / "ft", progress=False)
+    info = tr.init_from(d / "run")
+    assert info["steps"] == 300 and len(info["sha256"]) == 64
+    for k, v in tr.learner.q.state_dict().items():
+        assert torch.equal(v, src[k]) and torch.equal(tr.learner.target.state_dict()[k], src[k])
+    assert tr.step == 0 and tr.buf.size == 0
+    tr.run()
+    assert json.loads((tmp_path / "ft" / "init.json").read_text())["sha256"] == info["sha256"]
+    assert json.loads((tmp_path / "ft" / "result.json").read_text())["init_from"]["steps"] == 300
+    res = export(tmp_path / "ft" / "checkpoint.pt", tmp_path / "ft.onnx")
+    assert json.loads(OnnxPolicy(tmp_path / "ft.onnx", rc).metadata["init_from"])["sha256"] == info["sha256"]
+    wide = DqnConfig.from_dict({**SMALL, "hidden": [64, 64]})
+    with pytest.raises(ConeracerError, match="network is"):
+        Trainer(wide, tmp_path / "w", progress=False).init_from(d / "run" / "checkpoint.pt")
+    with pytest.raises(ConeracerError, match="no such file"):
+        Trainer(cfg, tmp_path / "x", progress=False).init_from(tmp_path / "nothing")
+    assert res["max_abs_diff"] <= 1e-5
+
+
 def test_export_parity_and_metadata(exported, rc):
     d, res = exported
     assert res["parity_observations"] == 1000 and res["max_abs_diff"] <= 1e-5
@@ -292,6 +320,9 @@ def test_cli_errors_are_one_line(tmp_path):
     out = subprocess.run([sys.executable, "-m", "training", "train", "--config", "nope", "--out", str(tmp_path / "r")],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "seed-report" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "training", "train", "--config", "circle", "--out", str(tmp_path / "r"),
+                          "--resume", "--init", str(tmp_path / "other")], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "use one" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_the_shipped_model_fits_the_car_and_says_how_it_was_made(rc):

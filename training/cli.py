@@ -66,6 +66,8 @@ def register_train(sub) -> None:
     p.add_argument("--config", default="default", help="a TOML file or a shipped config name (default, seed-report, circle)")
     p.add_argument("--out", required=True, help="run folder (runs/NAME)")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
+    p.add_argument("--init", default=None, metavar="RUN",
+                   help="start from another run's network (a run folder or checkpoint.pt): fine-tuning")
     p.add_argument("--steps", type=int, default=None, help="override total_steps")
     p.add_argument("--seed", type=int, default=None, help="override seed")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -80,6 +82,8 @@ def cmd_train(args) -> int:
     from training.dqn import DqnConfig
     from training.train import Trainer
 
+    if args.resume and args.init:
+        raise ConeracerError("--resume and --init: use one (--resume goes on with this run's own network)")
     cfg = DqnConfig.load(config_path(args.config))
     if args.set:
         cfg = apply_overrides(cfg, args.set)
@@ -90,6 +94,8 @@ def cmd_train(args) -> int:
     tr = Trainer(cfg, args.out, device=args.device, progress=not args.no_progress)
     if args.resume:
         tr.resume()
+    elif args.init:
+        tr.init_from(args.init)
     res = tr.run()
     print(json.dumps(res))
     return 130 if res["interrupted"] else 0

@@ -3,7 +3,8 @@
 The graph has one float input `obs` [batch, *encoder shape] and one output `q` [batch, actions].
 Metadata (what the car checks before it drives, edge/policy.py): `encoder` (id/version),
 `action_table` (JSON), `profile`; and for the record `config_digest`, `config_name`,
-`decision_period_s`, `trained_steps`, `commit` (git HEAD of the tree that exported it).
+`decision_period_s`, `trained_steps`, `commit` (git HEAD of the tree that exported it), and
+`init_from` (JSON) for a run started from another run's network.
 
 Parity: the exported model and the torch network are run on 1000 observations the training
 environment produces (its own encoder on generated tracks, under random actions); the largest
@@ -80,6 +81,7 @@ def export(checkpoint: str | Path, out: str | Path, *, parity_n: int = 1000) -> 
     props = {"encoder": meta["encoder"], "action_table": meta["action_table"], "profile": meta["profile"],
              "config_digest": meta["config_digest"], "config_name": meta.get("config_name", ""),
              "decision_period_s": str(meta["decision_period_s"]), "trained_steps": str(ck["step"]),
+             **({"init_from": json.dumps(meta["init_from"])} if meta.get("init_from") else {}),
              "commit": _commit(), "producer": "coneracer export"}
     del model.metadata_props[:]
     for k, v in props.items():

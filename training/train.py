@@ -66,12 +66,41 @@ class Trainer:
         self.progress = progress
         self.recent: list[dict] = []
         self._stop = False
+        self.init: dict | None = None  # where the network started from (`init_from`), for the record
 
     # -- bookkeeping ------------------------------------------------------------------------
     def meta(self) -> dict:
         e = self.envs[0]
-        return {"encoder": e.encoder.name, "profile": e.profile.name, "action_table": e.table.to_json(),
-                "config_digest": self.cfg.digest(), "decision_period_s": e.period, "config_name": self.cfg.name}
+        m = {"encoder": e.encoder.name, "profile": e.profile.name, "action_table": e.table.to_json(),
+             "config_digest": self.cfg.digest(), "decision_period_s": e.period, "config_name": self.cfg.name}
+        if self.init is not None:
+            m["init_from"] = self.init
+        return m
+
+    def init_from(self, source: str | Path) -> dict:
+        """Start from another run's network (fine-tuning: a trained policy on new tracks or env
+        settings). Its encoder, profile, action table and network shape must be this run's; the
+        optimiser, counters and buffer start fresh. Recorded in the run's `init.json` and in the
+        checkpoint's metadata (the exported model carries it as `init_from`)."""
+        import hashlib
+
+        p = Path(source)
+        p = p / "checkpoint.pt" if p.is_dir() else p
+        ck = load_checkpoint(p)
+        mine, theirs = self.meta(), ck.get("meta", {})
+        for k in ("encoder", "profile", "action_table"):
+            if theirs.get(k) != mine[k]:
+                raise ConeracerError(f"--init {p}: its {k} is {str(theirs.get(k))[:80]!r}, this run's {str(mine[k])[:80]!r}")
+        spec = ck["learner"].get("spec")
+        if spec != self.learner.q.spec():
+            raise ConeracerError(f"--init {p}: its network is {spec}, this config builds {self.learner.q.spec()}")
+        self.learner.q.load_state_dict(ck["learner"]["q"])
+        self.learner.target.load_state_dict(ck["learner"]["q"])
+        self.init = {"checkpoint": str(p), "sha256": hashlib.sha256(p.read_bytes()).hexdigest(),
+                     "steps": int(ck["step"]), "config_digest": theirs.get("config_digest"),
+                     "config_name": theirs.get("config_name")}
+        (self.out / "init.json").write_text(json.dumps(self.init, indent=1) + "\n")
+        return self.init
 
     def save(self) -> Path:
         ck = {"learner": self.learner.state(), "step": self.step, "episodes": self.episodes, "eps": self.eps,
@@ -97,6 +126,7 @@ class Trainer:
         self.step, self.episodes, self.eps = int(ck["step"]), int(ck["episodes"]), float(ck["eps"])
         self.rng.bit_generator.state = ck["rng"]
         torch.set_rng_state(ck["torch_rng"])
+        self.init = ck.get("meta", {}).get("init_from")
         rp = self.out / "replay.npz"
         if rp.is_file():
             with np.load(rp) as d:
@@ -236,6 +266,8 @@ class Trainer:
                "total_wall_s": round(time.perf_counter() - t_all, 1),
                "mean_return_50": round(float(np.mean([x["return"] for x in rr])), 2) if rr else None,
                "mean_laps_50": round(float(np.mean([x["laps"] for x in rr])), 3) if rr else None}
+        if self.init is not None:
+            res["init_from"] = self.init
         (self.out / "result.json").write_text(json.dumps(res) + "\n")
         return res
 
