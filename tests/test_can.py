@@ -163,3 +163,34 @@ def test_frame_dataclass_keeps_the_timestamp():
     c = Codec()
     m = c.encode("VCU2AI_Speeds", {}, timestamp=1.25)
     assert isinstance(c.decode(m), Frame) and c.decode(m).timestamp == 1.25
+
+
+def test_the_in_process_bus_is_python_cans_virtual_bus_with_a_cheaper_copy():
+    """`virtual:NAME` opens InProcessBus: frames cross to and from python-can's own virtual
+    interface on the same channel, each receiver gets its own copy (a sender that reuses its
+    buffer changes nothing received), and a bus does not hear itself."""
+    from edge.canbus import InProcessBus, open_bus
+
+    a = open_bus("virtual:inproc-test")
+    plain = can.Bus(interface="virtual", channel="inproc-test", receive_own_messages=False)
+    other = open_bus("virtual:inproc-test")
+    try:
+        assert isinstance(a, InProcessBus)
+        data = bytearray(b"\x01\x02\x03\x04\x05\x06\x07\x08")
+        msg = can.Message(arbitration_id=0x510, is_extended_id=False, data=data, timestamp=12.5)
+        a.send(msg)
+        data[0] = 0xFF  # the sender reuses its buffer
+        got = [plain.recv(timeout=1.0), other.recv(timeout=1.0)]
+        for m in got:
+            assert m is not None and m.arbitration_id == 0x510 and not m.is_extended_id and m.dlc == 8
+            assert bytes(m.data) == b"\x01\x02\x03\x04\x05\x06\x07\x08" and m.is_rx and m.channel == "inproc-test"
+        assert got[0] is not got[1] and got[0].data is not got[1].data
+        assert a.recv(timeout=0.05) is None  # not its own frame
+        plain.send(can.Message(arbitration_id=0x511, is_extended_id=False, data=b"\x09"))
+        back = a.recv(timeout=1.0)
+        assert back is not None and back.arbitration_id == 0x511 and bytes(back.data) == b"\x09"
+    finally:
+        for b in (a, plain, other):
+            b.shutdown()
+    with pytest.raises(can.CanOperationError):
+        a.send(msg)  # closed
