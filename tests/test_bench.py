@@ -27,3 +27,4 @@ def test_world_bench_json():
 def test_hil_bench_json():
     out = bench("bench/hil.py", "--repeats", "1", "--profile", "rc-1-10", "--json")
     assert out["x_realtime"] > 0 and out["sim_s"] > 5.0
+    assert out["baseline_x_realtime"] > 0 and out["ratio"] == pytest.approx(out["x_realtime"] / out["baseline_x_realtime"], rel=0.01)
