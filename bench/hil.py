@@ -1,7 +1,7 @@
 """Benchmark: lock-step HIL speed with the protocol in the loop (simulated s per wall s).
 
 Runs the built-in truth AI through the ADS-DV protocol over the in-process virtual bus
-(`virtual:NAME`, edge.canbus.InProcessBus) on the built-in FSG layout (one core) and reports the
+(`virtual:NAME`, hil.bus.InProcessBus) on the built-in FSG layout (one core) and reports the
 median over repeats; alternating with those runs, the same over python-can's plain virtual bus
 (which deep-copies every frame it delivers) as the in-process baseline, and the ratio.
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS, AiHalf, Request
 from edge.can.codec import AI2VCU, Codec
-from edge.canbus import open_bus  # noqa: F401  (re-exported: hil.lockstep.open_bus)
+from hil.bus import open_bus  # noqa: F401  (re-exported: hil.lockstep.open_bus)
 from edge.errors import ConeracerError
 from edge.imu import ImuSample
 from edge.longitudinal import PROTOCOL_TRQ_MAX_NM

@@ -166,10 +166,10 @@ def test_frame_dataclass_keeps_the_timestamp():
 
 
 def test_the_in_process_bus_is_python_cans_virtual_bus_with_a_cheaper_copy():
-    """`virtual:NAME` opens InProcessBus: frames cross to and from python-can's own virtual
-    interface on the same channel, each receiver gets its own copy (a sender that reuses its
-    buffer changes nothing received), and a bus does not hear itself."""
-    from edge.canbus import InProcessBus, open_bus
+    """The HIL's `virtual:NAME` opens InProcessBus: frames cross to and from python-can's own
+    virtual interface on the same channel (what the edge daemon opens), each receiver gets its own
+    copy (a sender that reuses its buffer changes nothing received), and a bus does not hear itself."""
+    from hil.bus import InProcessBus, open_bus
 
     a = open_bus("virtual:inproc-test")
     plain = can.Bus(interface="virtual", channel="inproc-test", receive_own_messages=False)

@@ -1,0 +1,46 @@
+"""The HIL's CAN bus: `virtual:NAME` opens `InProcessBus`, anything else goes to edge.canbus.open_bus.
+
+`InProcessBus` is python-can's virtual bus (same channels, queues and semantics: a bus opened with
+python-can's own `virtual` interface on the same channel, as the edge daemon does, hears it and is
+heard) except that each receiver's copy of a frame is built field by field instead of by
+`copy.deepcopy`, about a tenth of the cost; the lock-step HIL moves some 1,200 frames per simulated
+second through it. It lives in hil/, not edge/: like python-can's virtual bus it stamps received
+frames with the wall clock, which the car's code never reads.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+
+import can
+from can.interfaces.virtual import VirtualBus
+
+from edge.canbus import open_bus as edge_open_bus
+
+
+class InProcessBus(VirtualBus):
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        all_sent = True
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            copy = can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                               is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
+                               channel=self.channel_id, dlc=msg.dlc, data=bytearray(msg.data), is_fd=msg.is_fd,
+                               is_rx=bus_queue is not self.queue, bitrate_switch=msg.bitrate_switch,
+                               error_state_indicator=msg.error_state_indicator)
+            try:
+                bus_queue.put(copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+
+def open_bus(spec: str | None = None, **kw) -> can.BusABC:
+    if spec and spec.partition(":")[0] == "virtual":
+        return InProcessBus(channel=spec.partition(":")[2] or "coneracer", receive_own_messages=False)
+    return edge_open_bus(spec, **kw)
