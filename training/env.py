@@ -112,6 +112,8 @@ class ConeRacerEnv(gym.Env):
     def __init__(self, config: EnvConfig | dict | None = None, track: Track | None = None, **kw):
         base = config.as_dict() if isinstance(config, EnvConfig) else (config or {})
         cfg = EnvConfig.from_dict({**base, **kw})
+        if cfg.drift_tau_s <= 0:
+            raise ConeracerError(f"env drift_tau_s {cfg.drift_tau_s!r}: must be > 0 (seconds)")
         if cfg.reward not in ("progress", "checkpoint"):
             raise ConeracerError(f"env reward {cfg.reward!r}: use progress or checkpoint")
         self.cfg = cfg
@@ -128,6 +130,12 @@ class ConeRacerEnv(gym.Env):
         self.speed_cap = 0.8 * self.profile.max_speed_mps  # the supervisor's cap
         self.world: World | None = None
         self.expert = PurePursuitPolicy(self.profile)
+        # the drifting pose error's per-step decay and innovation std (None: no drift)
+        self._drift_a = float(np.exp(-self.period / cfg.drift_tau_s))
+        self._drift_sd = None
+        if cfg.drift_m > 0 or cfg.drift_rad > 0:
+            self._drift_sd = np.array([cfg.drift_m * self.scale, cfg.drift_m * self.scale, cfg.drift_rad]) \
+                * np.sqrt(1.0 - self._drift_a ** 2)
 
     # -- episode set-up ---------------------------------------------------------------------
     def _draw_track(self) -> Track:
@@ -137,8 +145,8 @@ class ConeRacerEnv(gym.Env):
         if kind == "circle":
             return circle_track().scaled(self.scale)
         if kind == "mixed":
-            kind = ("hard", "seed")[int(self.np_random.integers(2))]
-        elif "+" in kind:
+            kind = "hard+seed"
+        if "+" in kind:
             kinds = kind.split("+")
             kind = kinds[int(self.np_random.integers(len(kinds)))]
         for _ in range(20):
@@ -209,16 +217,13 @@ class ConeRacerEnv(gym.Env):
         self.cones, self.colour = cones, colour
         self.mapped = cones + rng.normal(0.0, cfg.map_noise_m * s, cones.shape)
         self.drift = np.zeros(3)
-        if cfg.drift_m > 0 or cfg.drift_rad > 0:  # start from the stationary distribution
+        if self._drift_sd is not None:  # start from the stationary distribution
             self.drift = rng.normal(0.0, [cfg.drift_m * s, cfg.drift_m * s, cfg.drift_rad])
 
     def _step_drift(self) -> None:
-        cfg = self.cfg
-        if cfg.drift_m <= 0 and cfg.drift_rad <= 0:
+        if self._drift_sd is None:
             return
-        a = float(np.exp(-self.period / cfg.drift_tau_s))
-        sd = np.array([cfg.drift_m * self.scale, cfg.drift_m * self.scale, cfg.drift_rad]) * np.sqrt(1.0 - a * a)
-        self.drift = a * self.drift + self.np_random.normal(0.0, 1.0, 3) * sd
+        self.drift = self._drift_a * self.drift + self.np_random.normal(0.0, 1.0, 3) * self._drift_sd
 
     # -- sensing ----------------------------------------------------------------------------
     def _observe_cones(self) -> None:
