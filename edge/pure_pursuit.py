@@ -81,6 +81,9 @@ def speed_profile(path: np.ndarray, p: PursuitParams) -> np.ndarray:
     return v
 
 
+_WINDOW = np.arange(-5, 40)  # the local search: a few points behind the last nearest, more ahead
+
+
 class PurePursuit:
     """Follows one closed path. `command(pose, speed)` -> (steer_rad, accel_mps2)."""
 
@@ -96,17 +99,17 @@ class PurePursuit:
         self.idx: int | None = None
 
     def _nearest(self, xy: np.ndarray) -> int:
-        d2 = ((self.path - xy) ** 2).sum(axis=1)
         if self.idx is None:
-            self.idx = int(np.argmin(d2))
+            self.idx = int(np.argmin(((self.path - xy) ** 2).sum(axis=1)))
             return self.idx
         # local search ahead of the last index keeps it on the right branch where the path comes
         # close to itself; fall back to a global search if the car is far from that window
-        n = len(self.path)
-        window = (self.idx + np.arange(-5, 40)) % n
-        k = int(window[np.argmin(d2[window])])
-        if d2[k] > 4.0 * (self.p.lookahead_min_m**2):
-            k = int(np.argmin(d2))
+        window = (self.idx + _WINDOW) % len(self.path)
+        d2 = ((self.path[window] - xy) ** 2).sum(axis=1)
+        i = int(np.argmin(d2))
+        k = int(window[i])
+        if d2[i] > 4.0 * (self.p.lookahead_min_m**2):
+            k = int(np.argmin(((self.path - xy) ** 2).sum(axis=1)))
         self.idx = k
         return k
 

@@ -12,10 +12,17 @@
   `dnf_off_s`), stops making progress for `stall_s`, drives the wrong way, or runs out of time.
 - Checkpoints (the seed's reward): claimed once, in any order, when the car's centre passes
   within one cone spacing.
+
+`RaceControl.update` runs in a numba-compiled per-car kernel (`_update_kernel`: the nearest point
+of the centreline by a scan of its segments, point-in-area by crossings of the area's rings);
+`RaceControl(..., backend="numpy")` runs the same accounting vectorised in numpy and shapely (the
+fallback without numba, and the reference the kernel is tested against). For one car the numpy
+path's cost is call overhead, not arithmetic: the kernel is one call per step.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +30,13 @@ import shapely
 
 from hil.track import Track
 
+try:  # numba compiles the per-car kernel; without it the numpy path runs
+    import numba
+except ImportError:  # pragma: no cover - numba is part of the hil extra
+    numba = None
+
 CONE_PENALTY_S = 2.0
+DNF_REASONS = ("left the track", "no progress", "wrong way", "time limit")  # kernel codes 1..4, in this order
 
 
 @dataclass
@@ -53,7 +66,13 @@ class CarRace:
 class RaceControl:
     def __init__(self, track: Track, n: int, laps: int, car_size_m: tuple[float, float],
                  wheel_pos_m: np.ndarray, cone_radius_m: float,
-                 max_time_s: float | None = None, stall_s: float = 10.0, dnf_off_s: float = 1.0):
+                 max_time_s: float | None = None, stall_s: float = 10.0, dnf_off_s: float = 1.0,
+                 backend: str = "auto"):
+        if backend == "auto":
+            backend = "numba" if numba is not None else "numpy"
+        if backend not in ("numba", "numpy"):
+            raise ValueError(f"unknown backend {backend!r}: use numba or numpy")
+        self.backend = backend
         self.track = track
         self.g = track.geometry()
         self.n, self.target_laps = n, laps
@@ -73,6 +92,23 @@ class RaceControl:
         self.claimed = np.zeros((n, len(cp)), bool)
         self.t = 0.0
         self.race: CarRace | None = None
+        if backend == "numba":
+            # the ring's segments (closed) with their start arc lengths, the area's ring edges
+            ring = np.asarray(self.ring.coords, float)
+            a, b = ring[:-1], ring[1:]
+            seg_len = np.linalg.norm(b - a, axis=1)
+            self._seg = np.ascontiguousarray(np.column_stack([a, b - a, np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]),
+                                                              seg_len]))
+            polys = getattr(self.g.area, "geoms", [self.g.area])
+            edges = []
+            for poly in polys:
+                for r in [poly.exterior, *poly.interiors]:
+                    c = np.asarray(r.coords, float)
+                    edges.append(np.column_stack([c[:-1], c[1:]]))
+            self._edges = np.ascontiguousarray(np.vstack(edges))
+            self.checkpoints = np.ascontiguousarray(self.checkpoints, float).reshape(-1, 2)
+            self.cones = np.ascontiguousarray(self.cones, float)
+            _warm_up()
 
     def _s(self, x, y):
         return shapely.line_locate_point(self.ring, shapely.points(np.column_stack([x, y])))
@@ -95,6 +131,8 @@ class RaceControl:
 
     def update(self, t: float, state) -> dict:
         """Account one step at time t for every car. Returns this step's events as arrays."""
+        if self.backend == "numba":
+            return self._update_numba(t, state)
         r = self.race
         dt = t - self.t
         self.t = t
@@ -156,6 +194,37 @@ class RaceControl:
                 r.dnf_reason[i] = why
         return {"lap_done": lap_done, "new_off_track": new_off, "cone_hits": n_hits, "checkpoints": new_cp}
 
+    def _update_numba(self, t: float, state) -> dict:
+        r = self.race
+        dt = t - self.t
+        self.t = t
+        n = self.n
+        # the kernel updates the race arrays in place: make sure each is the kernel's own dtype
+        for name, dtype in _RACE_DTYPES:
+            a = getattr(r, name)
+            if a.dtype != dtype or not a.flags.c_contiguous:
+                setattr(r, name, np.ascontiguousarray(a, dtype))
+        lap_done, new_off = np.zeros(n, bool), np.zeros(n, bool)
+        lap_time, lap_pen = np.zeros(n), np.zeros(n)
+        n_hits, dnf_code = np.zeros(n, np.int64), np.zeros(n, np.int64)
+        new_cp = np.zeros(self.claimed.shape, bool)
+        lim = math.inf if self.max_time_s is None else float(self.max_time_s)
+        _update_numba(
+            float(t), float(dt), np.ascontiguousarray(state.x, float), np.ascontiguousarray(state.y, float),
+            np.ascontiguousarray(state.yaw, float), self._seg, float(self.L), self._edges, self.wheel_pos,
+            self.cones, self.car_size[0] / 2.0 + self.cone_r, self.car_size[1] / 2.0 + self.cone_r,
+            self.checkpoints, float(self.cp_radius) ** 2, float(self.stall_s), float(self.dnf_off_s), lim,
+            int(self.target_laps), CONE_PENALTY_S,
+            r.progress, r.s_prev, r.timing, r.lap_start_t, r.laps, r.off, r.off_track, r.off_track_s,
+            r.centre_off_s, r.cones_hit, r.lap_cones, r.best_progress, r.best_progress_t, r.dnf, r.finished,
+            self.hit_by, self.claimed, lap_done, lap_time, lap_pen, new_off, n_hits, new_cp, dnf_code)
+        for i in np.flatnonzero(lap_done):
+            r.lap_times[i].append(float(lap_time[i]))
+            r.lap_penalties[i].append(float(lap_pen[i]))
+        for i in np.flatnonzero(dnf_code):
+            r.dnf_reason[i] = DNF_REASONS[dnf_code[i] - 1]
+        return {"lap_done": lap_done, "new_off_track": new_off, "cone_hits": n_hits, "checkpoints": new_cp}
+
     def _cone_hits(self, state) -> np.ndarray:
         half_l = self.car_size[0] / 2.0 + self.cone_r
         half_w = self.car_size[1] / 2.0 + self.cone_r
@@ -181,3 +250,140 @@ class RaceControl:
             "dnf_reason": r.dnf_reason[i],
             "finished": bool(r.finished[i]),
         }
+
+
+_RACE_DTYPES = [("progress", np.float64), ("s_prev", np.float64), ("timing", np.bool_), ("lap_start_t", np.float64),
+                ("laps", np.int64), ("off", np.bool_), ("off_track", np.int64), ("off_track_s", np.float64),
+                ("centre_off_s", np.float64), ("cones_hit", np.int64), ("lap_cones", np.int64),
+                ("best_progress", np.float64), ("best_progress_t", np.float64), ("dnf", np.bool_), ("finished", np.bool_)]
+
+
+def _locate(px, py, seg):  # pragma: no cover - compiled
+    """Arc length of the point of the ring nearest to (px, py): the first segment at least distance."""
+    best, s = np.inf, 0.0
+    for k in range(seg.shape[0]):
+        ax, ay, dx, dy, s0, ln = seg[k, 0], seg[k, 1], seg[k, 2], seg[k, 3], seg[k, 4], seg[k, 5]
+        ll = dx * dx + dy * dy
+        u = ((px - ax) * dx + (py - ay) * dy) / ll if ll > 0.0 else 0.0
+        u = min(max(u, 0.0), 1.0)
+        ex, ey = ax + u * dx - px, ay + u * dy - py
+        d2 = ex * ex + ey * ey
+        if d2 < best:
+            best, s = d2, s0 + u * ln
+    return s
+
+
+def _inside(px, py, edges):  # pragma: no cover - compiled
+    """Even-odd crossing test over every ring of the area (exterior and holes)."""
+    c = False
+    for k in range(edges.shape[0]):
+        x1, y1, x2, y2 = edges[k, 0], edges[k, 1], edges[k, 2], edges[k, 3]
+        if (y1 > py) != (y2 > py) and px < (x2 - x1) * (py - y1) / (y2 - y1) + x1:
+            c = not c
+    return c
+
+
+def _update_kernel(t, dt, x, y, yaw, seg, L, edges, wheel_pos, cones, half_l, half_w, cps, cp_r2, stall_s,
+                   dnf_off_s, max_time, target_laps, cone_pen, progress, s_prev, timing, lap_start_t, laps, off,
+                   off_track, off_track_s, centre_off_s, cones_hit, lap_cones, best_progress, best_progress_t,
+                   dnf, finished, hit_by, claimed, lap_done, lap_time, lap_pen, new_off, n_hits, new_cp,
+                   dnf_code):  # pragma: no cover - compiled
+    """`RaceControl.update`'s accounting per car, in place, in the numpy path's order."""
+    for i in range(x.shape[0]):
+        active = not (dnf[i] or finished[i])
+        s = _locate(x[i], y[i], seg)
+        ds = (s - s_prev[i] + L / 2) % L - L / 2
+        s_prev[i] = s
+        old = progress[i]
+        if active:
+            progress[i] = progress[i] + ds
+        start = active and not timing[i] and old < 0.0 and progress[i] >= 0.0
+        if start:
+            timing[i] = True
+            lap_start_t[i] = t
+        if active and timing[i] and math.floor(progress[i] / L) > math.floor(old / L) and progress[i] > 0 and not start:
+            lap_done[i] = True
+            lap_time[i] = t - lap_start_t[i]
+            lap_pen[i] = cone_pen * lap_cones[i]
+            lap_cones[i] = 0
+            lap_start_t[i] = t
+            laps[i] += 1
+        if laps[i] >= target_laps:
+            finished[i] = True
+        c, sn = math.cos(yaw[i]), math.sin(yaw[i])
+        all_in = True
+        for w in range(wheel_pos.shape[0]):
+            wx = x[i] + wheel_pos[w, 0] * c - wheel_pos[w, 1] * sn
+            wy = y[i] + wheel_pos[w, 0] * sn + wheel_pos[w, 1] * c
+            if not _inside(wx, wy, edges):
+                all_in = False
+                break
+        o = active and not all_in
+        new_off[i] = o and not off[i]
+        if new_off[i]:
+            off_track[i] += 1
+        if o:
+            off_track_s[i] += dt
+        off[i] = o
+        if active and not _inside(x[i], y[i], edges):
+            centre_off_s[i] += dt
+        else:
+            centre_off_s[i] = 0.0
+        nh = 0
+        if active:
+            for k in range(cones.shape[0]):
+                if hit_by[i, k]:
+                    continue
+                dx, dy = cones[k, 0] - x[i], cones[k, 1] - y[i]
+                if abs(dx * c + dy * sn) <= half_l and abs(-dx * sn + dy * c) <= half_w:
+                    hit_by[i, k] = True
+                    nh += 1
+            for k in range(cps.shape[0]):
+                dx, dy = cps[k, 0] - x[i], cps[k, 1] - y[i]
+                if dx * dx + dy * dy < cp_r2 and not claimed[i, k]:
+                    claimed[i, k] = True
+                    new_cp[i, k] = True
+        n_hits[i] = nh
+        cones_hit[i] += nh
+        lap_cones[i] += nh
+        if progress[i] > best_progress[i] + 0.5:
+            best_progress[i] = progress[i]
+            best_progress_t[i] = t
+        if active and not dnf[i]:
+            code = 0
+            if centre_off_s[i] > dnf_off_s:
+                code = 1
+            elif (t - best_progress_t[i]) > stall_s:
+                code = 2
+            elif progress[i] < best_progress[i] - 0.25 * L:
+                code = 3
+            elif t > max_time:
+                code = 4
+            if code:
+                dnf[i] = True
+                dnf_code[i] = code
+
+
+if numba is not None:
+    _locate = numba.njit(cache=True)(_locate)
+    _inside = numba.njit(cache=True)(_inside)
+    _update_numba = numba.njit(cache=True)(_update_kernel)
+else:  # pragma: no cover
+    _update_numba = None
+_warm = False
+
+
+def _warm_up() -> None:
+    """Load the compiled kernel (from numba's cache, or compile it) once per process, with the
+    argument types of a real call, so a run's first step does not pay for it."""
+    global _warm
+    if _warm or _update_numba is None:
+        return
+    _warm = True
+    f, b, i = (lambda k: np.zeros(k)), (lambda *k: np.zeros(k, bool)), (lambda k: np.zeros(k, np.int64))
+    sq = np.array([[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 1.0, 1.0], [1.0, 1.0, 0.0, 0.0]])
+    seg = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 1.0]])
+    _update_numba(0.01, 0.01, f(1), f(1), f(1), seg, 1.0, sq, np.zeros((4, 2)), np.zeros((1, 2)), 0.1, 0.1,
+                  np.zeros((1, 2)), 1.0, 10.0, 1.0, math.inf, 1, CONE_PENALTY_S, f(1), f(1), b(1), f(1), i(1), b(1),
+                  i(1), f(1), f(1), i(1), i(1), f(1), f(1), b(1), b(1), b(1, 1), b(1, 1), b(1), f(1), f(1), b(1),
+                  i(1), b(1, 1), i(1))

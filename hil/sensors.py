@@ -131,16 +131,18 @@ class WheelSensors:
         d[:, :2] = state.steer[:, None]
         return np.maximum(vx * np.cos(d) + vy * np.sin(d), 0.0)
 
-    def advance(self, state, dt: float, slip: np.ndarray | float = 0.0) -> None:
-        """Integrate wheel rotation over one step (slip adds spin, e.g. a wheel-slip fault)."""
-        w = self.true_wheel_speed(state) * (1.0 + np.asarray(slip)) / self.p.vehicle.wheel_radius_m
-        self.angle += w * dt
+    def advance(self, state, dt: float, slip: np.ndarray | float = 0.0, speed: np.ndarray | None = None) -> None:
+        """Integrate wheel rotation over one step (slip adds spin, e.g. a wheel-slip fault).
+        `speed`: `true_wheel_speed(state)` when the caller has it already."""
+        ws = self.true_wheel_speed(state) if speed is None else speed
+        self.angle += ws * (1.0 + np.asarray(slip)) / self.p.vehicle.wheel_radius_m * dt
 
-    def read(self, state, slip: np.ndarray | float = 0.0) -> dict[str, np.ndarray]:
+    def read(self, state, slip: np.ndarray | float = 0.0, speed: np.ndarray | None = None) -> dict[str, np.ndarray]:
         s = self.p.sensors
         rng = self.rng
         n = state.n
-        rpm_true = self.true_wheel_speed(state) * (1.0 + np.asarray(slip)) / self.p.vehicle.wheel_radius_m * 60.0 / (2 * math.pi)
+        ws = self.true_wheel_speed(state) if speed is None else speed
+        rpm_true = ws * (1.0 + np.asarray(slip)) / self.p.vehicle.wheel_radius_m * 60.0 / (2 * math.pi)
         rpm = np.maximum(np.round(rpm_true + rng.normal(0.0, s.wheel_speed_noise_rpm, (n, 4))), 0.0)
         pulses = np.floor(self.angle / (2 * math.pi) * self.p.encoder.pulses_per_rev).astype(np.int64) % 65536
         out = {

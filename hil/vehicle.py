@@ -98,6 +98,8 @@ class VehicleModel:
         self.profile = profile
         self.model = model
         self.backend = backend
+        if backend == "numba":
+            _warm_up()
         p = profile
         self.L = p.vehicle.wheelbase_m
         self.lf = p.vehicle.cg_to_front_m
@@ -132,10 +134,10 @@ class VehicleModel:
         n_sub = self.substeps if dt is None else max(1, int(round(dt / self.h)))
         h = (self.dt if dt is None else dt) / n_sub
         n = s.n
-        steer_cmd = np.clip(np.broadcast_to(np.asarray(cmd.steer_rad, float), (n,)), -self.steer_max, self.steer_max)
-        torque = np.maximum(np.broadcast_to(np.asarray(cmd.torque_nm, float), (n,)), 0.0)
-        brake = np.clip(np.broadcast_to(np.asarray(cmd.brake, float), (n,)), 0.0, 1.0)
-        ebs = np.broadcast_to(np.asarray(cmd.ebs, bool), (n,))
+        steer_cmd = np.clip(_per_car(cmd.steer_rad, n, float), -self.steer_max, self.steer_max)
+        torque = np.maximum(_per_car(cmd.torque_nm, n, float), 0.0)
+        brake = np.clip(_per_car(cmd.brake, n, float), 0.0, 1.0)
+        ebs = _per_car(cmd.ebs, n, bool)
         f_drive_cmd = torque / self.rw
         f_stop = brake * self.brake_f + np.where(ebs, self.ebs_f, 0.0)
         if self.backend == "numba":
@@ -224,6 +226,12 @@ class VehicleModel:
         return s.x - self.lr * np.cos(s.yaw), s.y - self.lr * np.sin(s.yaw)
 
 
+def _per_car(v, n: int, dtype) -> np.ndarray:
+    """A command field as an (n,) array (a scalar or a one-element array is repeated)."""
+    a = np.asarray(v, dtype)
+    return a if a.shape == (n,) else np.broadcast_to(a, (n,))
+
+
 def _kernel(x, y, yaw, vx, vy, r, steer, ax, steer_cmd, f_drive_cmd, f_stop, p, n_sub, h):  # pragma: no cover
     """The substep equations of `VehicleModel._substep`, per car, in place (compiled by numba)."""
     L, lf, lr, m, iz, fz_f, fz_r, mu, cf, cr = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9]
@@ -275,3 +283,15 @@ def _kernel(x, y, yaw, vx, vy, r, steer, ax, steer_cmd, f_drive_cmd, f_stop, p, 
 
 
 _step_numba = numba.njit(cache=True, fastmath=False)(_kernel) if numba is not None else None
+_warm = False
+
+
+def _warm_up() -> None:
+    """Load the compiled kernel (from numba's cache, or compile it) once per process, with the
+    argument types of a real call, so a run's first step does not pay for it."""
+    global _warm
+    if _warm or _step_numba is None:
+        return
+    _warm = True
+    z = [np.zeros(1) for _ in range(11)]
+    _step_numba(*z, np.ones(21), 1, 0.01)

@@ -77,7 +77,8 @@ class World:
         self.vehicle.step(self.state, cmd)
         slip_f = self._fault("wheel_slip")
         slip = slip_f.p("slip", 0.0) if slip_f is not None else 0.0
-        self.wheels.advance(self.state, self.dt, slip)
+        speed = self.wheels.true_wheel_speed(self.state)  # the state read_wheels sees below, too
+        self.wheels.advance(self.state, self.dt, slip, speed)
         self.steps += 1
         self.t = self.steps * self.dt
         race = self.race.update(self.t, self.state)
@@ -98,12 +99,13 @@ class World:
             if due:
                 self._in_flight = [f for f in self._in_flight if f[0] > self.t + 1e-9]
                 delivered = [(i, frame) for _, i, frame in due]
-        return StepOutput(t=self.t, wheels=self.read_wheels(), detections=delivered, race=race)
+        return StepOutput(t=self.t, wheels=self.read_wheels(speed), detections=delivered, race=race)
 
-    def read_wheels(self) -> dict[str, np.ndarray]:
-        """Wheel sensor readings now, with any active slip and bias faults."""
+    def read_wheels(self, speed: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Wheel sensor readings now, with any active slip and bias faults (`speed`: the wheels'
+        true rolling speeds in this state, when the caller has them)."""
         slip_f = self._fault("wheel_slip")
-        out = self.wheels.read(self.state, slip_f.p("slip", 0.0) if slip_f is not None else 0.0)
+        out = self.wheels.read(self.state, slip_f.p("slip", 0.0) if slip_f is not None else 0.0, speed)
         bias = self._fault("sensor_bias")
         if bias is not None:
             out["wheel_rpm"] = np.maximum(out["wheel_rpm"] + np.round(bias.p("wheel_rpm", 0.0)), 0.0)

@@ -21,6 +21,7 @@ def test_world_bench_json():
     rows = bench("bench/world.py", "--repeats", "1", "--json")
     assert [r["cars"] for r in rows] == [1, 64, 1024]
     assert all(r["car_steps_per_s"] > 0 and r["numpy_car_steps_per_s"] > 0 for r in rows)
+    assert all(r["race_updates_per_s"] > 0 and r["numpy_race_updates_per_s"] > 0 for r in rows)
 
 
 @pytest.mark.slow

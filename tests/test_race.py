@@ -144,3 +144,75 @@ def test_camera_rate_and_latency(ads_dv):
     lat = np.array([t - stamp for t, stamp in delivered])
     assert np.all(lat >= ads_dv.sensors.latency_s - 1e-9)
     assert np.all(lat < ads_dv.sensors.latency_s + w.dt + 1e-9)
+
+
+def _race_pair(track, n, laps=2, max_time_s=None):
+    kw = dict(car_size_m=(2.9, 1.45), wheel_pos_m=np.array([[0.8, 0.6], [0.8, -0.6], [-0.8, 0.6], [-0.8, -0.6]]),
+              cone_radius_m=0.114, stall_s=3.0, max_time_s=max_time_s)
+    return RaceControl(track, n, laps, backend="numba", **kw), RaceControl(track, n, laps, backend="numpy", **kw)
+
+
+def _weave(g, n, steps, dt, rng):
+    """n cars along the centreline at their own speeds, weaving sideways by their own amplitudes (some
+    off the track and through the cones), one stopping, one turning back, one drifting off for good,
+    one too slow for the time limit: every race event happens."""
+    L = g.length_m
+    s = np.zeros(n) - 3.0
+    amp = np.linspace(0.0, 1.6, n) * float(np.median(g.width))
+    speed = rng.uniform(12.0, 20.0, n)
+    speed[3] = 2.0
+    freq = rng.uniform(0.2, 1.0, n)
+    out = []
+    for k in range(steps):
+        t = (k + 1) * dt
+        v = speed.copy()
+        v[1] = speed[1] if t < 8.0 else 0.0  # stops: no progress
+        v[2] = speed[2] if t < 6.0 else -speed[2]  # turns back: wrong way
+        s = s + v * dt
+        # between the centreline's points (a car exactly on a vertex's bisector is a tie that the two
+        # backends may break to either side of the vertex)
+        i = np.searchsorted(g.s, s % L) % len(g.s)
+        hd = g.heading[i]
+        closed = np.vstack([g.centreline, g.centreline[:1]])
+        sc = np.append(g.s, L)
+        cx, cy = np.interp(s % L, sc, closed[:, 0]), np.interp(s % L, sc, closed[:, 1])
+        off = amp * np.sin(2 * np.pi * freq * t)
+        off[4] = max(t - 4.0, 0.0) * 2.0
+        x = cx - off * np.sin(hd)
+        y = cy + off * np.cos(hd)
+        yaw = hd + 0.3 * np.sin(2 * np.pi * freq * t + 1.0)
+        out.append((t, CarState.at(np.column_stack([x, y, yaw]))))
+    return out
+
+
+@pytest.mark.parametrize("which", ["ring", "fsg"])
+def test_the_compiled_race_control_agrees_with_numpy_step_by_step(which):
+    if which == "ring":
+        track = ring()
+    else:
+        from hil.cli import DEFAULT_TRACK
+        from hil.trackio import load_track
+        track = load_track(DEFAULT_TRACK)
+    n = 10
+    fast, ref = _race_pair(track, n, max_time_s=40.0)
+    g = track.geometry()
+    start = CarState.at(np.repeat(g.start_pose[None, :], n, axis=0))
+    fast.reset(start.x, start.y)
+    ref.reset(start.x, start.y)
+    fields = ["progress", "s_prev", "timing", "lap_start_t", "laps", "off", "off_track", "off_track_s", "centre_off_s",
+              "cones_hit", "lap_cones", "best_progress", "best_progress_t", "dnf", "finished"]
+    for t, st in _weave(g, n, 2500, 0.02, np.random.default_rng(3)):
+        ea, eb = fast.update(t, st), ref.update(t, st)
+        for k in eb:
+            np.testing.assert_array_equal(ea[k], eb[k], err_msg=f"{k} at t={t}")
+        for f in fields:
+            np.testing.assert_allclose(getattr(fast.race, f), getattr(ref.race, f), rtol=0, atol=1e-9, err_msg=f"{f} at t={t}")
+        np.testing.assert_array_equal(fast.hit_by, ref.hit_by)
+        np.testing.assert_array_equal(fast.claimed, ref.claimed)
+    for i in range(n):
+        assert fast.result(i) == ref.result(i)
+    # the drive exercised every event, so the agreement means something
+    r = ref.race
+    assert r.laps.max() >= 1 and r.finished.any() and r.off_track.sum() > 0 and r.cones_hit.sum() > 0
+    assert ref.claimed.any()
+    assert {"no progress", "wrong way"} <= set(r.dnf_reason) and ("left the track" in r.dnf_reason or "time limit" in r.dnf_reason)
