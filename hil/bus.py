@@ -1,10 +1,11 @@
 """The HIL's CAN bus: `virtual:NAME` opens `InProcessBus`, anything else goes to edge.canbus.open_bus.
 
-`InProcessBus` is python-can's virtual bus (same channels, queues and semantics: a bus opened with
+`InProcessBus` is python-can's virtual bus (same channels and semantics: a bus opened with
 python-can's own `virtual` interface on the same channel, as the edge daemon does, hears it and is
 heard) except that each receiver's copy of a frame is built field by field instead of by
-`copy.deepcopy`, about a tenth of the cost; the lock-step HIL moves some 1,200 frames per simulated
-second through it. It lives in hil/, not edge/: like python-can's virtual bus it stamps received
+`copy.deepcopy`, about a tenth of the cost, and that its own receive queue is a `queue.SimpleQueue`
+(C, no condition variable; the same put/get calls, unbounded like python-can's default) instead
+of a `queue.Queue`; the lock-step HIL moves some 1,200 frames per simulated second through it. It lives in hil/, not edge/: like python-can's virtual bus it stamps received
 frames with the wall clock, which the car's code never reads.
 """
 
@@ -14,12 +15,23 @@ import queue
 import time
 
 import can
-from can.interfaces.virtual import VirtualBus
+from can.interfaces.virtual import VirtualBus, channels_lock
 
 from edge.canbus import open_bus as edge_open_bus
 
 
 class InProcessBus(VirtualBus):
+    def __init__(self, channel, **kw) -> None:
+        super().__init__(channel=channel, **kw)
+        if kw.get("rx_queue_size", 0):
+            return  # a bounded queue: python-can's own
+        with channels_lock:  # swap our receive queue, in the channel's list too, before anyone sends
+            fast = queue.SimpleQueue()
+            while not self.queue.empty():
+                fast.put(self.queue.get_nowait())
+            self.channel[self.channel.index(self.queue)] = fast
+            self.queue = fast
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._check_if_open()
         timestamp = msg.timestamp if self.preserve_timestamps else time.time()

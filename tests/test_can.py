@@ -189,6 +189,15 @@ def test_the_in_process_bus_is_python_cans_virtual_bus_with_a_cheaper_copy():
         plain.send(can.Message(arbitration_id=0x511, is_extended_id=False, data=b"\x09"))
         back = a.recv(timeout=1.0)
         assert back is not None and back.arbitration_id == 0x511 and bytes(back.data) == b"\x09"
+        # its receive queue is a SimpleQueue: a blocking recv wakes for a frame sent from another thread
+        import queue
+        import threading
+        assert isinstance(a.queue, queue.SimpleQueue) and a.queue in a.channel
+        later = threading.Timer(0.05, lambda: plain.send(can.Message(arbitration_id=0x512, is_extended_id=False, data=b"")))
+        later.start()
+        woke = a.recv(timeout=2.0)
+        later.join()
+        assert woke is not None and woke.arbitration_id == 0x512
     finally:
         for b in (a, plain, other):
             b.shutdown()
