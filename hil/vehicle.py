@@ -134,16 +134,18 @@ class VehicleModel:
         n_sub = self.substeps if dt is None else max(1, int(round(dt / self.h)))
         h = (self.dt if dt is None else dt) / n_sub
         n = s.n
+        if self.backend == "numba":  # the kernel clips and converts the command per car
+            _step_numba(s.x, s.y, s.yaw, s.vx, s.vy, s.r, s.steer, s.ax,
+                        *(np.ascontiguousarray(_per_car(v, n, dt)) for v, dt in (
+                            (cmd.steer_rad, float), (cmd.torque_nm, float), (cmd.brake, float), (cmd.ebs, bool))),
+                        self._params(), n_sub, h)
+            return s
         steer_cmd = np.clip(_per_car(cmd.steer_rad, n, float), -self.steer_max, self.steer_max)
         torque = np.maximum(_per_car(cmd.torque_nm, n, float), 0.0)
         brake = np.clip(_per_car(cmd.brake, n, float), 0.0, 1.0)
         ebs = _per_car(cmd.ebs, n, bool)
         f_drive_cmd = torque / self.rw
         f_stop = brake * self.brake_f + np.where(ebs, self.ebs_f, 0.0)
-        if self.backend == "numba":
-            _step_numba(s.x, s.y, s.yaw, s.vx, s.vy, s.r, s.steer, s.ax, np.ascontiguousarray(steer_cmd),
-                        np.ascontiguousarray(f_drive_cmd), np.ascontiguousarray(f_stop), self._params(), n_sub, h)
-            return s
         for _ in range(n_sub):
             self._substep(s, steer_cmd, f_drive_cmd, f_stop, h)
         return s
@@ -155,6 +157,7 @@ class VehicleModel:
                 self.L, self.lf, self.lr, self.m, self.iz, self.fz_f, self.fz_r, self.mu, self.cf, self.cr,
                 self.share_f, self.vmax, self.drag_k, self.roll_f, self.v_lo, self.v_hi, self.steer_max,
                 self.steer_rate, self.steer_lag, 1.0 if self.model == "kinematic" else 0.0, self.yaw_k,
+                self.rw, self.brake_f, self.ebs_f,
             ])
         return p
 
@@ -232,23 +235,28 @@ def _per_car(v, n: int, dtype) -> np.ndarray:
     return a if a.shape == (n,) else np.broadcast_to(a, (n,))
 
 
-def _kernel(x, y, yaw, vx, vy, r, steer, ax, steer_cmd, f_drive_cmd, f_stop, p, n_sub, h):  # pragma: no cover
-    """The substep equations of `VehicleModel._substep`, per car, in place (compiled by numba)."""
+def _kernel(x, y, yaw, vx, vy, r, steer, ax, steer_in, torque_in, brake_in, ebs_in, p, n_sub, h):  # pragma: no cover
+    """`VehicleModel.step`'s command conversion and the substep equations of `VehicleModel._substep`,
+    per car, in place (compiled by numba)."""
     L, lf, lr, m, iz, fz_f, fz_r, mu, cf, cr = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9]
     share_f, vmax, drag_k, roll_f, v_lo, v_hi = p[10], p[11], p[12], p[13], p[14], p[15]
     steer_max, steer_rate, steer_lag, kinematic, yaw_k = p[16], p[17], p[18], p[19] > 0.5, p[20]
+    rw, brake_f, ebs_f = p[21], p[22], p[23]
     lag = max(steer_lag, h)
     for i in range(x.shape[0]):
+        steer_c = min(max(steer_in[i], -steer_max), steer_max)
+        f_drive_c = max(torque_in[i], 0.0) / rw
+        f_stop_c = min(max(brake_in[i], 0.0), 1.0) * brake_f + (ebs_f if ebs_in[i] else 0.0)
         for _ in range(n_sub):
-            rate = min(max((steer_cmd[i] - steer[i]) / lag, -steer_rate), steer_rate)
+            rate = min(max((steer_c - steer[i]) / lag, -steer_rate), steer_rate)
             d = min(max(steer[i] + rate * h, -steer_max), steer_max)
             steer[i] = d
             v = vx[i]
             fade = min(max((vmax - v) / (0.02 * vmax), 0.0), 1.0)
-            f_drive = f_drive_cmd[i] * fade
+            f_drive = f_drive_c * fade
             fxf = min(f_drive * share_f, mu * fz_f)
             fxr = min(f_drive * (1.0 - share_f), mu * fz_r)
-            f_resist = drag_k * v * v + (roll_f if v > 1e-3 else 0.0) + f_stop[i]
+            f_resist = drag_k * v * v + (roll_f if v > 1e-3 else 0.0) + f_stop_c
             f_resist = min(f_resist, mu * (fz_f + fz_r))
             tan_d = math.tan(d)
             cd, sd = math.cos(d), math.sin(d)
@@ -294,4 +302,4 @@ def _warm_up() -> None:
         return
     _warm = True
     z = [np.zeros(1) for _ in range(11)]
-    _step_numba(*z, np.ones(21), 1, 0.01)
+    _step_numba(*z, np.zeros(1, bool), np.ones(24), 1, 0.01)

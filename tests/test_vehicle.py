@@ -162,8 +162,11 @@ def test_numba_kernel_matches_numpy_reference(profile, model):
         r = np.random.default_rng(3)
         s = CarState.at(np.zeros((n, 3)), 5.0 * r.random(n))
         for _ in range(400):
-            cmd = Command(steer_rad=r.uniform(-0.5, 0.5, n), torque_nm=r.uniform(0, 0.5, n) * profile.max_drive_force_n
-                          * profile.vehicle.wheel_radius_m, brake=(r.random(n) < 0.1) * 0.5)
+            # out-of-range requests too (steer past the lock, negative torque, brake outside 0..1,
+            # the EBS): the kernel clips and converts them itself
+            cmd = Command(steer_rad=r.uniform(-1.0, 1.0, n), torque_nm=r.uniform(-0.1, 0.5, n) * profile.max_drive_force_n
+                          * profile.vehicle.wheel_radius_m, brake=(r.random(n) < 0.1) * r.choice([-0.2, 0.5, 1.5], n),
+                          ebs=r.random(n) < 0.02)
             m.step(s, cmd)
         states[backend] = s
     a, b = states["numpy"], states["numba"]
