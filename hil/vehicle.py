@@ -221,8 +221,10 @@ class VehicleModel:
         resist = (self.drag_k * speed * speed + np.where(speed > 1e-3, self.roll_f, 0.0)) / self.m
         need = accel + resist
         max_torque = self.profile.max_drive_force_n * self.rw
-        torque = np.clip(need * self.m * self.rw, 0.0, max_torque)
-        brake = np.clip(-need * self.m / self.brake_f, 0.0, 1.0)
+        # np.minimum(np.maximum(...)) is np.clip without its Python-level wrapper (a third of this
+        # function's cost for one car)
+        torque = np.minimum(np.maximum(need * self.m * self.rw, 0.0), max_torque)
+        brake = np.minimum(np.maximum(-need * self.m / self.brake_f, 0.0), 1.0)
         return torque, brake
 
     def rear_axle(self, s: CarState) -> tuple[np.ndarray, np.ndarray]:
@@ -231,6 +233,8 @@ class VehicleModel:
 
 def _per_car(v, n: int, dtype) -> np.ndarray:
     """A command field as an (n,) array (a scalar or a one-element array is repeated)."""
+    if np.ndim(v) == 0:  # the VCU's commands are plain numbers
+        return np.full(n, v, dtype)
     a = np.asarray(v, dtype)
     return a if a.shape == (n,) else np.broadcast_to(a, (n,))
 
