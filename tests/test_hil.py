@@ -69,14 +69,16 @@ def test_socketcan_without_the_kernel_is_a_clear_error():
 
 def test_external_ai_in_lockstep_drives_then_brakes_when_it_stops(ads_dv):
     """The AI as a separate peer on the bus (a thread here; a process on vcan0): the VCU reaches
-    AS_DRIVING with it and brakes when it goes silent."""
+    AS_DRIVING with it and brakes when it goes silent. The peer falls silent after 800 answered
+    periods (8 s simulated: 5 s of AS_READY, then AS_DRIVING), not after a wall-clock time, which
+    a fast enough lock-step world could outrun to its time limit."""
     import threading
 
     from hil.ai_peer import run_ai_peer
 
     bus = open_bus("virtual:external1")
     result = {}
-    peer = threading.Thread(target=lambda: result.update(run_ai_peer(bus, duration_s=4.0)))
+    peer = threading.Thread(target=lambda: result.update(run_ai_peer(bus, duration_s=60.0, max_answers=800)))
     peer.start()
     try:
         res = run_lockstep(hard_track(2), ads_dv, laps=1, can_spec="virtual:external1", driver="external",
@@ -87,7 +89,9 @@ def test_external_ai_in_lockstep_drives_then_brakes_when_it_stops(ads_dv):
     states = [s for _, s in res["state_log"]]
     assert states[:3] == ["AS_OFF", "AS_READY", "AS_DRIVING"]
     assert states[-1].startswith("AS_EMERGENCY_BRAKE") and any(f.startswith("AI_COMMS_LOST") for f in res["faults"])
-    assert result["answered"] > 500 and result["codec"]["decoded"] > 0
+    assert result["answered"] == 800 and result["codec"]["decoded"] > 0
+    lost = [t for t, st in res["state_log"] if st.startswith("AS_EMERGENCY_BRAKE")][0]
+    assert 8.0 < lost < 8.5  # 10 missing periods after the last answer, at the same simulated time every run
 
 
 @pytest.mark.slow
