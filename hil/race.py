@@ -69,7 +69,8 @@ class RaceControl:
                  max_time_s: float | None = None, stall_s: float = 10.0, dnf_off_s: float = 1.0,
                  backend: str = "auto"):
         if backend == "auto":
-            backend = "numba" if numba is not None else "numpy"
+            # with NUMBA_DISABLE_JIT the kernel would run as plain Python loops: numpy is faster
+            backend = "numba" if numba is not None and not numba.config.DISABLE_JIT else "numpy"
         if backend not in ("numba", "numpy"):
             raise ValueError(f"unknown backend {backend!r}: use numba or numpy")
         self.backend = backend

@@ -92,7 +92,8 @@ class VehicleModel:
         if model not in ("dynamic", "kinematic"):
             raise ValueError(f"unknown vehicle model {model!r}: use dynamic or kinematic")
         if backend == "auto":
-            backend = "numba" if numba is not None else "numpy"
+            # with NUMBA_DISABLE_JIT the kernel would run as plain Python loops: numpy is faster
+            backend = "numba" if numba is not None and not numba.config.DISABLE_JIT else "numpy"
         if backend not in ("numba", "numpy"):
             raise ValueError(f"unknown backend {backend!r}: use numba or numpy")
         self.profile = profile
