@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 from edge.profile import load_profile  # noqa: E402
 from hil.cli import DEFAULT_TRACK  # noqa: E402
 from hil.race import RaceControl  # noqa: E402
+from hil.sensors import WheelSensors  # noqa: E402
 from hil.trackio import load_track  # noqa: E402
 from hil.vehicle import CarState, Command, VehicleModel  # noqa: E402
 
@@ -66,7 +67,7 @@ def race_states(track, n: int, steps: int) -> list:
 
 def race_rate(track, profile, backend: str, n: int, states: list, repeats: int) -> float:
     v = profile.vehicle
-    wheels = np.array([[v.cg_to_front_m, 0.6], [v.cg_to_front_m, -0.6], [-v.cg_to_rear_m, 0.6], [-v.cg_to_rear_m, -0.6]])
+    wheels = WheelSensors(profile, 1, np.random.default_rng(0)).pos  # the world's wheel centres
     results = []
     for _ in range(repeats):
         rc = RaceControl(track, n, 100, (v.length_m, v.width_m), wheels, profile.track.cone_radius_m, backend=backend)

@@ -3,10 +3,11 @@
 `InProcessBus` is python-can's virtual bus (same channels and semantics: a bus opened with
 python-can's own `virtual` interface on the same channel, as the edge daemon does, hears it and is
 heard) except that each receiver's copy of a frame is built field by field instead of by
-`copy.deepcopy`, about a tenth of the cost, and that its own receive queue is a `queue.SimpleQueue`
-(C, no condition variable; the same put/get calls, unbounded like python-can's default) instead
-of a `queue.Queue`; the lock-step HIL moves some 1,200 frames per simulated second through it. It lives in hil/, not edge/: like python-can's virtual bus it stamps received
-frames with the wall clock, which the car's code never reads.
+`copy.deepcopy`, about a tenth of the cost, and that its own receive queue is a
+`queue.SimpleQueue` (C, no condition variable; the same put/get calls, unbounded like
+python-can's default) instead of a `queue.Queue`; the lock-step HIL moves some 1,200 frames per
+simulated second through it. It lives in hil/, not edge/: like python-can's virtual bus it stamps
+received frames with the wall clock, which the car's code never reads.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ class InProcessBus(VirtualBus):
         super().__init__(channel=channel, **kw)
         if kw.get("rx_queue_size", 0):
             return  # a bounded queue: python-can's own
-        with channels_lock:  # swap our receive queue, in the channel's list too, before anyone sends
+        with channels_lock:  # swap our receive queue, in the channel's list too; keep anything already sent
             fast = queue.SimpleQueue()
             while not self.queue.empty():
                 fast.put(self.queue.get_nowait())

@@ -22,6 +22,7 @@ path's cost is call overhead, not arithmetic: the kernel is one call per step.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -200,11 +201,6 @@ class RaceControl:
         dt = t - self.t
         self.t = t
         n = self.n
-        # the kernel updates the race arrays in place: make sure each is the kernel's own dtype
-        for name, dtype in _RACE_DTYPES:
-            a = getattr(r, name)
-            if a.dtype != dtype or not a.flags.c_contiguous:
-                setattr(r, name, np.ascontiguousarray(a, dtype))
         lap_done, new_off = np.zeros(n, bool), np.zeros(n, bool)
         lap_time, lap_pen = np.zeros(n), np.zeros(n)
         n_hits, dnf_code = np.zeros(n, np.int64), np.zeros(n, np.int64)
@@ -251,12 +247,6 @@ class RaceControl:
             "dnf_reason": r.dnf_reason[i],
             "finished": bool(r.finished[i]),
         }
-
-
-_RACE_DTYPES = [("progress", np.float64), ("s_prev", np.float64), ("timing", np.bool_), ("lap_start_t", np.float64),
-                ("laps", np.int64), ("off", np.bool_), ("off_track", np.int64), ("off_track_s", np.float64),
-                ("centre_off_s", np.float64), ("cones_hit", np.int64), ("lap_cones", np.int64),
-                ("best_progress", np.float64), ("best_progress_t", np.float64), ("dnf", np.bool_), ("finished", np.bool_)]
 
 
 def _locate(px, py, seg):  # pragma: no cover - compiled
@@ -371,16 +361,14 @@ if numba is not None:
     _update_numba = numba.njit(cache=True)(_update_kernel)
 else:  # pragma: no cover
     _update_numba = None
-_warm = False
 
 
+@functools.cache  # once per process
 def _warm_up() -> None:
-    """Load the compiled kernel (from numba's cache, or compile it) once per process, with the
-    argument types of a real call, so a run's first step does not pay for it."""
-    global _warm
-    if _warm or _update_numba is None:
+    """Load the compiled kernel (from numba's cache, or compile it) with the argument types of a
+    real call (`reset`'s arrays), so a run's first step does not pay for it."""
+    if _update_numba is None:
         return
-    _warm = True
     f, b, i = (lambda k: np.zeros(k)), (lambda *k: np.zeros(k, bool)), (lambda k: np.zeros(k, np.int64))
     sq = np.array([[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 1.0, 1.0], [1.0, 1.0, 0.0, 0.0]])
     seg = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 1.0]])

@@ -21,6 +21,7 @@ tests and `bench/world.py` hold the kernel against).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -296,15 +297,13 @@ def _kernel(x, y, yaw, vx, vy, r, steer, ax, steer_in, torque_in, brake_in, ebs_
 
 
 _step_numba = numba.njit(cache=True, fastmath=False)(_kernel) if numba is not None else None
-_warm = False
 
 
+@functools.cache  # once per process
 def _warm_up() -> None:
-    """Load the compiled kernel (from numba's cache, or compile it) once per process, with the
-    argument types of a real call, so a run's first step does not pay for it."""
-    global _warm
-    if _warm or _step_numba is None:
+    """Load the compiled kernel (from numba's cache, or compile it) with the argument types of a
+    real call, so a run's first step does not pay for it."""
+    if _step_numba is None:
         return
-    _warm = True
     z = [np.zeros(1) for _ in range(11)]
     _step_numba(*z, np.zeros(1, bool), np.ones(24), 1, 0.01)

@@ -130,12 +130,12 @@ class ConeRacerEnv(gym.Env):
         self.speed_cap = 0.8 * self.profile.max_speed_mps  # the supervisor's cap
         self.world: World | None = None
         self.expert = PurePursuitPolicy(self.profile)
-        # the drifting pose error's per-step decay and innovation std (None: no drift)
+        # the drifting pose error: stationary std, per-step decay and innovation std (None: no drift)
         self._drift_a = float(np.exp(-self.period / cfg.drift_tau_s))
-        self._drift_sd = None
+        self._drift_std = self._drift_sd = None
         if cfg.drift_m > 0 or cfg.drift_rad > 0:
-            self._drift_sd = np.array([cfg.drift_m * self.scale, cfg.drift_m * self.scale, cfg.drift_rad]) \
-                * np.sqrt(1.0 - self._drift_a ** 2)
+            self._drift_std = np.array([cfg.drift_m * self.scale, cfg.drift_m * self.scale, cfg.drift_rad])
+            self._drift_sd = self._drift_std * np.sqrt(1.0 - self._drift_a ** 2)
 
     # -- episode set-up ---------------------------------------------------------------------
     def _draw_track(self) -> Track:
@@ -217,8 +217,8 @@ class ConeRacerEnv(gym.Env):
         self.cones, self.colour = cones, colour
         self.mapped = cones + rng.normal(0.0, cfg.map_noise_m * s, cones.shape)
         self.drift = np.zeros(3)
-        if self._drift_sd is not None:  # start from the stationary distribution
-            self.drift = rng.normal(0.0, [cfg.drift_m * s, cfg.drift_m * s, cfg.drift_rad])
+        if self._drift_std is not None:  # start from the stationary distribution
+            self.drift = rng.normal(0.0, self._drift_std)
 
     def _step_drift(self) -> None:
         if self._drift_sd is None:
