@@ -41,6 +41,9 @@ def make(particles: int, landmarks: int, seed: int = 0, use_numba: bool = True) 
     slam.active[:, :landmarks] = True
     slam.lm_exist[:, :landmarks] = 5.0
     slam.predict(0.0, 0.0, 0.0)
+    # the map was last seen a lap ago (1 km of driving): every frame also runs the loop-closure
+    # search, as on the second lap (its worst case; on the first lap it is skipped)
+    slam.odo_m = 1000.0
     return slam, world
 
 

@@ -14,6 +14,11 @@ doubling (amortised). No Python loop runs over particles.
   landmark EKFs are updated at the sampled pose. Landmarks in view but not seen lose existence
   and are deleted when it runs out (false positives). Resampling when the effective sample size
   falls below half (systematic, seeded); resampled particles get their own copies of the map.
+- Loop closure: landmarks last matched long ago (`loop_closure_after_m` of driving) are searched
+  with the drift accrued since; when several observations agree on one rigid correction, the
+  particle's prior moves onto the old map before the update (`fastslam_kernel._closure_correction`).
+  Two landmarks of compatible colour that one observation matches and that are one point by their
+  covariances are the same cone mapped twice: the one seen fewer times is dropped.
 - Bad input never raises: non-finite values, time going backwards, empty frames and frames over
   `max_observations` are counted in `health`.
 
@@ -28,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.detections import COLOUR_CODE
-from edge.fastslam_kernel import associate, existence, update_landmarks
+from edge.fastslam_kernel import associate, closure_correction_py, existence, update_landmarks
 
 UNKNOWN = COLOUR_CODE["unknown"]
 
@@ -50,6 +55,18 @@ class SlamConfig:
     existence_missed: float = 0.4
     existence_min: float = -0.5
     resample_ess_frac: float = 0.5
+    # loop closure (edge/fastslam_kernel.py `_closure_correction`): landmarks last seen more than
+    # loop_closure_after_m of driving ago (0: off) are searched with the drift accrued since added to
+    # the pose covariance (position sd drift_pos_frac * d, heading sd drift_heading_radpm * d, capped);
+    # when at least loop_closure_min_obs observations agree on one rigid correction, the particle's
+    # prior moves onto the old map
+    loop_closure_after_m: float = 30.0
+    drift_pos_frac: float = 0.002
+    drift_heading_radpm: float = 5e-5
+    drift_max_pos_m: float = 0.3  # never more: a larger shift could match the next cone along the boundary
+    drift_max_heading_rad: float = 0.015
+    loop_closure_min_obs: int = 3
+    merge_chi2: float = 6.0  # two landmarks one observation matches, closer than this by their covariances: one cone
     seed: int = 0
     use_numba: bool = True  # the compiled association (edge/fastslam_kernel.py); False: the numpy reference
 
@@ -59,7 +76,11 @@ class SlamConfig:
         half_fov = math.atan2(cal.image_size[0] / 2.0, cal.K1[0, 0])
         cfg = dict(max_range_m=s.max_range_m, min_range_m=0.15 * s.max_range_m, half_fov_rad=0.9 * half_fov,
                    speed_noise_frac=max(0.02, 2 * s.odom_speed_noise_frac),
-                   yaw_rate_noise_radps=max(0.01, 2 * s.yaw_rate_noise_radps + 2 * s.yaw_rate_bias_radps))
+                   yaw_rate_noise_radps=max(0.01, 2 * s.yaw_rate_noise_radps + 2 * s.yaw_rate_bias_radps),
+                   # loop closure in units of the cameras' range (drift per range driven) and of the
+                   # track scale (the cone spacing that bounds a safe correction)
+                   loop_closure_after_m=2.0 * s.max_range_m, drift_heading_radpm=7.5e-4 / s.max_range_m,
+                   drift_max_pos_m=0.3 * profile.track.scale)
         cfg.update(over)
         return cls(**cfg)
 
@@ -75,6 +96,8 @@ class Health:
     resamples: int = 0
     new_landmarks: int = 0
     deleted_landmarks: int = 0
+    loop_closures: int = 0  # particle-frames whose prior a loop closure moved onto the old map
+    merged_landmarks: int = 0  # landmarks dropped as a twin of another (the same cone mapped twice)
     last_ess: float = 0.0
     healthy: bool = True
 
@@ -109,6 +132,7 @@ class FastSlam:
         self.logw = np.zeros(n)
         self._alloc(16)
         self.t: float | None = None
+        self.odo_m = 0.0  # distance driven (odometer), m
         self.health = Health()
 
     # -- storage ---------------------------------------------------------------------------
@@ -121,12 +145,14 @@ class FastSlam:
         self.lm_exist = np.zeros((n, m))
         self.active = np.zeros((n, m), bool)
         self.lm_last = np.full((n, m), -np.inf)  # time each landmark was last matched or created
+        self.lm_odo = np.zeros((n, m))  # odometer when each landmark was last matched unaided or created
 
     def _grow(self) -> None:
-        old = (self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last)
+        old = (self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last, self.lm_odo)
         m = old[0].shape[1]
         self._alloc(2 * m)
-        for new, o in zip((self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last), old):
+        for new, o in zip((self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last,
+                           self.lm_odo), old):
             new[:, :m] = o
 
     @property
@@ -157,6 +183,7 @@ class FastSlam:
         self.pose[:, 0] += v * dt * cos
         self.pose[:, 1] += v * dt * sin
         self.pose[:, 2] += yaw_rate * dt
+        self.odo_m += abs(v) * dt
         # proposal covariance in pose space from the control noise (mean direction of travel):
         # along-track speed, lateral (slip) speed and yaw rate
         sv = c.speed_noise_mps + c.speed_noise_frac * abs(v)
@@ -197,6 +224,8 @@ class FastSlam:
         sig = np.tile(self.pose_cov + np.diag([1e-6, 1e-6, 1e-8]), (n, 1, 1))  # proposal covariances
         matched = np.full((len(xy), n), -1)
         used = np.zeros_like(self.active)
+        closures = np.zeros(n, bool)  # particles whose prior a loop closure moved this frame
+        merged = np.zeros(n, np.int64)  # landmarks merged into a twin, per particle
         # only the slots in use matter (landmarks fill from slot 0; deletions leave holes)
         in_use = np.flatnonzero(self.active.any(axis=0))
         m_used = int(in_use[-1]) + 1 if len(in_use) else 0
@@ -209,8 +238,12 @@ class FastSlam:
         kk = min(4, m_near)
         if self.kernels:
             associate(mu, sig, self.lm, self.lm_cov, self.lm_colour, self.active, slots.astype(np.int64), xy, cov,
-                      colour.astype(np.int8), UNKNOWN, c.gate_chi2, c.new_landmark_chi2, kk, self.logw, matched, used)
+                      colour.astype(np.int8), UNKNOWN, c.gate_chi2, c.new_landmark_chi2, kk, self.logw, matched, used,
+                      self.lm_odo, self.odo_m, c.loop_closure_after_m, c.drift_pos_frac, c.drift_heading_radpm,
+                      c.drift_max_pos_m, c.drift_max_heading_rad, c.loop_closure_min_obs, closures,
+                      self.lm_seen, c.merge_chi2, merged)
         else:  # the numpy reference: one pass over all particles per observation
+            self._closure_reference(mu, sig, xy, cov, colour, slots, kk, closures)
             lm_x, lm_y = self.lm[:, slots, 0], self.lm[:, slots, 1]
             # availability per observed colour, computed once per frame; a used landmark leaves them all
             avail = {None: self.active[:, slots].copy()}
@@ -237,6 +270,8 @@ class FastSlam:
                 e2 = dx * dx + dy * dy
                 e2[~ok] = np.inf
                 cand = np.argpartition(e2, kk - 1, axis=1)[:, :kk] if kk < m_near else np.tile(np.arange(kk), (n, 1))
+                # nearest first, as the kernel lists them (the twin merge below walks them in order)
+                cand = np.take_along_axis(cand, np.argsort(np.take_along_axis(e2, cand, axis=1), axis=1, kind="stable"), axis=1)
                 cslot = slots[cand]  # candidates' slots in the full map
                 lm = self.lm[ar[:, None], cslot]  # (N, K, 2)
                 lm_cov = self.lm_cov[ar[:, None], cslot]
@@ -272,13 +307,15 @@ class FastSlam:
                     mu[hit] += (gain @ nu[hit, k][..., None])[..., 0]
                     sig[hit] = new_sig
                     self.logw[hit] += -0.5 * (best_d2[hit] + np.log((2 * np.pi) ** 2 * l_det[hit, k]))
-                    local_idx = cand[hit, k]
+                    rows = np.flatnonzero(hit)
+                    win = self._merge_twins_reference(rows, best[hit], cand[hit], d2[hit], slots, avail, merged)
+                    local_idx = cand[rows, win]
                     lm_idx = slots[local_idx]
                     matched[j, hit] = lm_idx
-                    rows = np.flatnonzero(hit)
                     used[rows, lm_idx] = True
                     for a in avail.values():
                         a[rows, local_idx] = False
+                        a[rows, cand[rows, best[hit]]] = False
                 miss = ~hit
                 if miss.any():
                     # the weight of a new landmark: the likelihood at the new-landmark threshold
@@ -288,9 +325,71 @@ class FastSlam:
                     far = miss & (best_d2 > c.new_landmark_chi2)
                     matched[j, far] = -2  # new landmark, placed after the pose is sampled
         self._resolve_proposal(mu, sig)
+        self.health.loop_closures += int(closures.sum())
+        self.health.merged_landmarks += int(merged.sum())
         self._update_landmarks(xy, cov, colour, matched, used, slots)
         self.last_matched = matched  # (K, N): landmark per observation and particle, -1 none, -2 new
         self._normalise_and_resample()
+
+    def _merge_twins_reference(self, rows, best, cand, d2, slots, avail, merged) -> np.ndarray:
+        """The kernel's twin merge for the numpy path: for the particles `rows` whose best candidate
+        (column `best` of `cand`) matched, every other candidate inside the gate that is one point with
+        the current winner by their covariances is merged (the one seen fewer times is dropped).
+        Returns the winning candidate column per row."""
+        c = self.cfg
+        win = best.copy()
+        if c.merge_chi2 <= 0.0:
+            return win
+        r = np.arange(len(rows))
+        for a in range(cand.shape[1]):
+            ok = (a != best) & (d2[:, a] < c.gate_chi2)
+            if not ok.any():
+                continue
+            ws, bs = slots[cand[r, win]], slots[cand[:, a]]
+            d = self.lm[rows, ws] - self.lm[rows, bs]
+            p_inv, _ = _inv2(self.lm_cov[rows, ws] + self.lm_cov[rows, bs])
+            md2 = (d[:, None, :] @ p_inv @ d[:, :, None])[:, 0, 0]
+            cw, cb = self.lm_colour[rows, ws], self.lm_colour[rows, bs]
+            m = ok & (md2 < c.merge_chi2) & ((cw == cb) | (cw == UNKNOWN) | (cb == UNKNOWN))
+            if not m.any():
+                continue
+            b_wins = m & (self.lm_seen[rows, bs] > self.lm_seen[rows, ws])
+            lose_local = np.where(b_wins, cand[r, win], cand[:, a])
+            mr = np.flatnonzero(m)
+            self.active[rows[mr], slots[lose_local[mr]]] = False
+            for av in avail.values():
+                av[rows[mr], lose_local[mr]] = False
+            np.add.at(merged, rows[mr], 1)
+            win = np.where(b_wins, a, win)
+        return win
+
+    def _closure_reference(self, mu, sig, xy, cov, colour, slots, kk, closures) -> None:
+        """Loop closure for the numpy reference path: the kernel's own per-particle search
+        (`edge.fastslam_kernel._closure_correction` run as Python), for the particles that have a
+        landmark near the car last seen more than `loop_closure_after_m` ago. This is the reference
+        path's one loop over particles; the compiled path is the one the car runs."""
+        c = self.cfg
+        if c.loop_closure_after_m <= 0.0 or kk == 0 or len(slots) == 0:
+            return
+        old = (self.active[:, slots] & (self.odo_m - self.lm_odo[:, slots] > c.loop_closure_after_m)).any(axis=1)
+        if not old.any():
+            return
+        fn = closure_correction_py
+        ns, nobs = len(slots), len(xy)
+        e2, cand, cande = np.empty(ns), np.empty(max(kk, 1), np.int64), np.empty(max(kk, 1))
+        sg, hz, hl, hc, corr = np.empty((3, 3)), np.empty((nobs, 2)), np.empty((nobs, 2)), np.empty(nobs, np.int64), np.zeros(3)
+        col8 = colour.astype(np.int8)
+        for i in np.flatnonzero(old):
+            act = self.active[i, slots] & (self.odo_m - self.lm_odo[i, slots] > c.loop_closure_after_m)
+            osl = slots[act].astype(np.int64)
+            ncol = self.lm_colour[i, osl].astype(np.int64)
+            if fn(i, mu, sig, self.lm, self.lm_cov, self.lm_odo, osl, np.ones(len(osl), bool), ncol, xy, cov, col8, UNKNOWN,
+                  c.gate_chi2, min(kk, len(osl)),
+                  self.odo_m, c.loop_closure_after_m, c.drift_pos_frac, c.drift_heading_radpm, c.drift_max_pos_m,
+                  c.drift_max_heading_rad, c.loop_closure_min_obs, e2[:len(osl)], cand, cande, sg, hz, hl, hc, corr):
+                mu[i] += corr
+                sig[i] += np.diag((0.25 * corr) ** 2)
+                closures[i] = True
 
     def _resolve_proposal(self, mu, sig) -> None:
         """Sample each particle's pose from its proposal (or the prediction when nothing matched)."""
@@ -316,7 +415,8 @@ class FastSlam:
                 xy, cov, colour.astype(np.int8), UNKNOWN, matched, c.existence_seen)
             self.health.deleted_landmarks += existence(
                 self.pose, self.lm, self.active, used, self.lm_exist, self.lm_last, slots, 0.0 if self.t is None else self.t,
-                self.t is not None, 0.9 * c.max_range_m, c.min_range_m, c.half_fov_rad, c.existence_missed, c.existence_min)
+                self.t is not None, 0.9 * c.max_range_m, c.min_range_m, c.half_fov_rad, c.existence_missed, c.existence_min,
+                self.lm_odo, self.odo_m)
             return
         cth, sth = _rot(self.pose[:, 2])
         rot = np.empty((n, 2, 2))
@@ -334,6 +434,7 @@ class FastSlam:
         missed = in_view & ~used[:, slots]
         if self.t is not None:
             self.lm_last[used] = self.t
+        self.lm_odo[used] = self.odo_m
         ex = self.lm_exist[:, slots]
         ex[missed] -= c.existence_missed
         self.lm_exist[:, slots] = ex
@@ -397,7 +498,7 @@ class FastSlam:
             self.lm, self.lm_cov = self.lm[idx], self.lm_cov[idx]
             self.lm_colour, self.lm_seen = self.lm_colour[idx], self.lm_seen[idx]
             self.lm_exist, self.active = self.lm_exist[idx], self.active[idx]
-            self.lm_last = self.lm_last[idx]
+            self.lm_last, self.lm_odo = self.lm_last[idx], self.lm_odo[idx]
             self.logw = np.zeros(self.cfg.particles)
             self.health.resamples += 1
         else:

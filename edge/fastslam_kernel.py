@@ -8,7 +8,9 @@ not yet used in this frame) among the near slots are the candidates; the one wit
 Mahalanobis distance (pose uncertainty included) is the match if it is inside the gate. A match
 refines the particle's pose proposal (Sigma = (Hx' S^-1 Hx + Sigma^-1)^-1, mu += Sigma Hx' S^-1 nu)
 and multiplies its weight by the likelihood; a miss weighs the new-landmark threshold and, beyond
-it, marks a new landmark (-2).
+it, marks a new landmark (-2). Before its observations, a particle near landmarks it last saw long
+ago runs the loop-closure search (`_closure_correction`), which may move its prior onto them; after
+a match, a twin of the matched landmark inside the same gate is merged away.
 """
 
 from __future__ import annotations
@@ -45,8 +47,173 @@ def _predict_obs(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11): 
     return zh0, zh1, a00, a01, a10, a11, S00, S01, S10, S11
 
 
+def _k_smallest(e2, kk, cand, cande):  # pragma: no cover - compiled
+    """The kk smallest of e2 (indices in cand, values in cande, ascending): insertion into a short
+    sorted list."""
+    for a in range(kk):
+        cand[a] = -1
+        cande[a] = np.inf
+    filled = 0
+    for q in range(e2.shape[0]):
+        v = e2[q]
+        if filled < kk:
+            pos = filled
+            filled += 1
+        elif v < cande[kk - 1]:
+            pos = kk - 1
+        else:
+            continue
+        while pos > 0 and cande[pos - 1] > v:
+            cande[pos] = cande[pos - 1]
+            cand[pos] = cand[pos - 1]
+            pos -= 1
+        cande[pos] = v
+        cand[pos] = q
+
+
+def _mahalanobis(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11, z0, z1, sg):  # pragma: no cover - compiled
+    """d2 and det of L = Hm P Hm' + R + Hx sg Hx' for one landmark seen from one pose."""
+    zh0, zh1, _, _, _, _, S00, S01, S10, S11 = _predict_obs(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11)
+    nu0, nu1 = z0 - zh0, z1 - zh1
+    h0 = (-c, -s, zh1)
+    h1 = (s, -c, -zh0)
+    L00 = S00
+    L01 = S01
+    L10 = S10
+    L11 = S11
+    for u in range(3):
+        for w in range(3):
+            sv = sg[u, w]
+            L00 += h0[u] * sv * h0[w]
+            L01 += h0[u] * sv * h1[w]
+            L10 += h1[u] * sv * h0[w]
+            L11 += h1[u] * sv * h1[w]
+    ldet = L00 * L11 - L01 * L10
+    return (nu0 * (L11 * nu0 - L01 * nu1) + nu1 * (-L10 * nu0 + L00 * nu1)) / ldet, ldet
+
+
+def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, nact, ncol, xy, cov, colour, unknown, gate, kk,
+                        odo_now, old_after_m, pos_frac, head_per_m, max_pos, max_head, min_obs, e2, cand, cande, sg,
+                        hz, hl, hc, corr):  # pragma: no cover - compiled
+    """Loop closure for particle i (`slots`: its near landmarks last seen more than `old_after_m` ago,
+    the only ones searched): a rigid correction of its pose prior when it comes back to
+    landmarks it last saw more than `old_after_m` of driving ago with more drift than its own
+    proposal covariance knows of. Writes (dx, dy, dheading) into corr and returns True if found.
+
+    1. Hits: observations that no old candidate matches inside the gate at the particle's own
+       proposal covariance, but one does once the drift accrued since it was last seen is added
+       (position sd min(pos_frac * d, max_pos), heading sd min(head_per_m * d, max_head)). A recent
+       landmark may explain the observation meanwhile: the copy of an old cone that the drifted
+       particle mapped a moment ago.
+    2. Consensus: every pair of hits proposes a rotation about the car and a translation that maps
+       its observations onto its landmarks; the proposal that brings the most hits inside the gate
+       (at the particle's own covariance, after the correction) wins, and it must bring at least
+       `min_obs`. Along a row of evenly spaced cones a single hit could match the neighbouring cone;
+       several hits that agree on one rigid correction rarely do.
+    3. The winner's inliers refine the correction by least squares (2D Procrustes)."""
+    ns = slots.shape[0]
+    c, s = math.cos(mu[i, 2]), math.sin(mu[i, 2])
+    px, py = mu[i, 0], mu[i, 1]
+    nh = 0
+    for j in range(xy.shape[0]):
+        z0, z1 = xy[j, 0], xy[j, 1]
+        zwx = px + c * z0 - s * z1
+        zwy = py + s * z0 + c * z1
+        oc = colour[j]
+        for q in range(ns):
+            lc = ncol[q]
+            if nact[q] and (oc == unknown or lc == oc or lc == unknown):
+                sl = slots[q]
+                dx = lm[i, sl, 0] - zwx
+                dy = lm[i, sl, 1] - zwy
+                e2[q] = dx * dx + dy * dy
+            else:
+                e2[q] = np.inf
+        _k_smallest(e2, kk, cand, cande)
+        explained = False
+        best_sl = -1
+        d2_hit = np.inf
+        for a in range(kk):
+            q = cand[a]
+            if q < 0 or not math.isfinite(cande[a]):
+                continue
+            sl = slots[q]
+            d2, _ = _mahalanobis(c, s, px, py, lm[i, sl, 0], lm[i, sl, 1], lm_cov[i, sl, 0, 0],
+                                 lm_cov[i, sl, 0, 1], lm_cov[i, sl, 1, 0], lm_cov[i, sl, 1, 1], cov[j, 0, 0], cov[j, 0, 1],
+                                 cov[j, 1, 0], cov[j, 1, 1], z0, z1, sig[i])
+            ds = odo_now - lm_odo[i, sl]
+            if ds > old_after_m and d2 < gate:
+                explained = True  # an old landmark that gates unaided: no drift to correct
+                break
+            if ds > old_after_m:
+                sp, sh = min(pos_frac * ds, max_pos), min(head_per_m * ds, max_head)
+                for u in range(3):
+                    for w in range(3):
+                        sg[u, w] = sig[i, u, w]
+                sg[0, 0] += sp * sp
+                sg[1, 1] += sp * sp
+                sg[2, 2] += sh * sh
+                d2i, _ = _mahalanobis(c, s, px, py, lm[i, sl, 0], lm[i, sl, 1], lm_cov[i, sl, 0, 0],
+                                      lm_cov[i, sl, 0, 1], lm_cov[i, sl, 1, 0], lm_cov[i, sl, 1, 1], cov[j, 0, 0],
+                                      cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1], z0, z1, sg)
+                if d2i < gate and d2i < d2_hit:
+                    d2_hit, best_sl = d2i, sl
+        if not explained and best_sl >= 0:
+            hz[nh, 0], hz[nh, 1] = z0, z1  # car frame
+            hl[nh, 0], hl[nh, 1] = lm[i, best_sl, 0], lm[i, best_sl, 1]
+            hc[nh] = j
+            nh += 1
+    if nh < min_obs:
+        return False
+    best_in = 0
+    best_t0 = best_t1 = best_r = 0.0
+    for a in range(nh):
+        for b in range(a + 1, nh):
+            # heading that turns the observed baseline (a -> b) onto the mapped one
+            ozx, ozy = hz[b, 0] - hz[a, 0], hz[b, 1] - hz[a, 1]
+            olx, oly = hl[b, 0] - hl[a, 0], hl[b, 1] - hl[a, 1]
+            if ozx * ozx + ozy * ozy < 1e-6:
+                continue
+            th = math.atan2(oly, olx) - math.atan2(ozy * c + ozx * s, ozx * c - ozy * s)
+            th = (th + math.pi) % (2.0 * math.pi) - math.pi
+            if abs(th) > 3.0 * max_head:
+                continue
+            n_in, t0, t1 = _consensus(mu[i, 2] + th, hz, hl, hc, nh, lm_cov, cov, a, b, gate, sig[i], i)
+            if (t0 - px) ** 2 + (t1 - py) ** 2 > (3.0 * max_pos) ** 2:
+                continue
+            if n_in > best_in:
+                best_in, best_t0, best_t1, best_r = n_in, t0, t1, th
+    if best_in < min_obs:
+        return False
+    corr[0], corr[1], corr[2] = best_t0 - px, best_t1 - py, best_r
+    return True
+
+
+def _consensus(th, hz, hl, hc, nh, lm_cov, cov, a, b, gate, sg, i):  # pragma: no cover - compiled
+    """The car position that puts hits a and b onto their landmarks at heading th (their mean), and
+    how many of all hits then fall inside the gate (observation noise only: the correction is meant
+    to leave no drift)."""
+    c, s = math.cos(th), math.sin(th)
+    t0 = 0.5 * ((hl[a, 0] - (c * hz[a, 0] - s * hz[a, 1])) + (hl[b, 0] - (c * hz[b, 0] - s * hz[b, 1])))
+    t1 = 0.5 * ((hl[a, 1] - (s * hz[a, 0] + c * hz[a, 1])) + (hl[b, 1] - (s * hz[b, 0] + c * hz[b, 1])))
+    n_in = 0
+    for k in range(nh):
+        j = hc[k]
+        # residual in the car frame against R' (l - p), with S = R (obs) + landmark covariance (car frame)
+        dx, dy = hl[k, 0] - t0, hl[k, 1] - t1
+        zh0, zh1 = c * dx + s * dy, -s * dx + c * dy
+        nu0, nu1 = hz[k, 0] - zh0, hz[k, 1] - zh1
+        S00, S01, S10, S11 = cov[j, 0, 0], cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1]
+        det = S00 * S11 - S01 * S10
+        d2 = (nu0 * (S11 * nu0 - S01 * nu1) + nu1 * (-S10 * nu0 + S00 * nu1)) / det
+        if d2 < gate:
+            n_in += 1
+    return n_in, t0, t1
+
+
 def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, unknown, gate, new_chi2, kk,
-               logw, matched, used):  # pragma: no cover - compiled
+               logw, matched, used, lm_odo, odo_now, old_after_m, pos_frac, head_per_m, max_pos, max_head, min_obs, closures,
+               lm_seen, merge_chi2, merged):  # pragma: no cover - compiled
     n = mu.shape[0]
     nobs = xy.shape[0]
     ns = slots.shape[0]
@@ -54,6 +221,7 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
     e2 = np.empty(ns)
     cand = np.empty(max(kk, 1), np.int64)
     cande = np.empty(max(kk, 1))
+    cd2 = np.empty(max(kk, 1))
     inv_sig = np.empty((3, 3))
     new_sig = np.empty((3, 3))
     h = np.empty((2, 3))
@@ -62,6 +230,14 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
     ny = np.empty(ns)
     ncol = np.empty(ns, np.int64)
     nact = np.empty(ns, np.bool_)
+    sg = np.empty((3, 3))
+    old_slots = np.empty(ns, np.int64)  # this particle's near landmarks last seen long ago
+    old_col = np.empty(ns, np.int64)
+    old_act = np.ones(ns, np.bool_)
+    hz = np.empty((nobs, 2))  # loop-closure hits: observation (car frame), landmark (map), observation index
+    hl = np.empty((nobs, 2))
+    hc = np.empty(nobs, np.int64)
+    corr = np.zeros(3)
     miss_ws = np.empty(nobs)  # the new-landmark weight of each observation (the same in every particle)
     for j in range(nobs):
         r_det = cov[j, 0, 0] * cov[j, 1, 1] - cov[j, 0, 1] * cov[j, 1, 0]
@@ -74,6 +250,26 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
             ny[q] = lm[i, sl, 1]
             ncol[q] = lm_colour[i, sl]
             nact[q] = active[i, sl]
+        n_old = 0
+        if old_after_m > 0.0 and kk > 0:
+            for q in range(ns):
+                if nact[q] and odo_now - lm_odo[i, slots[q]] > old_after_m:
+                    old_slots[n_old] = slots[q]
+                    old_col[n_old] = ncol[q]
+                    n_old += 1
+        if n_old > 0:
+            if _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, old_slots[:n_old], old_act[:n_old], old_col[:n_old], xy,
+                                   cov, colour, unknown, gate, min(kk, n_old),
+                                   odo_now, old_after_m, pos_frac, head_per_m, max_pos, max_head, min_obs, e2[:n_old],
+                                   cand, cande, sg, hz, hl, hc, corr):
+                # the prior moves onto the old map; its covariance grows by a quarter of the step
+                mu[i, 0] += corr[0]
+                mu[i, 1] += corr[1]
+                mu[i, 2] += corr[2]
+                sig[i, 0, 0] += (0.25 * corr[0]) ** 2
+                sig[i, 1, 1] += (0.25 * corr[1]) ** 2
+                sig[i, 2, 2] += (0.25 * corr[2]) ** 2
+                closures[i] = True
         for j in range(nobs):
             z0, z1 = xy[j, 0], xy[j, 1]
             r00, r01, r10, r11 = cov[j, 0, 0], cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1]
@@ -94,26 +290,7 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
                     e2[q] = dx * dx + dy * dy
                 else:
                     e2[q] = np.inf
-            # the kk smallest (insertion into a short sorted list)
-            for a in range(kk):
-                cand[a] = -1
-                cande[a] = np.inf
-            filled = 0
-            for q in range(ns):
-                v = e2[q]
-                if filled < kk:
-                    pos = filled
-                    filled += 1
-                elif v < cande[kk - 1]:
-                    pos = kk - 1
-                else:
-                    continue
-                while pos > 0 and cande[pos - 1] > v:
-                    cande[pos] = cande[pos - 1]
-                    cand[pos] = cand[pos - 1]
-                    pos -= 1
-                cande[pos] = v
-                cand[pos] = q
+            _k_smallest(e2, kk, cand, cande)
             best_d2 = np.inf
             best_q = -1
             b_s00 = b_s01 = b_s10 = b_s11 = 0.0
@@ -144,6 +321,7 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
                         L11 += h1[u] * sv * h1[w]
                 ldet = L00 * L11 - L01 * L10
                 d2 = (nu0 * (L11 * nu0 - L01 * nu1) + nu1 * (-L10 * nu0 + L00 * nu1)) / ldet
+                cd2[a] = d2
                 if d2 < best_d2:
                     best_d2, best_q = d2, q
                     b_s00, b_s01, b_s10, b_s11 = S00, S01, S10, S11
@@ -171,8 +349,38 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
                 sig[i] = new_sig
                 logw[i] += -0.5 * (best_d2 + LOG_2PI_SQ + math.log(b_ldet))
                 sl = slots[best_q]
+                win_q = best_q
+                if merge_chi2 > 0.0:
+                    # two landmarks of compatible colour inside this observation's gate that are one
+                    # point by their own covariances: the same cone mapped twice (a drifted pose
+                    # mapped it again before a loop closure moved it back). The one seen fewer times goes.
+                    for a in range(kk):
+                        q = cand[a]
+                        if q < 0 or q == best_q or not math.isfinite(cande[a]) or not cd2[a] < gate or not nact[q]:
+                            continue
+                        sb = slots[q]
+                        wq = slots[win_q]
+                        cw, cb = lm_colour[i, wq], lm_colour[i, sb]
+                        if cw != cb and cw != unknown and cb != unknown:
+                            continue  # a blue and a yellow landmark stay two: the wrong one fades unmatched
+                        dx, dy = lm[i, wq, 0] - lm[i, sb, 0], lm[i, wq, 1] - lm[i, sb, 1]
+                        P00 = lm_cov[i, wq, 0, 0] + lm_cov[i, sb, 0, 0]
+                        P01 = lm_cov[i, wq, 0, 1] + lm_cov[i, sb, 0, 1]
+                        P10 = lm_cov[i, wq, 1, 0] + lm_cov[i, sb, 1, 0]
+                        P11 = lm_cov[i, wq, 1, 1] + lm_cov[i, sb, 1, 1]
+                        pdet = P00 * P11 - P01 * P10
+                        if (dx * (P11 * dx - P01 * dy) + dy * (-P10 * dx + P00 * dy)) / pdet < merge_chi2:
+                            if lm_seen[i, sb] > lm_seen[i, wq]:
+                                lose_q, win_q = win_q, q
+                            else:
+                                lose_q = q
+                            active[i, slots[lose_q]] = False
+                            nact[lose_q] = False
+                            merged[i] += 1
+                sl = slots[win_q]
                 matched[j, i] = sl
                 used[i, sl] = True
+                taken[win_q] = True
                 taken[best_q] = True
             else:
                 logw[i] += miss_w
@@ -262,7 +470,7 @@ def _update_landmarks(pose, lm, lm_cov, lm_colour, lm_seen, lm_exist, active, us
 
 
 def _existence(pose, lm, active, used, lm_exist, lm_last, slots, t, has_t, max_view_m, min_range_m, half_fov_rad,
-               missed_cost, exist_min):  # pragma: no cover - compiled
+               missed_cost, exist_min, lm_odo, odo_now):  # pragma: no cover - compiled
     """Existence counts after a frame: near landmarks in view that nothing matched lose
     `missed_cost`, those below `exist_min` are deleted (returns how many); matched ones get the
     frame time. The same as the numpy lines in `FastSlam._update_landmarks`."""
@@ -275,6 +483,9 @@ def _existence(pose, lm, active, used, lm_exist, lm_last, slots, t, has_t, max_v
             for k in range(m):
                 if used[i, k]:
                     lm_last[i, k] = t
+        for k in range(m):
+            if used[i, k]:
+                lm_odo[i, k] = odo_now
         for q in range(slots.shape[0]):
             sl = slots[q]
             if not active[i, sl]:
@@ -291,10 +502,16 @@ def _existence(pose, lm, active, used, lm_exist, lm_last, slots, t, has_t, max_v
     return deleted
 
 
+closure_correction_py = _closure_correction  # the numpy reference calls it per particle, as Python
+
 if HAVE_NUMBA:
     existence = numba.njit(cache=True, fastmath=False)(_existence)
     _inv3 = numba.njit(cache=True, fastmath=False)(_inv3)
     _predict_obs = numba.njit(cache=True, fastmath=False, inline="always")(_predict_obs)
+    _k_smallest = numba.njit(cache=True, fastmath=False)(_k_smallest)
+    _mahalanobis = numba.njit(cache=True, fastmath=False)(_mahalanobis)
+    _consensus = numba.njit(cache=True, fastmath=False)(_consensus)
+    _closure_correction = numba.njit(cache=True, fastmath=False)(_closure_correction)
     associate = numba.njit(cache=True, fastmath=False)(_associate)
     update_landmarks = numba.njit(cache=True, fastmath=False)(_update_landmarks)
 else:  # pragma: no cover

@@ -22,10 +22,10 @@ def ring(radius, spacing=3.0):
     return np.vstack([inner, outer]), np.array([BLUE] * len(a) + [YELLOW] * len(a), np.int8)
 
 
-def drive_circle(profile, radius, speed, particles=30, seed=0, odo_bias=0.0, laps=1):
+def drive_circle(profile, radius, speed, particles=30, seed=0, odo_bias=0.0, laps=1, **config):
     rig, tri = StereoRig(profile, np.random.default_rng(seed)), StereoTriangulator(profile)
     cones, col = ring(radius)
-    slam = FastSlam(SlamConfig.for_profile(profile, particles=particles, seed=seed))
+    slam = FastSlam(SlamConfig.for_profile(profile, particles=particles, seed=seed, **config))
     slam.predict(0.0, 0.0, 0.0)
     w, t, errs, dr_err = speed / radius, 0.0, [], []
     dr = np.zeros(3)
@@ -58,11 +58,105 @@ def test_a_lap_of_a_ring_maps_every_cone_and_keeps_the_pose(ads_dv):
 @pytest.mark.slow
 def test_slam_corrects_biased_odometry(ads_dv):
     """A yaw-rate bias (0.005 rad/s) drifts dead reckoning 1.5 m off over two laps; the map holds
-    SLAM's pose. (At 0.01 rad/s, beyond the filter's yaw-rate noise, 100 particles only halve the
-    drift: measured 0.77 m against 2.95 m.)"""
+    SLAM's pose. (At 0.01 rad/s, beyond the filter's yaw-rate noise, the second lap's loop closure
+    still brings it back: measured 0.26 m against 2.95 m; 0.77 m before loop closure.)"""
     _, errs, dr_err, _ = drive_circle(ads_dv, 12.0, 6.0, particles=100, odo_bias=0.005, laps=2)
     assert dr_err[-1] > 1.0
     assert errs[-1] < dr_err[-1] / 5 and np.sqrt(np.mean(errs**2)) < 0.3
+
+
+def test_loop_closure_pulls_the_pose_back_onto_the_first_laps_map(ads_dv):
+    """A yaw-rate bias bends the first lap's map; back at the start, the particles' own covariance
+    is too small for the first landmarks to gate, so without loop closure the filter maps them
+    again where its drifted pose puts them. With it, several observations agreeing on one rigid
+    correction move the particles' prior onto the old map."""
+    runs = {after: drive_circle(ads_dv, 20.0, 8.0, particles=30, odo_bias=0.005, laps=1.3, loop_closure_after_m=after)
+            for after in (0.0, 30.0)}
+    (off, off_err, _, _), (on, on_err, _, _) = runs[0.0], runs[30.0]
+    assert off.health.loop_closures == 0 and on.health.loop_closures > 0
+    assert off_err[-1] > 0.2  # measured 0.28 m
+    assert on_err[-1] < 0.12  # measured 0.05 m
+    assert SlamConfig.for_profile(ads_dv).loop_closure_after_m == 30.0  # on by default: twice the cameras' range
+
+
+def test_the_kernel_and_numpy_loop_closures_agree(ads_dv):
+    """The numpy reference runs the kernel's closure search as Python: the same corrections."""
+    fast, ref = (drive_circle(ads_dv, 20.0, 8.0, particles=20, odo_bias=0.005, laps=1.15, use_numba=u)[0]
+                 for u in (True, False))
+    assert ref.health.loop_closures > 10 and fast.health.loop_closures == ref.health.loop_closures
+    assert np.abs(fast.pose - ref.pose).max() < 1e-9
+    assert np.abs(fast.logw - ref.logw).max() < 1e-9
+    assert np.abs(fast.lm[fast.active] - ref.lm[ref.active]).max() < 1e-9
+
+
+def _closure_search(landmarks, observations, fn):
+    """Run the kernel's loop-closure search for one particle at the origin whose landmarks (map
+    frame, last seen 100 m ago) and observations (car frame) are given; returns (found, correction)."""
+    import edge.fastslam_kernel as fk
+
+    n = len(landmarks)
+    mu, sig = np.zeros((1, 3)), np.tile(np.diag([1e-6, 1e-6, 1e-8]), (1, 1, 1))
+    lm, lm_cov = np.asarray(landmarks, float)[None], np.tile(np.eye(2) * 1e-4, (1, n, 1, 1))
+    lm_odo, slots = np.zeros((1, n)), np.arange(n)
+    nact, ncol = np.ones(n, bool), np.full(n, UNKNOWN, np.int64)
+    xy = np.asarray(observations, float)
+    cov, col = np.tile(np.eye(2) * 1e-4, (len(xy), 1, 1)), np.full(len(xy), UNKNOWN, np.int8)
+    kk, corr = 4, np.zeros(3)
+    c = SlamConfig()
+    found = fn(0, mu, sig, lm, lm_cov, lm_odo, slots, nact, ncol, xy, cov, col, UNKNOWN, c.gate_chi2, kk, 100.0,
+               c.loop_closure_after_m, c.drift_pos_frac, c.drift_heading_radpm, c.drift_max_pos_m, c.drift_max_heading_rad,
+               c.loop_closure_min_obs, np.empty(n), np.empty(kk, np.int64), np.empty(kk), np.empty((3, 3)),
+               np.empty((len(xy), 2)), np.empty((len(xy), 2)), np.empty(len(xy), np.int64), corr)
+    return bool(found), corr
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_loop_closure_needs_observations_that_agree_on_one_correction(compiled):
+    """Four old landmarks seen from a pose 0.2 m and 10 mrad off the particle's: the correction is
+    found exactly. Two of them moved by half a metre in different directions (a match to the wrong
+    cone): the two that still agree are fewer than `loop_closure_min_obs`, and no correction."""
+    import edge.fastslam_kernel as fk
+
+    fn = fk._closure_correction if compiled else fk.closure_correction_py
+    true = np.array([0.2, -0.1, 0.01])
+    lms = np.array([[6.0, 2.0], [7.0, -2.0], [9.0, 2.5], [10.0, -1.5]])
+    c, s = math.cos(true[2]), math.sin(true[2])
+    obs = (lms - true[:2]) @ np.array([[c, -s], [s, c]])  # R(true)' (l - p), row-wise
+    found, corr = _closure_search(lms, obs, fn)
+    assert found and np.allclose(corr, true, atol=1e-9)
+    moved = lms.copy()
+    moved[2] += [0.5, 0.0]
+    moved[3] += [0.0, 0.5]
+    found, _ = _closure_search(moved, obs, fn)
+    assert not found
+
+
+@pytest.mark.parametrize("use_numba", [True, False])
+def test_a_cone_mapped_twice_is_merged_into_the_landmark_seen_more(use_numba):
+    """Twins: two landmarks 3 cm apart, one seen 12 times, one 2 times (a drifted pose mapped the
+    cone again). An observation inside both gates keeps the first and drops the second. A blue and a
+    yellow landmark in the same place are not merged (colour decides which one the detections match)."""
+    def filter_with(colours, seen_as=BLUE):
+        slam = FastSlam(SlamConfig(particles=8, seed=0, use_numba=use_numba))
+        slam.predict(0.0, 0.0, 0.0)
+        slam.lm[:, :3] = [[8.0, 1.0], [8.03, 1.0], [8.0, -4.0]]
+        slam.lm_cov[:, :3] = np.eye(2) * 0.01
+        slam.lm_colour[:, :3] = colours
+        slam.lm_seen[:, :3] = [12, 2, 5]
+        slam.lm_exist[:, :3] = 5.0
+        slam.active[:, :3] = True
+        slam.predict(0.0, 0.0, 0.04)
+        slam.update(np.array([[8.02, 1.0], [8.0, -4.0]]), np.tile(np.eye(2) * 0.01, (2, 1, 1)), np.array([seen_as, YELLOW]), t=0.04)
+        return slam
+
+    slam = filter_with([BLUE, BLUE, YELLOW])
+    assert slam.health.merged_landmarks == 8
+    assert slam.active[:, :3].tolist() == [[True, False, True]] * 8
+    assert (slam.lm_seen[:, 0] == 13).all()  # the observation went to the survivor
+    slam = filter_with([BLUE, UNKNOWN, YELLOW])  # an unknown colour is compatible: merged
+    assert slam.health.merged_landmarks == 8 and not slam.active[:, 1].any()
+    slam = filter_with([BLUE, YELLOW, YELLOW], seen_as=UNKNOWN)  # matches either, merges neither
+    assert slam.health.merged_landmarks == 0 and slam.active[:, :3].all()
 
 
 def test_colour_gates_association(ads_dv):
