@@ -145,7 +145,7 @@ class FastSlam:
         self.lm_exist = np.zeros((n, m))
         self.active = np.zeros((n, m), bool)
         self.lm_last = np.full((n, m), -np.inf)  # time each landmark was last matched or created
-        self.lm_odo = np.zeros((n, m))  # odometer when each landmark was last matched unaided or created
+        self.lm_odo = np.zeros((n, m))  # odometer when each landmark was last matched or created
 
     def _grow(self) -> None:
         old = (self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last, self.lm_odo)
@@ -383,9 +383,8 @@ class FastSlam:
             act = self.active[i, slots] & (self.odo_m - self.lm_odo[i, slots] > c.loop_closure_after_m)
             osl = slots[act].astype(np.int64)
             ncol = self.lm_colour[i, osl].astype(np.int64)
-            if fn(i, mu, sig, self.lm, self.lm_cov, self.lm_odo, osl, np.ones(len(osl), bool), ncol, xy, cov, col8, UNKNOWN,
-                  c.gate_chi2, min(kk, len(osl)),
-                  self.odo_m, c.loop_closure_after_m, c.drift_pos_frac, c.drift_heading_radpm, c.drift_max_pos_m,
+            if fn(i, mu, sig, self.lm, self.lm_cov, self.lm_odo, osl, ncol, xy, cov, col8, UNKNOWN, c.gate_chi2,
+                  min(kk, len(osl)), self.odo_m, c.drift_pos_frac, c.drift_heading_radpm, c.drift_max_pos_m,
                   c.drift_max_heading_rad, c.loop_closure_min_obs, e2[:len(osl)], cand, cande, sg, hz, hl, hc, corr):
                 mu[i] += corr
                 sig[i] += np.diag((0.25 * corr) ** 2)

@@ -71,10 +71,9 @@ def _k_smallest(e2, kk, cand, cande):  # pragma: no cover - compiled
         cand[pos] = q
 
 
-def _mahalanobis(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11, z0, z1, sg):  # pragma: no cover - compiled
-    """d2 and det of L = Hm P Hm' + R + Hx sg Hx' for one landmark seen from one pose."""
-    zh0, zh1, _, _, _, _, S00, S01, S10, S11 = _predict_obs(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11)
-    nu0, nu1 = z0 - zh0, z1 - zh1
+def _with_pose_cov(S00, S01, S10, S11, c, s, zh0, zh1, sg):  # pragma: no cover - compiled
+    """L = S + Hx sg Hx' with Hx = [[-c, -s, zh1], [s, -c, -zh0]]: the innovation covariance with the
+    pose's uncertainty sg (3x3) in it."""
     h0 = (-c, -s, zh1)
     h1 = (s, -c, -zh0)
     L00 = S00
@@ -88,17 +87,25 @@ def _mahalanobis(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11, z
             L01 += h0[u] * sv * h1[w]
             L10 += h1[u] * sv * h0[w]
             L11 += h1[u] * sv * h1[w]
+    return L00, L01, L10, L11
+
+
+def _mahalanobis(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11, z0, z1, sg):  # pragma: no cover - compiled
+    """d2 and det of L = Hm P Hm' + R + Hx sg Hx' for one landmark seen from one pose."""
+    zh0, zh1, _, _, _, _, S00, S01, S10, S11 = _predict_obs(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11)
+    nu0, nu1 = z0 - zh0, z1 - zh1
+    L00, L01, L10, L11 = _with_pose_cov(S00, S01, S10, S11, c, s, zh0, zh1, sg)
     ldet = L00 * L11 - L01 * L10
     return (nu0 * (L11 * nu0 - L01 * nu1) + nu1 * (-L10 * nu0 + L00 * nu1)) / ldet, ldet
 
 
-def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, nact, ncol, xy, cov, colour, unknown, gate, kk,
-                        odo_now, old_after_m, pos_frac, head_per_m, max_pos, max_head, min_obs, e2, cand, cande, sg,
+def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, colour, unknown, gate, kk,
+                        odo_now, pos_frac, head_per_m, max_pos, max_head, min_obs, e2, cand, cande, sg,
                         hz, hl, hc, corr):  # pragma: no cover - compiled
-    """Loop closure for particle i (`slots`: its near landmarks last seen more than `old_after_m` ago,
-    the only ones searched): a rigid correction of its pose prior when it comes back to
-    landmarks it last saw more than `old_after_m` of driving ago with more drift than its own
-    proposal covariance knows of. Writes (dx, dy, dheading) into corr and returns True if found.
+    """Loop closure for particle i: a rigid correction of its pose prior when it comes back to
+    landmarks it last saw long ago (`slots`, colours `ncol`: its near landmarks last matched more
+    than the configured distance of driving ago, the only ones searched) with more drift than its
+    own proposal covariance knows of. Writes (dx, dy, dheading) into corr and returns True if found.
 
     1. Hits: observations that no old candidate matches inside the gate at the particle's own
        proposal covariance, but one does once the drift accrued since it was last seen is added
@@ -107,10 +114,9 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, nact, ncol, xy, c
        particle mapped a moment ago.
     2. Consensus: every pair of hits proposes a rotation about the car and a translation that maps
        its observations onto its landmarks; the proposal that brings the most hits inside the gate
-       (at the particle's own covariance, after the correction) wins, and it must bring at least
-       `min_obs`. Along a row of evenly spaced cones a single hit could match the neighbouring cone;
-       several hits that agree on one rigid correction rarely do.
-    3. The winner's inliers refine the correction by least squares (2D Procrustes)."""
+       at the observation noise alone wins, and it must bring at least `min_obs`. Along a row of
+       evenly spaced cones a single hit could match the neighbouring cone; several hits that agree
+       on one rigid correction rarely do."""
     ns = slots.shape[0]
     c, s = math.cos(mu[i, 2]), math.sin(mu[i, 2])
     px, py = mu[i, 0], mu[i, 1]
@@ -122,7 +128,7 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, nact, ncol, xy, c
         oc = colour[j]
         for q in range(ns):
             lc = ncol[q]
-            if nact[q] and (oc == unknown or lc == oc or lc == unknown):
+            if oc == unknown or lc == oc or lc == unknown:
                 sl = slots[q]
                 dx = lm[i, sl, 0] - zwx
                 dy = lm[i, sl, 1] - zwy
@@ -141,23 +147,22 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, nact, ncol, xy, c
             d2, _ = _mahalanobis(c, s, px, py, lm[i, sl, 0], lm[i, sl, 1], lm_cov[i, sl, 0, 0],
                                  lm_cov[i, sl, 0, 1], lm_cov[i, sl, 1, 0], lm_cov[i, sl, 1, 1], cov[j, 0, 0], cov[j, 0, 1],
                                  cov[j, 1, 0], cov[j, 1, 1], z0, z1, sig[i])
-            ds = odo_now - lm_odo[i, sl]
-            if ds > old_after_m and d2 < gate:
+            if d2 < gate:
                 explained = True  # an old landmark that gates unaided: no drift to correct
                 break
-            if ds > old_after_m:
-                sp, sh = min(pos_frac * ds, max_pos), min(head_per_m * ds, max_head)
-                for u in range(3):
-                    for w in range(3):
-                        sg[u, w] = sig[i, u, w]
-                sg[0, 0] += sp * sp
-                sg[1, 1] += sp * sp
-                sg[2, 2] += sh * sh
-                d2i, _ = _mahalanobis(c, s, px, py, lm[i, sl, 0], lm[i, sl, 1], lm_cov[i, sl, 0, 0],
-                                      lm_cov[i, sl, 0, 1], lm_cov[i, sl, 1, 0], lm_cov[i, sl, 1, 1], cov[j, 0, 0],
-                                      cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1], z0, z1, sg)
-                if d2i < gate and d2i < d2_hit:
-                    d2_hit, best_sl = d2i, sl
+            ds = odo_now - lm_odo[i, sl]
+            sp, sh = min(pos_frac * ds, max_pos), min(head_per_m * ds, max_head)
+            for u in range(3):
+                for w in range(3):
+                    sg[u, w] = sig[i, u, w]
+            sg[0, 0] += sp * sp
+            sg[1, 1] += sp * sp
+            sg[2, 2] += sh * sh
+            d2i, _ = _mahalanobis(c, s, px, py, lm[i, sl, 0], lm[i, sl, 1], lm_cov[i, sl, 0, 0],
+                                  lm_cov[i, sl, 0, 1], lm_cov[i, sl, 1, 0], lm_cov[i, sl, 1, 1], cov[j, 0, 0],
+                                  cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1], z0, z1, sg)
+            if d2i < gate and d2i < d2_hit:
+                d2_hit, best_sl = d2i, sl
         if not explained and best_sl >= 0:
             hz[nh, 0], hz[nh, 1] = z0, z1  # car frame
             hl[nh, 0], hl[nh, 1] = lm[i, best_sl, 0], lm[i, best_sl, 1]
@@ -178,7 +183,7 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, nact, ncol, xy, c
             th = (th + math.pi) % (2.0 * math.pi) - math.pi
             if abs(th) > 3.0 * max_head:
                 continue
-            n_in, t0, t1 = _consensus(mu[i, 2] + th, hz, hl, hc, nh, lm_cov, cov, a, b, gate, sig[i], i)
+            n_in, t0, t1 = _consensus(mu[i, 2] + th, hz, hl, hc, nh, cov, a, b, gate)
             if (t0 - px) ** 2 + (t1 - py) ** 2 > (3.0 * max_pos) ** 2:
                 continue
             if n_in > best_in:
@@ -189,17 +194,17 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, nact, ncol, xy, c
     return True
 
 
-def _consensus(th, hz, hl, hc, nh, lm_cov, cov, a, b, gate, sg, i):  # pragma: no cover - compiled
-    """The car position that puts hits a and b onto their landmarks at heading th (their mean), and
-    how many of all hits then fall inside the gate (observation noise only: the correction is meant
-    to leave no drift)."""
+def _consensus(th, hz, hl, hc, nh, cov, a, b, gate):  # pragma: no cover - compiled
+    """The car position that puts hits a and b onto their landmarks at heading th (the mean of the
+    two positions it gives), and how many of all hits then fall inside the gate (observation noise
+    only: the correction is meant to leave no drift)."""
     c, s = math.cos(th), math.sin(th)
     t0 = 0.5 * ((hl[a, 0] - (c * hz[a, 0] - s * hz[a, 1])) + (hl[b, 0] - (c * hz[b, 0] - s * hz[b, 1])))
     t1 = 0.5 * ((hl[a, 1] - (s * hz[a, 0] + c * hz[a, 1])) + (hl[b, 1] - (s * hz[b, 0] + c * hz[b, 1])))
     n_in = 0
     for k in range(nh):
         j = hc[k]
-        # residual in the car frame against R' (l - p), with S = R (obs) + landmark covariance (car frame)
+        # residual in the car frame against R' (l - p), at the observation's covariance
         dx, dy = hl[k, 0] - t0, hl[k, 1] - t1
         zh0, zh1 = c * dx + s * dy, -s * dx + c * dy
         nu0, nu1 = hz[k, 0] - zh0, hz[k, 1] - zh1
@@ -233,7 +238,6 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
     sg = np.empty((3, 3))
     old_slots = np.empty(ns, np.int64)  # this particle's near landmarks last seen long ago
     old_col = np.empty(ns, np.int64)
-    old_act = np.ones(ns, np.bool_)
     hz = np.empty((nobs, 2))  # loop-closure hits: observation (car frame), landmark (map), observation index
     hl = np.empty((nobs, 2))
     hc = np.empty(nobs, np.int64)
@@ -258,10 +262,9 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
                     old_col[n_old] = ncol[q]
                     n_old += 1
         if n_old > 0:
-            if _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, old_slots[:n_old], old_act[:n_old], old_col[:n_old], xy,
-                                   cov, colour, unknown, gate, min(kk, n_old),
-                                   odo_now, old_after_m, pos_frac, head_per_m, max_pos, max_head, min_obs, e2[:n_old],
-                                   cand, cande, sg, hz, hl, hc, corr):
+            if _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, old_slots[:n_old], old_col[:n_old], xy, cov, colour,
+                                   unknown, gate, min(kk, n_old), odo_now, pos_frac, head_per_m, max_pos, max_head,
+                                   min_obs, e2[:n_old], cand, cande, sg, hz, hl, hc, corr):
                 # the prior moves onto the old map; its covariance grows by a quarter of the step
                 mu[i, 0] += corr[0]
                 mu[i, 1] += corr[1]
@@ -305,20 +308,7 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
                     c, s, mu[i, 0], mu[i, 1], lm[i, sl, 0], lm[i, sl, 1], lm_cov[i, sl, 0, 0], lm_cov[i, sl, 0, 1],
                     lm_cov[i, sl, 1, 0], lm_cov[i, sl, 1, 1], r00, r01, r10, r11)
                 nu0, nu1 = z0 - zh0, z1 - zh1
-                # L = S + Hx sig Hx', Hx = [[-c, -s, zh1], [s, -c, -zh0]]
-                h0 = (-c, -s, zh1)
-                h1 = (s, -c, -zh0)
-                L00 = S00
-                L01 = S01
-                L10 = S10
-                L11 = S11
-                for u in range(3):
-                    for w in range(3):
-                        sv = sig[i, u, w]
-                        L00 += h0[u] * sv * h0[w]
-                        L01 += h0[u] * sv * h1[w]
-                        L10 += h1[u] * sv * h0[w]
-                        L11 += h1[u] * sv * h1[w]
+                L00, L01, L10, L11 = _with_pose_cov(S00, S01, S10, S11, c, s, zh0, zh1, sig[i])
                 ldet = L00 * L11 - L01 * L10
                 d2 = (nu0 * (L11 * nu0 - L01 * nu1) + nu1 * (-L10 * nu0 + L00 * nu1)) / ldet
                 cd2[a] = d2
@@ -473,19 +463,17 @@ def _existence(pose, lm, active, used, lm_exist, lm_last, slots, t, has_t, max_v
                missed_cost, exist_min, lm_odo, odo_now):  # pragma: no cover - compiled
     """Existence counts after a frame: near landmarks in view that nothing matched lose
     `missed_cost`, those below `exist_min` are deleted (returns how many); matched ones get the
-    frame time. The same as the numpy lines in `FastSlam._update_landmarks`."""
+    frame time and the odometer reading. The same as the numpy lines in `FastSlam._update_landmarks`."""
     n = pose.shape[0]
     m = lm.shape[1]
     deleted = 0
     for i in range(n):
         c, s = math.cos(pose[i, 2]), math.sin(pose[i, 2])
-        if has_t:
-            for k in range(m):
-                if used[i, k]:
-                    lm_last[i, k] = t
         for k in range(m):
             if used[i, k]:
                 lm_odo[i, k] = odo_now
+                if has_t:
+                    lm_last[i, k] = t
         for q in range(slots.shape[0]):
             sl = slots[q]
             if not active[i, sl]:
@@ -508,6 +496,7 @@ if HAVE_NUMBA:
     existence = numba.njit(cache=True, fastmath=False)(_existence)
     _inv3 = numba.njit(cache=True, fastmath=False)(_inv3)
     _predict_obs = numba.njit(cache=True, fastmath=False, inline="always")(_predict_obs)
+    _with_pose_cov = numba.njit(cache=True, fastmath=False, inline="always")(_with_pose_cov)
     _k_smallest = numba.njit(cache=True, fastmath=False)(_k_smallest)
     _mahalanobis = numba.njit(cache=True, fastmath=False)(_mahalanobis)
     _consensus = numba.njit(cache=True, fastmath=False)(_consensus)

@@ -92,19 +92,17 @@ def test_the_kernel_and_numpy_loop_closures_agree(ads_dv):
 def _closure_search(landmarks, observations, fn):
     """Run the kernel's loop-closure search for one particle at the origin whose landmarks (map
     frame, last seen 100 m ago) and observations (car frame) are given; returns (found, correction)."""
-    import edge.fastslam_kernel as fk
-
     n = len(landmarks)
     mu, sig = np.zeros((1, 3)), np.tile(np.diag([1e-6, 1e-6, 1e-8]), (1, 1, 1))
     lm, lm_cov = np.asarray(landmarks, float)[None], np.tile(np.eye(2) * 1e-4, (1, n, 1, 1))
     lm_odo, slots = np.zeros((1, n)), np.arange(n)
-    nact, ncol = np.ones(n, bool), np.full(n, UNKNOWN, np.int64)
+    ncol = np.full(n, UNKNOWN, np.int64)
     xy = np.asarray(observations, float)
     cov, col = np.tile(np.eye(2) * 1e-4, (len(xy), 1, 1)), np.full(len(xy), UNKNOWN, np.int8)
     kk, corr = 4, np.zeros(3)
     c = SlamConfig()
-    found = fn(0, mu, sig, lm, lm_cov, lm_odo, slots, nact, ncol, xy, cov, col, UNKNOWN, c.gate_chi2, kk, 100.0,
-               c.loop_closure_after_m, c.drift_pos_frac, c.drift_heading_radpm, c.drift_max_pos_m, c.drift_max_heading_rad,
+    found = fn(0, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, col, UNKNOWN, c.gate_chi2, kk, 100.0,
+               c.drift_pos_frac, c.drift_heading_radpm, c.drift_max_pos_m, c.drift_max_heading_rad,
                c.loop_closure_min_obs, np.empty(n), np.empty(kk, np.int64), np.empty(kk), np.empty((3, 3)),
                np.empty((len(xy), 2)), np.empty((len(xy), 2)), np.empty(len(xy), np.int64), corr)
     return bool(found), corr
