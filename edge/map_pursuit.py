@@ -79,12 +79,23 @@ def centre_points(xy: np.ndarray, colour: np.ndarray, scale: float) -> tuple[np.
         return np.zeros((0, 2)), np.zeros((0, 2))
     p, lr = np.concatenate(pts), np.concatenate(lrs)
     # merge near-duplicates (both pairings of the same two cones give the same midpoint)
-    out: list[int] = []
-    order = np.argsort(p[:, 0], kind="stable")
-    for i in order:
-        if not out or np.min(np.linalg.norm(p[out] - p[i], axis=1)) > 0.25 * w:
-            out.append(int(i))
+    out = merge_near(p, 0.25 * w)
     return p[out], lr[out]
+
+
+def merge_near(p: np.ndarray, radius: float) -> list[int]:
+    """Greedy thinning in order of x: the indices of the points kept, each kept unless it lies within
+    `radius` of one kept before it (NaN distances count as within). The pairwise test is one array
+    operation; the greedy pass runs on bit masks of the points that would block each one."""
+    far = np.linalg.norm(p[None, :, :] - p[:, None, :], axis=2) > radius  # [i, j]: p[j] is clear of p[i]
+    rows = np.packbits(~far, axis=1, bitorder="little")
+    out: list[int] = []
+    kept = 0
+    for i in np.argsort(p[:, 0], kind="stable").tolist():
+        if not kept & int.from_bytes(rows[i].tobytes(), "little"):
+            out.append(i)
+            kept |= 1 << i
+    return out
 
 
 def _clear_of(cur: np.ndarray, pts: np.ndarray, cones: np.ndarray, clearance: float) -> np.ndarray:

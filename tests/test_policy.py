@@ -126,3 +126,27 @@ def test_pure_pursuit_starts_when_the_first_mapped_pair_is_beyond_a_step(rc):
     d = PurePursuitPolicy(rc).decide(PolicyView(np.zeros(3), xy + [rc.sensors.max_range_m, 0.0], colour,
                                                 np.full(len(xy), 5), 0.0, 0.0, 0.0, 1))
     assert d.accel_mps2 <= 0
+
+
+def test_centre_point_thinning_keeps_what_the_plain_greedy_loop_keeps():
+    """`merge_near` (bit masks over one pairwise test) against the plain loop it replaced: in
+    order of x, keep a point unless it is within the radius of one kept already. Random sets
+    with near-duplicates, a NaN point and exact ties."""
+    from edge.map_pursuit import merge_near
+
+    def plain(p, radius):
+        out = []
+        for i in np.argsort(p[:, 0], kind="stable"):
+            if not out or np.min(np.linalg.norm(p[out] - p[i], axis=1)) > radius:
+                out.append(int(i))
+        return out
+
+    rng = np.random.default_rng(3)
+    for trial in range(200):
+        n = int(rng.integers(1, 90))
+        p = rng.uniform(-10, 10, (n, 2))
+        p = np.concatenate([p, p[: n // 3] + rng.normal(0, 0.3, (n // 3, 2)), p[:2]])  # twins and exact copies
+        if trial % 7 == 0:
+            p[rng.integers(len(p))] = np.nan
+        assert merge_near(p, 0.75) == plain(p, 0.75)
+    assert merge_near(np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]), 0.75) == [0, 2]
