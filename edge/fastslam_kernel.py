@@ -27,6 +27,7 @@ except ImportError:  # pragma: no cover - the car's base install has it; the num
     HAVE_NUMBA = False
 
 LOG_2PI_SQ = math.log((2.0 * math.pi) ** 2)
+CLOSURE_CHI2 = 11.34  # 3 dof, 99 %: how far (in drift sd) a loop-closure correction may move the pose
 
 
 def _predict_obs(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11):  # pragma: no cover - compiled
@@ -116,11 +117,14 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, co
        its observations onto its landmarks; the proposal that brings the most hits inside the gate
        at the observation noise alone wins, and it must bring at least `min_obs`. Along a row of
        evenly spaced cones a single hit could match the neighbouring cone; several hits that agree
-       on one rigid correction rarely do."""
+       on one rigid correction rarely do. A proposal must also be one the drift could have made:
+       inside chi-square CLOSURE_CHI2 (3 dof) of the drift sd at the hits' mean distance since they
+       were last seen. A large turn found among a few hits is a match to the wrong cones."""
     ns = slots.shape[0]
     c, s = math.cos(mu[i, 2]), math.sin(mu[i, 2])
     px, py = mu[i, 0], mu[i, 1]
     nh = 0
+    ds_sum = 0.0
     for j in range(xy.shape[0]):
         z0, z1 = xy[j, 0], xy[j, 1]
         zwx = px + c * z0 - s * z1
@@ -138,6 +142,7 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, co
         _k_smallest(e2, kk, cand, cande)
         explained = False
         best_sl = -1
+        best_ds = 0.0
         d2_hit = np.inf
         for a in range(kk):
             q = cand[a]
@@ -162,14 +167,19 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, co
                                   lm_cov[i, sl, 0, 1], lm_cov[i, sl, 1, 0], lm_cov[i, sl, 1, 1], cov[j, 0, 0],
                                   cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1], z0, z1, sg)
             if d2i < gate and d2i < d2_hit:
-                d2_hit, best_sl = d2i, sl
+                d2_hit, best_sl, best_ds = d2i, sl, ds
         if not explained and best_sl >= 0:
             hz[nh, 0], hz[nh, 1] = z0, z1  # car frame
             hl[nh, 0], hl[nh, 1] = lm[i, best_sl, 0], lm[i, best_sl, 1]
             hc[nh] = j
+            ds_sum += best_ds
             nh += 1
     if nh < min_obs:
         return False
+    # the drift a correction may remove: the model's sd at the hits' mean distance since last seen
+    ds_mean = ds_sum / nh
+    sp2 = max(min(pos_frac * ds_mean, max_pos), 1e-6) ** 2
+    sh2 = max(min(head_per_m * ds_mean, max_head), 1e-9) ** 2
     best_in = 0
     best_t0 = best_t1 = best_r = 0.0
     for a in range(nh):
@@ -181,11 +191,11 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, co
                 continue
             th = math.atan2(oly, olx) - math.atan2(ozy * c + ozx * s, ozx * c - ozy * s)
             th = (th + math.pi) % (2.0 * math.pi) - math.pi
-            if abs(th) > 3.0 * max_head:
+            if th * th > CLOSURE_CHI2 * sh2:
                 continue
             n_in, t0, t1 = _consensus(mu[i, 2] + th, hz, hl, hc, nh, cov, a, b, gate)
-            if (t0 - px) ** 2 + (t1 - py) ** 2 > (3.0 * max_pos) ** 2:
-                continue
+            if ((t0 - px) ** 2 + (t1 - py) ** 2) / sp2 + th * th / sh2 > CLOSURE_CHI2:
+                continue  # more than that drift could have made: a match to the wrong cones
             if n_in > best_in:
                 best_in, best_t0, best_t1, best_r = n_in, t0, t1, th
     if best_in < min_obs:

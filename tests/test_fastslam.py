@@ -89,7 +89,7 @@ def test_the_kernel_and_numpy_loop_closures_agree(ads_dv):
     assert np.abs(fast.lm[fast.active] - ref.lm[ref.active]).max() < 1e-9
 
 
-def _closure_search(landmarks, observations, fn):
+def _closure_search(landmarks, observations, fn, odo_now=100.0):
     """Run the kernel's loop-closure search for one particle at the origin whose landmarks (map
     frame, last seen 100 m ago) and observations (car frame) are given; returns (found, correction)."""
     n = len(landmarks)
@@ -101,7 +101,7 @@ def _closure_search(landmarks, observations, fn):
     cov, col = np.tile(np.eye(2) * 1e-4, (len(xy), 1, 1)), np.full(len(xy), UNKNOWN, np.int8)
     kk, corr = 4, np.zeros(3)
     c = SlamConfig()
-    found = fn(0, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, col, UNKNOWN, c.gate_chi2, kk, 100.0,
+    found = fn(0, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, col, UNKNOWN, c.gate_chi2, kk, odo_now,
                c.drift_pos_frac, c.drift_heading_radpm, c.drift_max_pos_m, c.drift_max_heading_rad,
                c.loop_closure_min_obs, np.empty(n), np.empty(kk, np.int64), np.empty(kk), np.empty((3, 3)),
                np.empty((len(xy), 2)), np.empty((len(xy), 2)), np.empty(len(xy), np.int64), corr)
@@ -127,6 +127,24 @@ def test_loop_closure_needs_observations_that_agree_on_one_correction(compiled):
     moved[3] += [0.0, 0.5]
     found, _ = _closure_search(moved, obs, fn)
     assert not found
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_loop_closure_larger_than_the_drift_could_make_is_refused(compiled):
+    """A 30 mrad turn agreed by four hits: after ~100 m of driving the drift model's heading sd is
+    5 mrad, so the correction is six sd out (a match to the wrong cones) and refused; after 300 m
+    (sd at its 15 mrad cap) the same correction is found."""
+    import edge.fastslam_kernel as fk
+
+    fn = fk._closure_correction if compiled else fk.closure_correction_py
+    true = np.array([0.1, 0.05, 0.03])
+    lms = np.array([[6.0, 2.0], [7.0, -2.0], [9.0, 2.5], [10.0, -1.5]])
+    c, s = math.cos(true[2]), math.sin(true[2])
+    obs = (lms - true[:2]) @ np.array([[c, -s], [s, c]])
+    found, _ = _closure_search(lms, obs, fn, odo_now=100.0)
+    assert not found
+    found, corr = _closure_search(lms, obs, fn, odo_now=300.0)
+    assert found and np.allclose(corr[:3], true, atol=1e-9)
 
 
 @pytest.mark.parametrize("use_numba", [True, False])
