@@ -338,3 +338,13 @@ def test_the_shipped_model_fits_the_car_and_says_how_it_was_made(rc):
 
     assert Path(path).stat().st_size < 5_000_000
     assert default_policy("rc-1-10", "onnx") == ("onnx", path)
+
+
+def test_the_expert_check_drives_the_demonstrations_round_a_wide_circle():
+    """`python -m training.expert_check`: the pure pursuit expert rounded to the table and held
+    50 ms laps the wide circle (and its JSON counts what it drove)."""
+    from training.expert_check import expert_laps
+
+    r = expert_laps(period=0.05, tracks="circle", episodes=1)
+    assert r["laps"] == 1 and r["episodes"] == 1 and r["per_episode"][0]["lap"]
+    assert r["actions"] == 15 * 7 and abs(r["period_s"] - 0.05) < 1e-9
