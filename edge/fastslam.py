@@ -58,8 +58,8 @@ class SlamConfig:
     # loop closure (edge/fastslam_kernel.py `_closure_correction`): landmarks last seen more than
     # loop_closure_after_m of driving ago (0: off) are searched with the drift accrued since added to
     # the pose covariance (position sd drift_pos_frac * d, heading sd drift_heading_radpm * d, capped);
-    # when at least loop_closure_min_obs observations agree on one rigid correction, the particle's
-    # prior moves onto the old map
+    # when at least loop_closure_min_obs observations agree on one rigid correction that this drift
+    # could have made (fastslam_kernel.CLOSURE_CHI2), the particle's prior moves onto the old map
     loop_closure_after_m: float = 30.0
     drift_pos_frac: float = 0.002
     drift_heading_radpm: float = 5e-5
