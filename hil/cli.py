@@ -341,7 +341,50 @@ def register_slam(sub) -> None:
     ev.add_argument("--particles", type=int, default=100)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--plot", metavar="PNG", help="true path, SLAM path, dead reckoning, cones, the map, error over time")
+    ev.add_argument("--seeds", metavar="A:B", help="run seeds A..B-1 (each its own generated track with --generate) "
+                    "and summarise them against the accuracy goals (scaled to the profile); replaces --seed")
+    ev.add_argument("--jobs", type=int, default=1, help="parallel runs with --seeds (default 1)")
     ev.set_defaults(func=cmd_slam_eval)
+
+
+def _seed_range(text: str) -> range:
+    try:
+        a, b = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise ConeracerError(f"--seeds {text!r}: use A:B (seeds A to B-1), e.g. 0:20") from None
+    if b <= a or a < 0:
+        raise ConeracerError(f"--seeds {text!r}: needs 0 <= A < B")
+    return range(a, b)
+
+
+def cmd_slam_eval_seeds(args, profile) -> int:
+    from hil.slam_eval import run_seeds, summarise
+
+    if args.plot:
+        raise ConeracerError("--plot draws one run: give --seed N, not --seeds")
+    if args.jobs < 1:
+        raise ConeracerError("--jobs must be at least 1")
+    seeds = _seed_range(args.seeds)
+    path = args.track or getattr(args, "track_opt", None) or (None if args.generate else args.default_track)
+    runs = run_seeds(path, args.generate, args.profile, seeds, laps=args.laps, particles=args.particles, jobs=args.jobs)
+    for r in runs:
+        r.pop("_paths", None)
+    summ = summarise(runs, profile.track.scale)
+    if args.json:
+        _emit({"summary": summ, "runs": runs})
+    else:
+        print(f"{'seed':>4} {'track':24s} {'pose rmse':>9} {'map rmse':>9} {'final':>7} {'dr final':>8} {'false':>5} diverged")
+        for r in runs:
+            print(f"{r['seed']:>4} {r['track'][:24]:24s} {r['pose_rmse_m']:>9.3f} {r['map_rmse_m']:>9.3f} "
+                  f"{r['final_pose_error_m']:>7.3f} {r['dead_reckoning_final_m']:>8.3f} {r['false_landmarks']:>5} {r['diverged']}")
+        g = summ["goals"]
+        n = summ["runs"]
+        print(f"median pose RMSE {summ['median_pose_rmse_m']:.3f} m (worst {summ['worst_pose_rmse_m']:.3f}), "
+              f"median map RMSE {summ['median_map_rmse_m']:.3f} m (worst {summ['worst_map_rmse_m']:.3f})")
+        print(f"pose RMSE <= {g['pose_rmse_m']} m: {summ['pose_goal_met']} / {n}; map RMSE <= {g['map_rmse_m']} m: "
+              f"{summ['map_goal_met']} / {n}; final error {g['dead_reckoning_ratio']:g}x below dead reckoning: "
+              f"{summ['final_goal_met']} / {n}; diverged: {summ['diverged']} / {n}")
+    return 1 if summ["diverged"] else 0
 
 
 def cmd_slam_eval(args) -> int:
@@ -350,6 +393,8 @@ def cmd_slam_eval(args) -> int:
     if args.particles < 1 or args.laps < 1:
         raise ConeracerError("--particles and --laps must be at least 1")
     profile, track = _drivable(args)
+    if args.seeds:  # (a track file is validated above; the generators' tracks are drivable by construction)
+        return cmd_slam_eval_seeds(args, profile)
     res = run_slam_eval(track, profile, laps=args.laps, seed=args.seed, particles=args.particles, record=bool(args.plot))
     paths = res.pop("_paths", None)
     if args.plot and paths is not None:

@@ -160,3 +160,57 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
         res["_paths"] = {"slam": np.array(slam_path), "truth": np.array(true_path), "dead_reckoning": np.array(dr_path),
                          "times": np.array(times), "errors": errs_a, "map": m, "cones": cones}
     return res
+
+
+# -- many seeds ---------------------------------------------------------------------------------
+
+# the issue's accuracy goals at full scale (ads-dv); a profile's are these times its track scale
+GOAL_POSE_RMSE_M = 0.2
+GOAL_MAP_RMSE_M = 0.15
+GOAL_DR_RATIO = 5.0
+
+
+def summarise(runs: list[dict], scale: float = 1.0) -> dict:
+    """Medians, worst cases and how many runs meet each goal (scaled by the track scale)."""
+    if not runs:
+        raise ValueError("summarise: no runs")
+    pose = np.array([r["pose_rmse_m"] for r in runs], float)
+    mapr = np.array([r["map_rmse_m"] for r in runs], float)
+    return {
+        "runs": len(runs), "scale": scale,
+        "goals": {"pose_rmse_m": round(GOAL_POSE_RMSE_M * scale, 4), "map_rmse_m": round(GOAL_MAP_RMSE_M * scale, 4),
+                  "dead_reckoning_ratio": GOAL_DR_RATIO},
+        "median_pose_rmse_m": round(float(np.median(pose)), 4),
+        "worst_pose_rmse_m": round(float(pose.max()), 4),
+        "median_map_rmse_m": round(float(np.nanmedian(mapr)), 4) if np.isfinite(mapr).any() else float("nan"),
+        "worst_map_rmse_m": round(float(np.nanmax(mapr)), 4) if np.isfinite(mapr).any() else float("nan"),
+        "pose_goal_met": int((pose <= GOAL_POSE_RMSE_M * scale).sum()),
+        "map_goal_met": int((mapr <= GOAL_MAP_RMSE_M * scale).sum()),  # NaN (nothing mapped) never meets it
+        "final_goal_met": int(sum(r["final_pose_error_m"] * GOAL_DR_RATIO <= r["dead_reckoning_final_m"] for r in runs)),
+        "diverged": int(sum(bool(r["diverged"]) for r in runs)),
+    }
+
+
+def _one_seed(job: tuple) -> dict:
+    """One seeded run in a worker process: (track file or None, generator or None, profile, laps, particles, seed)."""
+    from edge.profile import load_profile
+    from hil.generate import generate
+    from hil.trackio import load_track
+
+    path, gen, profile_name, laps, particles, seed = job
+    profile = load_profile(profile_name)
+    track = (generate(gen, seed) if gen else load_track(path)).scaled(profile.track.scale)
+    return run_slam_eval(track, profile, laps=laps, seed=seed, particles=particles, record=False)
+
+
+def run_seeds(path: str | None, generator: str | None, profile_name: str, seeds: range, laps: int = 2,
+              particles: int = 100, jobs: int = 1) -> list[dict]:
+    """`run_slam_eval` for each seed (the generator's seed too, with `generator`), in order; with
+    jobs > 1 in that many worker processes."""
+    work = [(path, generator, profile_name, laps, particles, s) for s in seeds]
+    if jobs <= 1:
+        return [_one_seed(w) for w in work]
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(jobs) as ex:
+        return list(ex.map(_one_seed, work))

@@ -113,3 +113,23 @@ def test_slam_eval_json_contract():
                 "missed_cones", "association_error_rate", "diverged"):
         assert key in res
     assert res["frames"] > 100 and res["landmarks"] > 50
+
+
+def test_slam_eval_over_seeds_summarises_against_the_scaled_goals():
+    """`slam eval --seeds A:B --jobs J --json`: one run per seed (each its own generated track) and
+    a summary whose counts are those of the runs, against goals scaled by the profile's track scale."""
+    p = run("edge", "slam", "eval", "--generate", "hard", "--seeds", "3:5", "--jobs", "2", "--profile", "rc-1-10",
+            "--laps", "1", "--particles", "20", "--json")
+    assert p.returncode in (0, 1), p.stderr
+    res = json.loads(p.stdout)
+    runs, summ = res["runs"], res["summary"]
+    assert [r["seed"] for r in runs] == [3, 4] and [r["track"] for r in runs] == ["hard-3@0.3", "hard-4@0.3"]
+    assert summ["runs"] == 2 and summ["goals"]["pose_rmse_m"] == pytest.approx(0.06)
+    assert summ["pose_goal_met"] == sum(r["pose_rmse_m"] <= 0.06 for r in runs)
+    assert summ["worst_pose_rmse_m"] == max(r["pose_rmse_m"] for r in runs)
+    assert summ["diverged"] == sum(r["diverged"] for r in runs) and p.returncode == (1 if summ["diverged"] else 0)
+
+
+def test_slam_eval_seeds_needs_a_range():
+    p = run("edge", "slam", "eval", "--seeds", "5", check=2)
+    assert "--seeds '5': use A:B" in p.stderr

@@ -293,3 +293,16 @@ def test_the_numba_kernel_and_the_numpy_path_agree():
     assert fast.health.deleted_landmarks == ref.health.deleted_landmarks
     assert np.abs(fast.lm_exist[fast.active] - ref.lm_exist[ref.active]).max() < 1e-12
     assert (fast.lm_last[fast.active] == ref.lm_last[ref.active]).all()
+
+
+def test_the_seed_summary_counts_each_goal_at_the_profile_scale():
+    from hil.slam_eval import summarise
+
+    runs = [dict(pose_rmse_m=p, map_rmse_m=m, final_pose_error_m=f, dead_reckoning_final_m=d, diverged=v)
+            for p, m, f, d, v in ((0.05, 0.04, 0.01, 1.0, False), (0.07, 0.05, 0.3, 1.0, False),
+                                  (0.06, float("nan"), 0.1, 0.5, True))]
+    s = summarise(runs, scale=0.3)
+    assert s["goals"] == {"pose_rmse_m": 0.06, "map_rmse_m": 0.045, "dead_reckoning_ratio": 5.0}
+    assert (s["pose_goal_met"], s["map_goal_met"], s["final_goal_met"], s["diverged"]) == (2, 1, 2, 1)
+    assert s["median_pose_rmse_m"] == 0.06 and s["worst_pose_rmse_m"] == 0.07
+    assert s["median_map_rmse_m"] == pytest.approx(0.045) and s["worst_map_rmse_m"] == 0.05
