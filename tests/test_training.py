@@ -301,8 +301,11 @@ def test_eval_cli_prints_the_documented_json(exported, tmp_path):
     from hil.trackio import write_eufs_csv
 
     write_eufs_csv(circle_track(), track)
+    track2 = tmp_path / "other" / "circle.csv"  # a second --tracks spec: its own group
+    track2.parent.mkdir()
+    write_eufs_csv(circle_track(), track2)
     out = subprocess.run([sys.executable, "-m", "training", "eval", "--model", str(d / "model.onnx"), "--tracks", str(track),
-                          "--jobs", "1", "--json"], capture_output=True, text=True, timeout=600)
+                          str(track2.parent), "--jobs", "2", "--json"], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads(out.stdout)
     for k in ("completion_rate", "mean_lap_time_s", "off_track", "cones_hit", "baseline", "per_track"):
@@ -310,7 +313,12 @@ def test_eval_cli_prints_the_documented_json(exported, tmp_path):
     for k in ("completion_rate", "mean_lap_time_s", "off_track", "cones_hit"):
         assert k in res["baseline"]
     assert res["baseline"]["completion_rate"] == 1.0, "pure pursuit laps the wide circle"
-    assert res["tracks"] == 1 and len(res["per_track"]) == 2
+    assert res["tracks"] == 2 and len(res["per_track"]) == 4
+    # per --tracks spec, each row tagged with its spec
+    assert list(res["groups"]) == [str(track), str(track2.parent)]
+    for spec, g in res["groups"].items():
+        assert g["model"]["tracks"] == 1 and g["baseline"]["tracks"] == 1 and g["baseline"]["completion_rate"] == 1.0
+        assert sorted(r["policy"] for r in res["per_track"] if r["group"] == spec) == ["onnx", "pure-pursuit"]
 
 
 def test_cli_errors_are_one_line(tmp_path):

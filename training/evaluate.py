@@ -28,13 +28,13 @@ from edge.profile import load_profile
 TRAIN_SEED_BASE = 100_000  # training draws generated tracks from here up (training/env.py imports it)
 
 
-def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str]]:
-    """(tracks, skipped) for the specs, scaled to the profile."""
+def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str], list[str]]:
+    """(tracks, the spec each came from, skipped) for the specs, scaled to the profile."""
     from hil.generate import generate
     from hil.trackio import load_track, track_files
     from hil.validate import validate_track
 
-    out, skipped = [], []
+    out, groups, skipped = [], [], []
     for spec in specs:
         if spec.startswith("generated:"):
             parts = spec.split(":")
@@ -45,6 +45,7 @@ def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str]]:
                 raise ConeracerError(f"{spec}: seeds from {TRAIN_SEED_BASE} up are training's; ask for fewer")
             for s in range(n):
                 out.append(generate(kind, s).scaled(profile.track.scale))
+                groups.append(spec)
             continue
         p = Path(spec)
         paths = track_files(p) if p.is_dir() else [p]
@@ -59,9 +60,10 @@ def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str]]:
                 skipped.append(f"{path.name}: {errors[0][:80]}")
                 continue
             out.append(t)
+            groups.append(spec)
     if not out:
         raise ConeracerError(f"no drivable closed track in {specs} (skipped: {skipped})")
-    return out, skipped
+    return out, groups, skipped
 
 
 def _drive(job) -> dict:
@@ -93,10 +95,11 @@ def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, 
 
     profile = load_profile(profile_name)
     pol = OnnxPolicy(model, profile)  # refuses a model that does not fit the car before any drive
-    tracks, skipped = resolve_tracks(specs, profile)
+    tracks, groups, skipped = resolve_tracks(specs, profile)
     todo = [(t, profile_name, "onnx", model, laps, seed) for t in tracks]
     if baseline:
         todo += [(t, profile_name, "pure-pursuit", None, laps, seed) for t in tracks]
+    group_of = groups + (groups if baseline else [])
     t0 = time.perf_counter()
     if jobs > 1:
         with ProcessPoolExecutor(jobs, mp_context=get_context("fork")) as ex:
@@ -111,6 +114,8 @@ def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, 
             rows.append(_drive(j))
             if progress:
                 progress(rows[-1])
+    for r, g in zip(rows, group_of):
+        r["group"] = g  # the --tracks spec the track came from
     mine = [r for r in rows if r["policy"] == "onnx"]
     res = {"model": str(model), "model_sha256": pol.model_sha256, "encoder": pol.encoder.name, "profile": profile_name,
            "laps": laps, "seed": seed, **summarise(mine, laps), "skipped": skipped,
@@ -120,6 +125,13 @@ def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, 
         res["baseline"] = {"policy": "pure-pursuit", **base}
         if res["mean_lap_time_s"] and base["mean_lap_time_s"]:
             res["lap_time_ratio"] = round(res["mean_lap_time_s"] / base["mean_lap_time_s"], 4)
+    # the same figures per --tracks spec (the README's table: hard, real layouts, tight)
+    res["groups"] = {}
+    for g in dict.fromkeys(groups):
+        entry = {"model": summarise([r for r in mine if r["group"] == g], laps)}
+        if baseline:
+            entry["baseline"] = summarise([r for r in rows if r["policy"] == "pure-pursuit" and r["group"] == g], laps)
+        res["groups"][g] = entry
     res["per_track"] = rows
     return res
 
@@ -159,4 +171,11 @@ def cmd_eval(args) -> int:
     if b:
         print(f"  pure pursuit: completion {b['completion_rate']:.1%}, mean lap {b['mean_lap_time_s']} s, "
               f"off-track {b['off_track']}, cones hit {b['cones_hit']}")
+    if len(res["groups"]) > 1:
+        for spec, g in res["groups"].items():
+            m, gb = g["model"], g.get("baseline")
+            line = f"  {spec}: model {m['completed']} / {m['tracks']}, mean lap {m['mean_lap_time_s']} s"
+            if gb:
+                line += f"; pure pursuit {gb['completed']} / {gb['tracks']}, mean lap {gb['mean_lap_time_s']} s"
+            print(line)
     return 0
