@@ -192,7 +192,7 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, co
             th = math.atan2(oly, olx) - math.atan2(ozy * c + ozx * s, ozx * c - ozy * s)
             th = (th + math.pi) % (2.0 * math.pi) - math.pi
             if th * th > CLOSURE_CHI2 * sh2:
-                continue
+                continue  # the turn alone is past the bound below: no need to count its inliers
             n_in, t0, t1 = _consensus(mu[i, 2] + th, hz, hl, hc, nh, cov, a, b, gate)
             if ((t0 - px) ** 2 + (t1 - py) ** 2) / sp2 + th * th / sh2 > CLOSURE_CHI2:
                 continue  # more than that drift could have made: a match to the wrong cones

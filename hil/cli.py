@@ -357,7 +357,7 @@ def _seed_range(text: str) -> range:
     return range(a, b)
 
 
-def cmd_slam_eval_seeds(args, profile) -> int:
+def cmd_slam_eval_seeds(args) -> int:
     from hil.slam_eval import run_seeds, summarise
 
     if args.plot:
@@ -365,10 +365,12 @@ def cmd_slam_eval_seeds(args, profile) -> int:
     if args.jobs < 1:
         raise ConeracerError("--jobs must be at least 1")
     seeds = _seed_range(args.seeds)
-    path = args.track or getattr(args, "track_opt", None) or (None if args.generate else args.default_track)
+    if args.generate:  # each seed draws its own track, drivable by construction
+        path, profile = None, _profile(args)
+    else:  # one track file for every seed: checked here once
+        path = args.track or getattr(args, "track_opt", None) or args.default_track
+        profile, _ = _drivable(args)
     runs = run_seeds(path, args.generate, args.profile, seeds, laps=args.laps, particles=args.particles, jobs=args.jobs)
-    for r in runs:
-        r.pop("_paths", None)
     summ = summarise(runs, profile.track.scale)
     if args.json:
         _emit({"summary": summ, "runs": runs})
@@ -392,9 +394,9 @@ def cmd_slam_eval(args) -> int:
 
     if args.particles < 1 or args.laps < 1:
         raise ConeracerError("--particles and --laps must be at least 1")
+    if args.seeds:
+        return cmd_slam_eval_seeds(args)
     profile, track = _drivable(args)
-    if args.seeds:  # (a track file is validated above; the generators' tracks are drivable by construction)
-        return cmd_slam_eval_seeds(args, profile)
     res = run_slam_eval(track, profile, laps=args.laps, seed=args.seed, particles=args.particles, record=bool(args.plot))
     paths = res.pop("_paths", None)
     if args.plot and paths is not None:
