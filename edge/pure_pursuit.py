@@ -9,6 +9,7 @@ corner, not in it. Output: road-wheel angle and wanted longitudinal acceleration
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -81,22 +82,101 @@ def speed_profile(path: np.ndarray, p: PursuitParams) -> np.ndarray:
     return v
 
 
-_WINDOW = np.arange(-5, 40)  # the local search: a few points behind the last nearest, more ahead
+_WIN_BACK, _WIN_AHEAD = 5, 40  # the local search: a few points behind the last nearest, more ahead
+_WINDOW = np.arange(-_WIN_BACK, _WIN_AHEAD)
+
+
+def _command_kernel(path, s, v_ref, length, idx, x, y, yaw, speed, cg_to_rear, la_min, la_gain, wheelbase,
+                    steer_max, speed_gain, a_accel, a_brake):  # pragma: no cover - compiled
+    """`PurePursuit.command_reference`'s equations as one loop (compiled by numba): the same
+    nearest point, target and acceleration, bit for bit. Returns the target's offset from the rear
+    axle, the bearing to it, the acceleration and the nearest index; the caller finishes the steer
+    (numba's hypot is not CPython's: it differs in the last bit for about one input in 200)."""
+    n = path.shape[0]
+    rx = x - cg_to_rear * math.cos(yaw)
+    ry = y - cg_to_rear * math.sin(yaw)
+    k = -1
+    if idx >= 0:
+        best = math.inf
+        for o in range(-_WIN_BACK, _WIN_AHEAD):
+            w = (idx + o) % n
+            d2 = (path[w, 0] - rx) ** 2 + (path[w, 1] - ry) ** 2
+            if d2 < best:
+                best, k = d2, w
+        if best > 4.0 * (la_min**2):
+            k = -1
+    if k < 0:  # the first call, or far from the window: the global search
+        best = math.inf
+        for w in range(n):
+            d2 = (path[w, 0] - rx) ** 2 + (path[w, 1] - ry) ** 2
+            if d2 < best:
+                best, k = d2, w
+    ld = la_min + la_gain * max(speed, 0.0)
+    target_s = (s[k] + ld) % length
+    j = np.searchsorted(s, target_s) % n
+    tx, ty = path[j, 0], path[j, 1]
+    alpha = math.atan2(ty - ry, tx - rx) - yaw
+    v = math.inf
+    if j >= k:
+        for i in range(k, j + 1):
+            v = min(v, v_ref[i])
+    else:
+        for i in range(k, n):
+            v = min(v, v_ref[i])
+        for i in range(0, j + 1):
+            v = min(v, v_ref[i])
+    accel = speed_gain * (v - speed)
+    accel = max(-a_brake * 1.5, min(a_accel, accel))
+    return tx - rx, ty - ry, alpha, accel, k
+
+
+try:
+    import numba
+
+    _command_compiled = numba.njit(cache=True, fastmath=False)(_command_kernel)
+except ImportError:  # pragma: no cover - numba is a base dependency; the numpy reference remains
+    _command_compiled = None
+
+
+@functools.cache  # once per process
+def _warm_up() -> None:
+    """Load the compiled kernel (from numba's cache, or compile it) with a real call's argument
+    types when the first pursuit is built, not on its first command."""
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    _command_compiled(path, np.arange(4.0), np.ones(4), 4.0, -1, 0.5, 0.1, 0.0, 1.0, *([1.0] * 8))
 
 
 class PurePursuit:
-    """Follows one closed path. `command(pose, speed)` -> (steer_rad, accel_mps2)."""
+    """Follows one closed path. `command(pose, speed)` -> (steer_rad, accel_mps2).
+
+    `command` runs the compiled kernel above; `command_reference` the same equations in numpy
+    (the fallback without numba, and what the tests hold the kernel to)."""
 
     def __init__(self, path: np.ndarray, params: PursuitParams):
         if len(path) < 4:
             raise ValueError(f"pure pursuit needs a closed path of at least 4 points, got {len(path)}")
         self.p = params
-        self.path = np.asarray(path, float)
+        self.path = np.ascontiguousarray(path, float)
         seg = np.linalg.norm(np.roll(self.path, -1, axis=0) - self.path, axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
         self.length = float(seg.sum())
         self.v_ref = speed_profile(self.path, params)
         self.idx: int | None = None
+        p = params
+        if _command_compiled is not None:
+            _warm_up()
+        self._args = tuple(float(v) for v in (p.cg_to_rear_m, p.lookahead_min_m, p.lookahead_gain_s, p.wheelbase_m,
+                                              p.steer_max_rad, p.speed_gain, p.a_accel_mps2, p.a_brake_mps2))
+
+    def command(self, pose, speed: float) -> tuple[float, float]:
+        if _command_compiled is None:  # pragma: no cover
+            return self.command_reference(pose, speed)
+        dx, dy, alpha, accel, k = _command_compiled(self.path, self.s, self.v_ref, self.length,
+                                                    -1 if self.idx is None else self.idx, float(pose[0]),
+                                                    float(pose[1]), float(pose[2]), float(speed), *self._args)
+        self.idx = int(k)
+        steer = math.atan2(2.0 * self.p.wheelbase_m * math.sin(alpha), max(math.hypot(dx, dy), 1e-3))
+        return max(-self.p.steer_max_rad, min(self.p.steer_max_rad, steer)), accel
 
     def _nearest(self, xy: np.ndarray) -> int:
         if self.idx is None:
@@ -113,7 +193,7 @@ class PurePursuit:
         self.idx = k
         return k
 
-    def command(self, pose: np.ndarray, speed: float) -> tuple[float, float]:
+    def command_reference(self, pose: np.ndarray, speed: float) -> tuple[float, float]:
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
         rx, ry = x - self.p.cg_to_rear_m * math.cos(yaw), y - self.p.cg_to_rear_m * math.sin(yaw)
         k = self._nearest(np.array([rx, ry]))

@@ -5,7 +5,8 @@ python-can's own `virtual` interface on the same channel, as the edge daemon doe
 heard) except that each receiver's copy of a frame is built field by field instead of by
 `copy.deepcopy`, about a tenth of the cost, and that its own receive queue is a
 `queue.SimpleQueue` (C, no condition variable; the same put/get calls, unbounded like
-python-can's default) instead of a `queue.Queue`; the lock-step HIL moves some 1,200 frames per
+python-can's default) instead of a `queue.Queue`, read without python-can's per-frame log call and
+filter loop when no filters are set; the lock-step HIL moves some 1,200 frames per
 simulated second through it. It lives in hil/, not edge/: like python-can's virtual bus it stamps
 received frames with the wall clock, which the car's code never reads.
 """
@@ -18,6 +19,7 @@ import time
 import can
 from can.interfaces.virtual import VirtualBus, channels_lock
 
+from edge.can.codec import copy_message
 from edge.canbus import open_bus as edge_open_bus
 
 
@@ -40,17 +42,27 @@ class InProcessBus(VirtualBus):
         for bus_queue in self.channel:
             if bus_queue is self.queue and not self.receive_own_messages:
                 continue
-            copy = can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                               is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
-                               channel=self.channel_id, dlc=msg.dlc, data=bytearray(msg.data), is_fd=msg.is_fd,
-                               is_rx=bus_queue is not self.queue, bitrate_switch=msg.bitrate_switch,
-                               error_state_indicator=msg.error_state_indicator)
+            copy = copy_message(msg, timestamp, self.channel_id, bus_queue is not self.queue)
             try:
                 bus_queue.put(copy, block=True, timeout=timeout)
             except queue.Full:
                 all_sent = False
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
+
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can's `recv` (None when nothing arrives within `timeout`; 0 polls, None waits)
+        straight from the queue when no filters are set; with filters, python-can's own."""
+        if self._filters is not None:
+            return super().recv(timeout)
+        self._check_if_open()
+        try:
+            if timeout is not None and timeout <= 0.0:
+                return self.queue.get_nowait()
+            return self.queue.get(block=True, timeout=timeout)
+        except queue.Empty:
+            return None
 
 
 def open_bus(spec: str | None = None, **kw) -> can.BusABC:

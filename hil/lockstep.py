@@ -59,12 +59,13 @@ class TruthAi:
         done = bool(w.race.race.finished[0] or w.race.race.dnf[0])
         if done:
             return Request(brake_pct=60.0, mission_done=True, lap_counter=int(w.race.race.laps[0]))
-        steer, accel = self.driver(st.pose()[0], float(st.vx[0]))
-        torque, brake = w.vehicle.accel_to_command(np.array([accel]), st.vx)
+        vx = float(st.vx[0])
+        steer, accel = self.driver((st.x[0], st.y[0], st.yaw[0]), vx)
+        torque, brake = w.vehicle.accel_to_command_one(accel, vx)
         share = self.profile.drive.front_torque_share
-        total = float(torque[0]) * self.protocol_nm_per_nm / (2.0 if 0.0 < share < 1.0 else 1.0)
+        total = torque * self.protocol_nm_per_nm / (2.0 if 0.0 < share < 1.0 else 1.0)
         return Request(steer_rad=steer, torque_front_nm=total if share > 0 else 0.0,
-                       torque_rear_nm=total if share < 1 else 0.0, brake_pct=float(brake[0]) * 100.0,
+                       torque_rear_nm=total if share < 1 else 0.0, brake_pct=brake * 100.0,
                        lap_counter=int(w.race.race.laps[0]), speed_actual_mps=float(st.vx[0]))
 
 

@@ -206,20 +206,20 @@ class RaceControl:
         n_hits, dnf_code = np.zeros(n, np.int64), np.zeros(n, np.int64)
         new_cp = np.zeros(self.claimed.shape, bool)
         lim = math.inf if self.max_time_s is None else float(self.max_time_s)
-        _update_numba(
-            float(t), float(dt), np.ascontiguousarray(state.x, float), np.ascontiguousarray(state.y, float),
-            np.ascontiguousarray(state.yaw, float), self._seg, float(self.L), self._edges, self.wheel_pos,
+        events = _update_numba(
+            float(t), float(dt), _contiguous(state.x), _contiguous(state.y), _contiguous(state.yaw), self._seg, float(self.L), self._edges, self.wheel_pos,
             self.cones, self.car_size[0] / 2.0 + self.cone_r, self.car_size[1] / 2.0 + self.cone_r,
             self.checkpoints, float(self.cp_radius) ** 2, float(self.stall_s), float(self.dnf_off_s), lim,
             int(self.target_laps), CONE_PENALTY_S,
             r.progress, r.s_prev, r.timing, r.lap_start_t, r.laps, r.off, r.off_track, r.off_track_s,
             r.centre_off_s, r.cones_hit, r.lap_cones, r.best_progress, r.best_progress_t, r.dnf, r.finished,
             self.hit_by, self.claimed, lap_done, lap_time, lap_pen, new_off, n_hits, new_cp, dnf_code)
-        for i in np.flatnonzero(lap_done):
-            r.lap_times[i].append(float(lap_time[i]))
-            r.lap_penalties[i].append(float(lap_pen[i]))
-        for i in np.flatnonzero(dnf_code):
-            r.dnf_reason[i] = DNF_REASONS[dnf_code[i] - 1]
+        if events:
+            for i in np.flatnonzero(lap_done):
+                r.lap_times[i].append(float(lap_time[i]))
+                r.lap_penalties[i].append(float(lap_pen[i]))
+            for i in np.flatnonzero(dnf_code):
+                r.dnf_reason[i] = DNF_REASONS[dnf_code[i] - 1]
         return {"lap_done": lap_done, "new_off_track": new_off, "cone_hits": n_hits, "checkpoints": new_cp}
 
     def _cone_hits(self, state) -> np.ndarray:
@@ -279,7 +279,9 @@ def _update_kernel(t, dt, x, y, yaw, seg, L, edges, wheel_pos, cones, half_l, ha
                    off_track, off_track_s, centre_off_s, cones_hit, lap_cones, best_progress, best_progress_t,
                    dnf, finished, hit_by, claimed, lap_done, lap_time, lap_pen, new_off, n_hits, new_cp,
                    dnf_code):  # pragma: no cover - compiled
-    """`RaceControl.update`'s accounting per car, in place, in the numpy path's order."""
+    """`RaceControl.update`'s accounting per car, in place, in the numpy path's order. Returns how
+    many cars completed a lap or were given a DNF (the caller's bookkeeping runs only then)."""
+    events = 0
     for i in range(x.shape[0]):
         active = not (dnf[i] or finished[i])
         s = _locate(x[i], y[i], seg)
@@ -353,6 +355,8 @@ def _update_kernel(t, dt, x, y, yaw, seg, L, edges, wheel_pos, cones, half_l, ha
             if code:
                 dnf[i] = True
                 dnf_code[i] = code
+        events += lap_done[i] or dnf_code[i] != 0
+    return events
 
 
 if numba is not None:
@@ -361,6 +365,11 @@ if numba is not None:
     _update_numba = numba.njit(cache=True)(_update_kernel)
 else:  # pragma: no cover
     _update_numba = None
+
+
+def _contiguous(a: np.ndarray) -> np.ndarray:
+    """`a` itself when it is already a contiguous float64 array (the vehicle model's state), else a copy that is."""
+    return a if type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous else np.ascontiguousarray(a, float)
 
 
 @functools.cache  # once per process

@@ -14,6 +14,7 @@ All noise comes from the one seeded `numpy.random.Generator` the caller passes i
 
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -109,6 +110,61 @@ class StereoRig:
         return frame
 
 
+def _wheel_speed_kernel(vx, vy, r, steer, pos, out):  # pragma: no cover - compiled
+    """`WheelSensors.true_wheel_speed`'s numpy expression per car and wheel (the front pair steered)."""
+    for i in range(vx.shape[0]):
+        for k in range(4):
+            d = steer[i] if k < 2 else 0.0
+            v = (vx[i] - r[i] * pos[k, 1]) * math.cos(d) + (vy[i] + r[i] * pos[k, 0]) * math.sin(d)
+            out[i, k] = v if v > 0.0 else 0.0
+
+
+def _wheel_advance_kernel(ws, slip, rw, dt, angle):  # pragma: no cover - compiled
+    """`WheelSensors.advance`'s numpy expression per car and wheel, in place."""
+    for i in range(ws.shape[0]):
+        for k in range(4):
+            angle[i, k] += ws[i, k] * (1.0 + slip) / rw * dt
+
+
+def _wheel_read_kernel(ws, slip, rw, angle, ppr, z, s_rpm, s_steer, s_odom_v, s_odom_r, s_yaw, bias, vx, r, steer,
+                       imu, rpm, pulses, steer_out, odom_v, odom_r, yaw):  # pragma: no cover - compiled
+    """`WheelSensors.read`'s numpy expressions per car, with the noise `z` the generator drew in the
+    numpy path's order (wheel rpm (n, 4), steering, odometry speed, odometry yaw rate, IMU)."""
+    n = vx.shape[0]
+    for i in range(n):
+        for k in range(4):
+            x = ws[i, k] * (1.0 + slip) / rw * 60.0 / (2 * math.pi) + s_rpm * z[4 * i + k]
+            x = np.rint(x)
+            rpm[i, k] = x if x > 0.0 else 0.0
+            pulses[i, k] = np.int64(math.floor(angle[i, k] / (2 * math.pi) * ppr)) % 65536
+        steer_out[i] = steer[i] + s_steer * z[4 * n + i]
+        odom_v[i] = vx[i] * (1.0 + s_odom_v * z[5 * n + i])
+        odom_r[i] = r[i] + s_odom_r * z[6 * n + i]
+        if imu:
+            yaw[i] = r[i] + bias[i] + s_yaw * z[7 * n + i]
+
+
+try:  # numba compiles the three kernels; without it the numpy expressions below run
+    import numba
+
+    _wheel_speed = numba.njit(cache=True, fastmath=False)(_wheel_speed_kernel)
+    _wheel_read = numba.njit(cache=True, fastmath=False)(_wheel_read_kernel)
+    _wheel_advance = numba.njit(cache=True, fastmath=False)(_wheel_advance_kernel)
+except ImportError:  # pragma: no cover - numba is a base dependency
+    _wheel_speed = _wheel_read = _wheel_advance = None
+
+
+@functools.cache  # once per process
+def _warm_up() -> None:
+    """Load the compiled kernels (from numba's cache, or compile them) with a real call's argument
+    types, so a run's first step does not pay for it."""
+    ws, z1, angle = np.zeros((1, 4)), np.zeros(1), np.zeros((1, 4))
+    _wheel_speed(z1, z1, z1, z1, np.zeros((4, 2)), np.zeros((1, 4)))
+    _wheel_advance(ws, 0.0, 1.0, 0.01, angle)
+    _wheel_read(ws, 0.0, 1.0, angle, 1.0, np.zeros(8), 1.0, 1.0, 1.0, 1.0, 1.0, z1, z1, z1, z1, True,
+                np.zeros((1, 4)), np.zeros((1, 4), np.int64), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1))
+
+
 class WheelSensors:
     """Wheel speeds, encoder counts, steering angle, IMU and odometry for N cars (arrays)."""
 
@@ -122,9 +178,19 @@ class WheelSensors:
         self.pos = np.array([[v.cg_to_front_m, tw], [v.cg_to_front_m, -tw], [-v.cg_to_rear_m, tw], [-v.cg_to_rear_m, -tw]])
         self.angle = np.zeros((n, 4))  # true wheel rotation, rad
         self.bias = rng.normal(0.0, profile.sensors.yaw_rate_bias_radps, n)
+        self.compiled = _wheel_read is not None and not numba.config.DISABLE_JIT  # else the numpy path
+        if self.compiled:
+            _warm_up()
 
     def true_wheel_speed(self, state) -> np.ndarray:
         """(N, 4) wheel rolling speeds, m/s (fl, fr, rl, rr)."""
+        if self.compiled:
+            out = np.empty((state.n, 4))
+            _wheel_speed(state.vx, state.vy, state.r, state.steer, self.pos, out)
+            return out
+        return self.true_wheel_speed_reference(state)
+
+    def true_wheel_speed_reference(self, state) -> np.ndarray:
         vx = state.vx[:, None] - state.r[:, None] * self.pos[None, :, 1]
         vy = state.vy[:, None] + state.r[:, None] * self.pos[None, :, 0]
         d = np.zeros((state.n, 4))
@@ -135,9 +201,32 @@ class WheelSensors:
         """Integrate wheel rotation over one step (slip adds spin, e.g. a wheel-slip fault).
         `speed`: `true_wheel_speed(state)` when the caller has it already."""
         ws = self.true_wheel_speed(state) if speed is None else speed
+        if self.compiled and np.ndim(slip) == 0:
+            _wheel_advance(ws, float(slip), self.p.vehicle.wheel_radius_m, float(dt), self.angle)
+            return
         self.angle += ws * (1.0 + np.asarray(slip)) / self.p.vehicle.wheel_radius_m * dt
 
     def read(self, state, slip: np.ndarray | float = 0.0, speed: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        if not self.compiled or np.ndim(slip) != 0:
+            return self.read_reference(state, slip, speed)
+        s = self.p.sensors
+        n = state.n
+        ws = self.true_wheel_speed(state) if speed is None else speed
+        # one draw for every noise term, in the numpy path's order: the same numbers it would draw
+        z = self.rng.standard_normal(n * (8 if s.imu else 7))
+        out = {"wheel_rpm": np.empty((n, 4)), "wheel_pulses": np.empty((n, 4), np.int64), "steer_rad": np.empty(n),
+               "odom_speed_mps": np.empty(n), "odom_yaw_rate_radps": np.empty(n)}
+        yaw = np.empty(n if s.imu else 0)
+        _wheel_read(ws, float(slip), self.p.vehicle.wheel_radius_m, self.angle, float(self.p.encoder.pulses_per_rev), z,
+                    s.wheel_speed_noise_rpm, s.steer_noise_rad, s.odom_speed_noise_frac, s.odom_yaw_rate_noise_radps,
+                    s.yaw_rate_noise_radps, self.bias, state.vx, state.r, state.steer, bool(s.imu), out["wheel_rpm"],
+                    out["wheel_pulses"], out["steer_rad"], out["odom_speed_mps"], out["odom_yaw_rate_radps"], yaw)
+        if s.imu:
+            out["yaw_rate_radps"] = yaw
+        return out
+
+    def read_reference(self, state, slip: np.ndarray | float = 0.0, speed: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """`read` in numpy (the fallback without numba, and what the tests hold the kernel to)."""
         s = self.p.sensors
         rng = self.rng
         n = state.n

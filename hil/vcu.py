@@ -121,7 +121,8 @@ class Vcu:
 
     def tick(self, t: float, car_state, wheel_rpm: np.ndarray, wheel_pulses: np.ndarray) -> VcuOutputs:
         op = self.operator
-        moving = float(np.max(wheel_rpm)) > STANDSTILL_RPM
+        wheel_rpm = wheel_rpm.tolist() if isinstance(wheel_rpm, np.ndarray) else list(wheel_rpm)
+        moving = max(wheel_rpm) > STANDSTILL_RPM
         mission_status = int(self._ai("AI2VCU_Status", "mission_status", 0))
         direction = int(self._ai("AI2VCU_Status", "direction_request", 0))
         trq_f = float(self._ai("AI2VCU_Drive_F", "front_axle_trq_request_nm"))
@@ -178,20 +179,30 @@ class Vcu:
         cmd = Command(steer_rad=self.steer_cmd, torque_nm=torque_nm, brake=self.brake_pct / 100.0, ebs=ebs)
         return VcuOutputs(frames=self._frames(t, car_state, wheel_rpm, wheel_pulses), command=cmd, state=self.state)
 
-    def _frames(self, t: float, s, wheel_rpm, wheel_pulses) -> list[can.Message]:
+    def _fault_bits(self) -> tuple[int, int, int, int, int, int]:
+        """The status frame's fault bits, recomputed only when a fault is added (the set only grows)."""
+        cached = getattr(self, "_bits", None)
+        if cached is None or cached[0] != len(self.faults):
+            fl = self.faults
+            cached = self._bits = (len(fl), (
+                int(bool(fl)), int(any("AI_COMMS_LOST" in f for f in fl)), int("AI ESTOP_REQUEST" in fl),
+                int("EBS unavailable" in fl), int(any("plausibility" in f for f in fl)),
+                int(any("while moving" in f for f in fl))))
+        return cached[1]
+
+    def _frames(self, t: float, s, wheel_rpm: list[float], wheel_pulses) -> list[can.Message]:
         c, op = self.codec, self.operator
         steer = float(s.steer[0])
-        lost = any("AI_COMMS_LOST" in f for f in self.faults)
+        fault, lost, estop, ebs_fault, plausibility, mission_fault = self._fault_bits()
         rpm = [float(min(max(v, 0.0), 1250.0)) for v in wheel_rpm]
+        pulses = wheel_pulses.tolist() if isinstance(wheel_pulses, np.ndarray) else [int(p) for p in wheel_pulses]
         return [
             c.encode("VCU2AI_Status", {
                 "handshake": self.handshake, "as_switch_status": int(op.as_switch), "ts_switch_status": int(op.ts_switch),
                 "go_signal": int(op.go), "steering_status": 1 if self.state in (AS_READY, AS_DRIVING) else 0,
-                "as_state": self.state, "ami_state": op.mission, "fault_status": int(bool(self.faults)),
-                "ai_comms_lost": int(lost), "ai_estop_request": int("AI ESTOP_REQUEST" in self.faults),
-                "ebs_fault": int("EBS unavailable" in self.faults),
-                "brake_plausibility_fault": int(any("plausibility" in f for f in self.faults)),
-                "mission_status_fault": int(any("while moving" in f for f in self.faults)),
+                "as_state": self.state, "ami_state": op.mission, "fault_status": fault,
+                "ai_comms_lost": lost, "ai_estop_request": estop, "ebs_fault": ebs_fault,
+                "brake_plausibility_fault": plausibility, "mission_status_fault": mission_fault,
                 "shutdown_request": int(self.state == AS_EMERGENCY),
             }, t),
             c.encode("VCU2AI_Drive_F", {"front_axle_trq_nm": self.torque_f,  # actual = applied (no motor model) "front_axle_trq_request_nm": self.torque_f,
@@ -206,6 +217,6 @@ class Vcu:
                                       "status_brk": 1, "status_ebs": 3 if self.state == AS_EMERGENCY else (2 if op.ebs_armed else 1)}, t),
             c.encode("VCU2AI_Speeds", {"fl_wheel_speed_rpm": rpm[0], "fr_wheel_speed_rpm": rpm[1],
                                        "rl_wheel_speed_rpm": rpm[2], "rr_wheel_speed_rpm": rpm[3]}, t),
-            c.encode("VCU2AI_Wheel_counts", {"fl_pulse_count": int(wheel_pulses[0]), "fr_pulse_count": int(wheel_pulses[1]),
-                                             "rl_pulse_count": int(wheel_pulses[2]), "rr_pulse_count": int(wheel_pulses[3])}, t),
+            c.encode("VCU2AI_Wheel_counts", {"fl_pulse_count": int(pulses[0]), "fr_pulse_count": int(pulses[1]),
+                                             "rl_pulse_count": int(pulses[2]), "rr_pulse_count": int(pulses[3])}, t),
         ]

@@ -137,9 +137,7 @@ class VehicleModel:
         h = (self.dt if dt is None else dt) / n_sub
         n = s.n
         if self.backend == "numba":  # the kernel clips and converts the command per car
-            _step_numba(s.x, s.y, s.yaw, s.vx, s.vy, s.r, s.steer, s.ax,
-                        *(np.ascontiguousarray(_per_car(v, n, dt)) for v, dt in (
-                            (cmd.steer_rad, float), (cmd.torque_nm, float), (cmd.brake, float), (cmd.ebs, bool))),
+            _step_numba(s.x, s.y, s.yaw, s.vx, s.vy, s.r, s.steer, s.ax, *self._command_arrays(cmd, n),
                         self._params(), n_sub, h)
             return s
         steer_cmd = np.clip(_per_car(cmd.steer_rad, n, float), -self.steer_max, self.steer_max)
@@ -151,6 +149,21 @@ class VehicleModel:
         for _ in range(n_sub):
             self._substep(s, steer_cmd, f_drive_cmd, f_stop, h)
         return s
+
+    def _command_arrays(self, cmd: Command, n: int) -> tuple[np.ndarray, ...]:
+        """The command's four fields as contiguous (n,) arrays for the kernel. Plain numbers (the
+        VCU's commands) are written into arrays kept for it, not into new ones each step."""
+        bufs = getattr(self, "_cmd_bufs", None)
+        if bufs is None or len(bufs[0]) != n:
+            bufs = self._cmd_bufs = (np.empty(n), np.empty(n), np.empty(n), np.empty(n, bool))
+        out = []
+        for v, buf in zip((cmd.steer_rad, cmd.torque_nm, cmd.brake, cmd.ebs), bufs):
+            if type(v) in (float, int, bool):
+                buf[:] = v
+                out.append(buf)
+            else:
+                out.append(np.ascontiguousarray(_per_car(v, n, buf.dtype)))
+        return tuple(out)
 
     def _params(self) -> np.ndarray:
         p = getattr(self, "_kparams", None)
@@ -227,6 +240,16 @@ class VehicleModel:
         # function's cost for one car)
         torque = np.minimum(np.maximum(need * self.m * self.rw, 0.0), max_torque)
         brake = np.minimum(np.maximum(-need * self.m / self.brake_f, 0.0), 1.0)
+        return torque, brake
+
+    def accel_to_command_one(self, accel_mps2: float, speed: float) -> tuple[float, float]:
+        """`accel_to_command` for one car in plain floats (the same operations in the same order,
+        so the same bits), without numpy's per-call cost: the lock-step HIL's truth driver."""
+        resist = (self.drag_k * speed * speed + (self.roll_f if speed > 1e-3 else 0.0)) / self.m
+        need = accel_mps2 + resist
+        max_torque = self.profile.max_drive_force_n * self.rw
+        torque = min(max(need * self.m * self.rw, 0.0), max_torque)
+        brake = min(max(-need * self.m / self.brake_f, 0.0), 1.0)
         return torque, brake
 
     def rear_axle(self, s: CarState) -> tuple[np.ndarray, np.ndarray]:

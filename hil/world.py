@@ -67,6 +67,8 @@ class World:
         return self.race.race.finished | self.race.race.dnf
 
     def _fault(self, kind: str):
+        if not self.faults.faults:
+            return None
         return next(iter(self.faults.active(self.t, {kind})), None)
 
     def step(self, cmd: Command) -> StepOutput:

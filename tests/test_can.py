@@ -165,6 +165,28 @@ def test_frame_dataclass_keeps_the_timestamp():
     assert isinstance(c.decode(m), Frame) and c.decode(m).timestamp == 1.25
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 0x1FFFFFFF), st.binary(max_size=8), st.floats(0, 1e9), st.booleans(), st.booleans(),
+       st.booleans(), st.booleans())
+def test_make_message_builds_what_the_constructor_builds(can_id, data, ts, ext, remote, err, rx):
+    """The codec's and the in-process bus's messages (slots set directly) against python-can's own
+    constructor: every field equal, the data a copy."""
+    from edge.can.codec import _MESSAGE_SLOTS, copy_message, make_message
+
+    buf = bytearray(data)
+    ours = make_message(can_id, buf, len(data), ts, is_extended_id=ext, is_remote_frame=remote, is_error_frame=err,
+                        channel="c", is_rx=rx)
+    theirs = can.Message(arbitration_id=can_id, data=buf, dlc=len(data), timestamp=ts, is_extended_id=ext,
+                         is_remote_frame=remote, is_error_frame=err, channel="c", is_rx=rx, check=False)
+    assert {k: getattr(ours, k) for k in _MESSAGE_SLOTS} == {k: getattr(theirs, k) for k in _MESSAGE_SLOTS}
+    assert ours.data is not buf and type(ours.data) is bytearray
+    c = copy_message(ours, 3.5, "d", True)
+    assert c.data == ours.data and c.data is not ours.data and (c.timestamp, c.channel, c.is_rx) == (3.5, "d", True)
+    assert repr(c) == repr(can.Message(arbitration_id=can_id, data=ours.data, dlc=ours.dlc, timestamp=3.5,
+                                       is_extended_id=ext, is_remote_frame=remote, is_error_frame=err, channel="d",
+                                       is_rx=True, check=False))
+
+
 def test_the_in_process_bus_is_python_cans_virtual_bus_with_a_cheaper_copy():
     """The HIL's `virtual:NAME` opens InProcessBus: frames cross to and from python-can's own
     virtual interface on the same channel (what the edge daemon opens), each receiver gets its own
@@ -198,6 +220,13 @@ def test_the_in_process_bus_is_python_cans_virtual_bus_with_a_cheaper_copy():
         woke = a.recv(timeout=2.0)
         later.join()
         assert woke is not None and woke.arbitration_id == 0x512
+        # a poll (timeout 0) returns at once; with filters set, python-can's own recv applies them
+        assert a.recv(timeout=0.0) is None
+        a.set_filters([{"can_id": 0x520, "can_mask": 0x7FF, "extended": False}])
+        for i in (0x521, 0x520):
+            plain.send(can.Message(arbitration_id=i, is_extended_id=False, data=b""))
+        got = a.recv(timeout=1.0)
+        assert got is not None and got.arbitration_id == 0x520 and a.recv(timeout=0.0) is None
     finally:
         for b in (a, plain, other):
             b.shutdown()

@@ -193,3 +193,29 @@ def test_wheel_speeds_and_encoders(rc):
     s.r[:] = 0.0
     imu = np.mean([ws.read(s)["yaw_rate_radps"][0] for _ in range(2000)])
     assert imu == pytest.approx(ws.bias[0], abs=3 * rc.sensors.yaw_rate_noise_radps / math.sqrt(2000) + 1e-4)
+
+
+@pytest.mark.parametrize("slip", [0.0, 0.3])
+def test_compiled_wheel_sensors_draw_and_compute_what_the_numpy_path_does(rc, ads_dv, slip):
+    """The wheel sensors' kernels (speed, advance, read) against their numpy expressions: the same
+    generator state in, the same numbers out, bit for bit, for several cars, both profiles (rc-1-10
+    without an IMU, ads-dv with one), a steered car sliding sideways, and a wheel-slip fault."""
+    for profile in (rc, ads_dv):
+        a, b = (WheelSensors(profile, 3, np.random.default_rng(7)) for _ in range(2))
+        assert a.compiled
+        b.compiled = False
+        s = CarState.at(np.zeros((3, 3)), np.array([4.0, 0.0, 11.0]))
+        s.vy[:] = [0.3, 0.0, -0.8]
+        s.r[:] = [0.5, 0.0, -1.2]
+        s.steer[:] = [0.2, 0.0, -0.35]
+        for _ in range(20):
+            ws_a, ws_b = a.true_wheel_speed(s), b.true_wheel_speed(s)
+            assert np.array_equal(ws_a, ws_b)
+            a.advance(s, 0.01, slip, ws_a)
+            b.advance(s, 0.01, slip, ws_b)
+            assert np.array_equal(a.angle, b.angle)
+            ra, rb = a.read(s, slip, ws_a), b.read(s, slip, ws_b)
+            assert ra.keys() == rb.keys() and ("yaw_rate_radps" in ra) == bool(profile.sensors.imu)
+            for k in ra:
+                assert ra[k].dtype == rb[k].dtype and np.array_equal(ra[k], rb[k]), k
+        assert a.rng.random() == b.rng.random()  # and the generators stand at the same place

@@ -198,3 +198,34 @@ def test_accel_to_command_never_drives_and_brakes(profile):
     assert np.all((torque == 0) | (brake == 0))
     assert torque.max() <= profile.max_drive_force_n * profile.vehicle.wheel_radius_m + 1e-9
     assert brake.max() <= 1.0
+    # the one-car float version (the lock-step HIL's truth driver) gives the same bits
+    for a, v in zip(accel, np.linspace(0.0, 12.0, len(accel))):
+        t1, b1 = m.accel_to_command_one(float(a), float(v))
+        tn, bn = m.accel_to_command(np.array([a]), np.array([v]))
+        assert (t1, b1) == (float(tn[0]), float(bn[0]))
+
+
+def test_compiled_pure_pursuit_matches_its_numpy_reference(profile):
+    """`PurePursuit.command` (the kernel) against `command_reference` along a drive on the FSG
+    racing line with the car thrown off it now and then (the global search), and on a path shorter
+    than the local window: the same steer, acceleration and nearest index, bit for bit."""
+    from hil.sim import TruthDriver
+    from hil.trackio import load_track
+    from hil.cli import DEFAULT_TRACK
+
+    track = load_track(DEFAULT_TRACK).scaled(profile.track.scale)
+    line = TruthDriver(track, profile).line
+    params = PursuitParams.for_profile(profile)
+    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    for path in (line, np.column_stack([5 * np.cos(ang), 5 * np.sin(ang)])):
+        a, b = PurePursuit(path, params), PurePursuit(path, params)
+        rng = np.random.default_rng(3)
+        for k in range(600):
+            i = (k * 7) % len(path)
+            nxt = path[(i + 1) % len(path)]
+            yaw = math.atan2(nxt[1] - path[i][1], nxt[0] - path[i][0]) + rng.normal(0, 0.3)
+            jump = 20.0 if k % 97 == 0 else 0.3
+            pose = np.array([*(path[i] + rng.normal(0, jump, 2)), yaw])
+            speed = float(rng.uniform(0, 1.2 * params.v_max_mps))
+            assert a.command(pose, speed) == b.command_reference(pose, speed)
+            assert a.idx == b.idx

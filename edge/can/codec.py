@@ -38,6 +38,51 @@ _UNITS = {"deg": ("_rad", math.pi / 180.0), "km/h": ("_mps", 1.0 / 3.6), "Nm": (
           "rpm": ("_rpm", 1.0), "%": ("_pct", 1.0)}
 
 
+# can.Message(..., check=False) only stores its arguments (and copies data into a bytearray), but
+# through a keyword-argument call that costs three times as much as setting its slots; the HIL
+# builds some 2,400 messages per simulated second. The fast path is taken only while python-can's
+# Message has exactly these slots, so a python-can that adds a field falls back to the constructor.
+_MESSAGE_SLOTS = {"arbitration_id", "bitrate_switch", "channel", "data", "dlc", "error_state_indicator",
+                  "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame", "is_rx", "timestamp"}
+_FAST_MESSAGE = set(getattr(can.Message, "__slots__", ())) - {"__weakref__"} == _MESSAGE_SLOTS
+
+
+def make_message(arbitration_id: int, data, dlc: int, timestamp: float = 0.0, *, is_extended_id: bool = False,
+                 is_remote_frame: bool = False, is_error_frame: bool = False, channel=None, is_fd: bool = False,
+                 is_rx: bool = True, bitrate_switch: bool = False, error_state_indicator: bool = False) -> can.Message:
+    """The can.Message that `can.Message(..., check=False)` builds from these arguments (data copied)."""
+    if not _FAST_MESSAGE:  # pragma: no cover - a python-can whose Message has other fields
+        return can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=is_extended_id,
+                           is_remote_frame=is_remote_frame, is_error_frame=is_error_frame, channel=channel, dlc=dlc,
+                           data=data, is_fd=is_fd, is_rx=is_rx, bitrate_switch=bitrate_switch,
+                           error_state_indicator=error_state_indicator, check=False)
+    m = _new(can.Message)
+    m.timestamp = timestamp
+    m.arbitration_id = arbitration_id
+    m.is_extended_id = is_extended_id
+    m.is_remote_frame = is_remote_frame
+    m.is_error_frame = is_error_frame
+    m.channel = channel
+    m.is_fd = is_fd
+    m.is_rx = is_rx
+    m.bitrate_switch = bitrate_switch
+    m.error_state_indicator = error_state_indicator
+    m.data = bytearray() if data is None or is_remote_frame else bytearray(data)
+    m.dlc = len(m.data) if dlc is None else dlc
+    return m
+
+
+def copy_message(msg: can.Message, timestamp: float, channel, is_rx: bool) -> can.Message:
+    """A receiver's copy of `msg` (its own data), as python-can's virtual bus builds one."""
+    return make_message(msg.arbitration_id, msg.data, msg.dlc, timestamp, is_extended_id=msg.is_extended_id,
+                        is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, channel=channel,
+                        is_fd=msg.is_fd, is_rx=is_rx, bitrate_switch=msg.bitrate_switch,
+                        error_state_indicator=msg.error_state_indicator)
+
+
+_new = object.__new__
+
+
 class CodecError(ValueError):
     """An outgoing value the protocol cannot carry (a caller's bug: clamp before encoding)."""
 
@@ -69,9 +114,10 @@ class _Sig:
     scale: float
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: a frozen dataclass's __init__ costs three times as much, per frame
 class Frame:
-    """A decoded frame: message name, SI values, receive timestamp (the bus's, seconds)."""
+    """A decoded frame: message name, SI values, receive timestamp (the bus's, seconds). Each
+    decode returns a new Frame with its own values dict."""
 
     name: str
     values: dict
@@ -96,18 +142,24 @@ class Codec:
         self.db = load_database(str(dbc))
         self.stats = CodecStats()
         self._by_id = {m.frame_id: m for m in self.db.messages}
+        self._dec_spec = {m.frame_id: (m.name, m.length, m) for m in self.db.messages}
         self._by_name = {m.name: m for m in self.db.messages}
         self._sigs: dict[str, list[_Sig]] = {}
         # frames repeat (status bits, limits, a car standing still): remember recent encodings and
         # decodings, keyed by the quantised values / the payload, so cantools runs once per variant
         self._enc_cache: dict[tuple, bytes] = {}
         self._dec_cache: dict[tuple, dict] = {}
+        # per message: (frame id, length, the SI names in signal order) for the encoder's hot path
+        self._enc_spec: dict[str, tuple[int, int, tuple[str, ...]]] = {}
+        self._conv: dict[str, tuple[tuple, ...]] = {}  # per message: each signal's (dbc, si, factor, scale, min, max)
         for m in self.db.messages:
             self._sigs[m.name] = [
                 _Sig(s.name, si_name(s.name, s.unit), _UNITS.get(s.unit or "", ("", 1.0))[1],
                      s.minimum, s.maximum, s.scale)
                 for s in m.signals
             ]
+            self._enc_spec[m.name] = (m.frame_id, m.length, tuple(s.si for s in self._sigs[m.name]))
+            self._conv[m.name] = tuple((s.dbc, s.si, s.factor, s.scale, s.minimum, s.maximum) for s in self._sigs[m.name])
 
     def frame_id(self, name: str) -> int:
         return self._by_name[name].frame_id
@@ -117,64 +169,65 @@ class Codec:
 
     def encode(self, name: str, values: dict, timestamp: float = 0.0) -> can.Message:
         """SI values -> can.Message. Missing signals are 0; a value out of range raises CodecError."""
-        msg = self._by_name[name]
-        get = values.get
-        sigs = self._sigs[name]
-        si_key = (name, *[get(s.si, 0) for s in sigs])
+        frame_id, length, names = self._enc_spec[name]
+        si_key = (name, *map(values.get, names))  # None for a missing signal (encoded as 0)
         data = self._enc_cache.get(si_key)
-        if data is not None:
-            return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, dlc=msg.length,
-                               timestamp=timestamp, check=False)
+        if data is None:
+            data = self._encode_miss(name, si_key)
+        return make_message(frame_id, data, length, timestamp)
+
+    def _encode_miss(self, name: str, si_key: tuple) -> bytes:
         raw = {}
-        for s in sigs:
-            v = get(s.si, 0)
-            x = v / s.factor if s.factor != 1.0 else v
+        for (dbc, si, factor, scale, lo, hi), v in zip(self._conv[name], si_key[1:]):
+            if v is None:
+                v = 0
+            x = v / factor if factor != 1.0 else v
             if not isfinite(x):
-                raise CodecError(f"{name}.{s.si} = {v!r} is not finite")
+                raise CodecError(f"{name}.{si} = {v!r} is not finite")
             # quantise to the signal's resolution first, so a value a hair past a limit is clamped
-            x = round(x / s.scale) * s.scale
-            lo, hi = s.minimum, s.maximum
+            x = round(x / scale) * scale
             if lo is not None:
                 if not (lo - 1e-9 <= x <= hi + 1e-9):
-                    raise CodecError(f"{name}.{s.si} = {v!r} outside [{lo}, {hi}] (DBC units)")
+                    raise CodecError(f"{name}.{si} = {v!r} outside [{lo}, {hi}] (DBC units)")
                 x = lo if x < lo else (hi if x > hi else x)
-            raw[s.dbc] = x
+            raw[dbc] = x
         key = (name, *raw.values())
         data = self._enc_cache.get(key)
         if data is None:
             # ranges are checked above; cantools still refuses what the bits cannot hold
             try:
-                data = msg.encode(raw, scaling=True, strict=False)
+                data = self._by_name[name].encode(raw, scaling=True, strict=False)
             except Exception as e:  # noqa: BLE001 - cantools raises several types
                 raise CodecError(f"{name}: cannot encode ({e})") from None
             if len(self._enc_cache) > 8192:
                 self._enc_cache.clear()
             self._enc_cache[key] = data
         self._enc_cache[si_key] = data
-        return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False, dlc=msg.length,
-                           timestamp=timestamp, check=False)
+        return data
 
     def decode(self, m: can.Message) -> Frame | None:
         """can.Message -> Frame with SI values, or None (counted) for anything not a valid ADS-DV frame."""
-        msg = self._by_id.get(m.arbitration_id) if not m.is_extended_id else None
-        if msg is None or m.is_remote_frame or m.is_error_frame:
+        spec = self._dec_spec.get(m.arbitration_id) if not m.is_extended_id else None
+        if spec is None or m.is_remote_frame or m.is_error_frame:
             self.stats.unknown_id += 1
             return None
-        if len(m.data) != msg.length or m.dlc != msg.length:
+        name, length, msg = spec
+        data = bytes(m.data)
+        if len(data) != length or m.dlc != length:
             self.stats.bad_dlc += 1
             return None
-        key = (m.arbitration_id, bytes(m.data))
+        key = (m.arbitration_id, data)
         hit = self._dec_cache.get(key)
         if hit is not None:
             self.stats.decoded += 1
-            return Frame(msg.name, dict(hit), m.timestamp)
+            return Frame(name, dict(hit), m.timestamp)
         try:
-            raw = msg.decode(bytes(m.data), decode_choices=False, scaling=True)
+            raw = msg.decode(data, decode_choices=False, scaling=True)
         except Exception:  # cantools raises several types on corrupt payloads  # noqa: BLE001
             self.stats.malformed += 1
             return None
         out = {}
-        for s in self._sigs[msg.name]:
+        for s in self._sigs[name]:
             x = raw[s.dbc]
             if s.minimum is not None and not (s.minimum - 1e-9 <= x <= s.maximum + 1e-9):
                 self.stats.out_of_range += 1
@@ -184,4 +237,4 @@ class Codec:
         if len(self._dec_cache) > 8192:
             self._dec_cache.clear()
         self._dec_cache[key] = out
-        return Frame(msg.name, dict(out), m.timestamp)
+        return Frame(name, dict(out), m.timestamp)
