@@ -130,20 +130,20 @@ def _command_kernel(path, s, v_ref, length, idx, x, y, yaw, speed, cg_to_rear, l
     return tx - rx, ty - ry, alpha, accel, k
 
 
-try:
-    import numba
-
-    _command_compiled = numba.njit(cache=True, fastmath=False)(_command_kernel)
-except ImportError:  # pragma: no cover - numba is a base dependency; the numpy reference remains
-    _command_compiled = None
-
-
-@functools.cache  # once per process
-def _warm_up() -> None:
-    """Load the compiled kernel (from numba's cache, or compile it) with a real call's argument
-    types when the first pursuit is built, not on its first command."""
+@functools.cache  # once per process, on the first pursuit built: importing edge must not load numba
+def _compiled():
+    """The compiled kernel (loaded from numba's cache, or compiled, and called once with a real
+    call's argument types so a drive's first command does not pay for it), or None without numba."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a base dependency; the numpy reference remains
+        return None
+    if numba.config.DISABLE_JIT:
+        return None
+    kernel = numba.njit(cache=True, fastmath=False)(_command_kernel)
     path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-    _command_compiled(path, np.arange(4.0), np.ones(4), 4.0, -1, 0.5, 0.1, 0.0, 1.0, *([1.0] * 8))
+    kernel(path, np.arange(4.0), np.ones(4), 4.0, -1, 0.5, 0.1, 0.0, 1.0, *([1.0] * 8))
+    return kernel
 
 
 class PurePursuit:
@@ -163,15 +163,14 @@ class PurePursuit:
         self.v_ref = speed_profile(self.path, params)
         self.idx: int | None = None
         p = params
-        if _command_compiled is not None:
-            _warm_up()
+        self._kernel = _compiled()
         self._args = tuple(float(v) for v in (p.cg_to_rear_m, p.lookahead_min_m, p.lookahead_gain_s, p.wheelbase_m,
                                               p.steer_max_rad, p.speed_gain, p.a_accel_mps2, p.a_brake_mps2))
 
     def command(self, pose, speed: float) -> tuple[float, float]:
-        if _command_compiled is None:  # pragma: no cover
+        if self._kernel is None:  # pragma: no cover
             return self.command_reference(pose, speed)
-        dx, dy, alpha, accel, k = _command_compiled(self.path, self.s, self.v_ref, self.length,
+        dx, dy, alpha, accel, k = self._kernel(self.path, self.s, self.v_ref, self.length,
                                                     -1 if self.idx is None else self.idx, float(pose[0]),
                                                     float(pose[1]), float(pose[2]), float(speed), *self._args)
         self.idx = int(k)
