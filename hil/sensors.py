@@ -154,6 +154,9 @@ except ImportError:  # pragma: no cover - numba is a base dependency
     _wheel_speed = _wheel_read = _wheel_advance = None
 
 
+_SCALARS = (float, int)  # a plain-number slip takes the kernels (an array of them, the numpy path)
+
+
 @functools.cache  # once per process
 def _warm_up() -> None:
     """Load the compiled kernels (from numba's cache, or compile them) with a real call's argument
@@ -201,22 +204,23 @@ class WheelSensors:
         """Integrate wheel rotation over one step (slip adds spin, e.g. a wheel-slip fault).
         `speed`: `true_wheel_speed(state)` when the caller has it already."""
         ws = self.true_wheel_speed(state) if speed is None else speed
-        if self.compiled and np.ndim(slip) == 0:
+        if self.compiled and type(slip) in _SCALARS:
             _wheel_advance(ws, float(slip), self.p.vehicle.wheel_radius_m, float(dt), self.angle)
             return
         self.angle += ws * (1.0 + np.asarray(slip)) / self.p.vehicle.wheel_radius_m * dt
 
     def read(self, state, slip: np.ndarray | float = 0.0, speed: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        if not self.compiled or np.ndim(slip) != 0:
+        if not self.compiled or type(slip) not in _SCALARS:
             return self.read_reference(state, slip, speed)
         s = self.p.sensors
         n = state.n
         ws = self.true_wheel_speed(state) if speed is None else speed
         # one draw for every noise term, in the numpy path's order: the same numbers it would draw
         z = self.rng.standard_normal(n * (8 if s.imu else 7))
-        out = {"wheel_rpm": np.empty((n, 4)), "wheel_pulses": np.empty((n, 4), np.int64), "steer_rad": np.empty(n),
-               "odom_speed_mps": np.empty(n), "odom_yaw_rate_radps": np.empty(n)}
-        yaw = np.empty(n if s.imu else 0)
+        f = np.empty(n * (8 if s.imu else 7))  # one block: rpm (n, 4), then a row per per-car reading
+        out = {"wheel_rpm": f[:4 * n].reshape(n, 4), "wheel_pulses": np.empty((n, 4), np.int64),
+               "steer_rad": f[4 * n:5 * n], "odom_speed_mps": f[5 * n:6 * n], "odom_yaw_rate_radps": f[6 * n:7 * n]}
+        yaw = f[7 * n:]
         _wheel_read(ws, float(slip), self.p.vehicle.wheel_radius_m, self.angle, float(self.p.encoder.pulses_per_rev), z,
                     s.wheel_speed_noise_rpm, s.steer_noise_rad, s.odom_speed_noise_frac, s.odom_yaw_rate_noise_radps,
                     s.yaw_rate_noise_radps, self.bias, state.vx, state.r, state.steer, bool(s.imu), out["wheel_rpm"],

@@ -156,14 +156,13 @@ class VehicleModel:
         bufs = getattr(self, "_cmd_bufs", None)
         if bufs is None or len(bufs[0]) != n:
             bufs = self._cmd_bufs = (np.empty(n), np.empty(n), np.empty(n), np.empty(n, bool))
-        out = []
-        for v, buf in zip((cmd.steer_rad, cmd.torque_nm, cmd.brake, cmd.ebs), bufs):
-            if type(v) in (float, int, bool):
-                buf[:] = v
-                out.append(buf)
-            else:
-                out.append(np.ascontiguousarray(_per_car(v, n, buf.dtype)))
-        return tuple(out)
+        vals = (cmd.steer_rad, cmd.torque_nm, cmd.brake, cmd.ebs)
+        if n == 1 and all(type(v) in _SCALARS for v in vals):
+            for v, buf in zip(vals, bufs):
+                buf[0] = v
+            return bufs
+        return tuple(np.ascontiguousarray(_per_car(v, n, buf.dtype)) if type(v) not in _SCALARS else np.full(n, v, buf.dtype)
+                     for v, buf in zip(vals, bufs))
 
     def _params(self) -> np.ndarray:
         p = getattr(self, "_kparams", None)
@@ -254,6 +253,9 @@ class VehicleModel:
 
     def rear_axle(self, s: CarState) -> tuple[np.ndarray, np.ndarray]:
         return s.x - self.lr * np.cos(s.yaw), s.y - self.lr * np.sin(s.yaw)
+
+
+_SCALARS = (float, int, bool)
 
 
 def _per_car(v, n: int, dtype) -> np.ndarray:

@@ -142,16 +142,17 @@ class Codec:
         self.db = load_database(str(dbc))
         self.stats = CodecStats()
         self._by_id = {m.frame_id: m for m in self.db.messages}
-        self._dec_spec = {m.frame_id: (m.name, m.length, m) for m in self.db.messages}
+        # per identifier: (name, length, message, its decodings by payload)
+        self._dec_spec = {m.frame_id: (m.name, m.length, m, {}) for m in self.db.messages}
         self._by_name = {m.name: m for m in self.db.messages}
         self._sigs: dict[str, list[_Sig]] = {}
         # frames repeat (status bits, limits, a car standing still): remember recent encodings and
         # decodings, keyed by the quantised values / the payload, so cantools runs once per variant
         self._enc_cache: dict[tuple, bytes] = {}
-        self._dec_cache: dict[tuple, dict] = {}
         # per message: (frame id, length, the SI names in signal order) for the encoder's hot path
         self._enc_spec: dict[str, tuple[int, int, tuple[str, ...]]] = {}
         self._conv: dict[str, tuple[tuple, ...]] = {}  # per message: each signal's (dbc, si, factor, scale, min, max)
+        self._prev: dict[str, tuple[tuple, list]] = {}  # per message: the last SI values encoded and their raw values
         for m in self.db.messages:
             self._sigs[m.name] = [
                 _Sig(s.name, si_name(s.name, s.unit), _UNITS.get(s.unit or "", ("", 1.0))[1],
@@ -177,8 +178,16 @@ class Codec:
         return make_message(frame_id, data, length, timestamp)
 
     def _encode_miss(self, name: str, si_key: tuple) -> bytes:
-        raw = {}
-        for (dbc, si, factor, scale, lo, hi), v in zip(self._conv[name], si_key[1:]):
+        conv = self._conv[name]
+        values = si_key[1:]
+        # a frame's signals mostly repeat from its previous encoding (one value changed): a signal
+        # whose value equals the last one's takes the last one's raw value (a function of the value)
+        prev_values, prev_raw = self._prev.get(name, (values, (None,) * len(conv)))
+        xs = []
+        for (dbc, si, factor, scale, lo, hi), v, pv, px in zip(conv, values, prev_values, prev_raw):
+            if px is not None and v == pv:
+                xs.append(px)
+                continue
             if v is None:
                 v = 0
             x = v / factor if factor != 1.0 else v
@@ -190,10 +199,12 @@ class Codec:
                 if not (lo - 1e-9 <= x <= hi + 1e-9):
                     raise CodecError(f"{name}.{si} = {v!r} outside [{lo}, {hi}] (DBC units)")
                 x = lo if x < lo else (hi if x > hi else x)
-            raw[dbc] = x
-        key = (name, *raw.values())
+            xs.append(x)
+        self._prev[name] = (values, xs)
+        key = (name, *xs)
         data = self._enc_cache.get(key)
         if data is None:
+            raw = {c[0]: x for c, x in zip(conv, xs)}
             # ranges are checked above; cantools still refuses what the bits cannot hold
             try:
                 data = self._by_name[name].encode(raw, scaling=True, strict=False)
@@ -211,13 +222,12 @@ class Codec:
         if spec is None or m.is_remote_frame or m.is_error_frame:
             self.stats.unknown_id += 1
             return None
-        name, length, msg = spec
+        name, length, msg, cache = spec
         data = bytes(m.data)
         if len(data) != length or m.dlc != length:
             self.stats.bad_dlc += 1
             return None
-        key = (m.arbitration_id, data)
-        hit = self._dec_cache.get(key)
+        hit = cache.get(data)
         if hit is not None:
             self.stats.decoded += 1
             return Frame(name, dict(hit), m.timestamp)
@@ -227,14 +237,14 @@ class Codec:
             self.stats.malformed += 1
             return None
         out = {}
-        for s in self._sigs[name]:
-            x = raw[s.dbc]
-            if s.minimum is not None and not (s.minimum - 1e-9 <= x <= s.maximum + 1e-9):
+        for dbc, si, factor, _, lo, hi in self._conv[name]:
+            x = raw[dbc]
+            if lo is not None and not (lo - 1e-9 <= x <= hi + 1e-9):
                 self.stats.out_of_range += 1
                 return None
-            out[s.si] = x * s.factor if s.factor != 1.0 else x
+            out[si] = x * factor if factor != 1.0 else x
         self.stats.decoded += 1
-        if len(self._dec_cache) > 8192:
-            self._dec_cache.clear()
-        self._dec_cache[key] = out
+        if len(cache) > 4096:
+            cache.clear()
+        cache[data] = out
         return Frame(name, dict(out), m.timestamp)
