@@ -41,6 +41,17 @@ READY_MIN_S = 5.0
 STEER_READY_RAD = math.radians(5.0)
 
 
+# SHUTDOWN_CAUSE (the DBC's value table) for the emergencies this VCU raises; the RES and a GO
+# withdrawn are the operator's, not a fault of the car's, and have no code (0, NO_SHUTDOWN)
+_SHUTDOWN_CAUSES = (("AI ESTOP_REQUEST", 1), ("EBS unavailable", 4), ("AI_COMMS_LOST", 6), ("while moving", 8),
+                    ("plausibility", 11))
+
+
+def shutdown_cause_code(cause: str) -> int:
+    """The VCU2AI_Status SHUTDOWN_CAUSE value for an emergency's reason (0 for none)."""
+    return next((code for needle, code in _SHUTDOWN_CAUSES if needle in cause), 0) if cause else 0
+
+
 @dataclass
 class Operator:
     """Switches and buttons around the car (the scripted operator sets them)."""
@@ -179,21 +190,22 @@ class Vcu:
         cmd = Command(steer_rad=self.steer_cmd, torque_nm=torque_nm, brake=self.brake_pct / 100.0, ebs=ebs)
         return VcuOutputs(frames=self._frames(t, car_state, wheel_rpm, wheel_pulses), command=cmd, state=self.state)
 
-    def _fault_bits(self) -> tuple[int, int, int, int, int, int]:
-        """The status frame's fault bits, recomputed only when a fault is added (the set only grows)."""
+    def _fault_bits(self) -> tuple[int, int, int, int, int, int, int]:
+        """The status frame's fault bits and SHUTDOWN_CAUSE, recomputed only when a fault is added
+        (the set only grows, and the cause is set with the first)."""
         cached = getattr(self, "_bits", None)
         if cached is None or cached[0] != len(self.faults):
             fl = self.faults
             cached = self._bits = (len(fl), (
                 int(bool(fl)), int(any("AI_COMMS_LOST" in f for f in fl)), int("AI ESTOP_REQUEST" in fl),
                 int("EBS unavailable" in fl), int(any("plausibility" in f for f in fl)),
-                int(any("while moving" in f for f in fl))))
+                int(any("while moving" in f for f in fl)), shutdown_cause_code(self.shutdown_cause)))
         return cached[1]
 
     def _frames(self, t: float, s, wheel_rpm: list[float], wheel_pulses) -> list[can.Message]:
         c, op = self.codec, self.operator
         steer = float(s.steer[0])
-        fault, lost, estop, ebs_fault, plausibility, mission_fault = self._fault_bits()
+        fault, lost, estop, ebs_fault, plausibility, mission_fault, cause = self._fault_bits()
         rpm = [float(min(max(v, 0.0), 1250.0)) for v in wheel_rpm]
         pulses = wheel_pulses.tolist() if isinstance(wheel_pulses, np.ndarray) else [int(p) for p in wheel_pulses]
         return [
@@ -203,9 +215,14 @@ class Vcu:
                 "as_state": self.state, "ami_state": op.mission, "fault_status": fault,
                 "ai_comms_lost": lost, "ai_estop_request": estop, "ebs_fault": ebs_fault,
                 "brake_plausibility_fault": plausibility, "mission_status_fault": mission_fault,
-                "shutdown_request": int(self.state == AS_EMERGENCY),
+                "shutdown_request": int(self.state == AS_EMERGENCY), "shutdown_cause": cause,
+                # what this VCU does not model (battery, HVIL, charger, BMS, autonomous braking) never faults
+                "warning_status": 0, "warn_batt_temp_high": 0, "warn_batt_soc_low": 0, "hvil_open_fault": 0,
+                "hvil_short_fault": 0, "offboard_charger_fault": 0, "autonomous_braking_fault": 0,
+                "charge_procedure_fault": 0, "bms_fault": 0,
             }, t),
-            c.encode("VCU2AI_Drive_F", {"front_axle_trq_nm": self.torque_f,  # actual = applied (no motor model) "front_axle_trq_request_nm": self.torque_f,
+            # actual = applied (no motor model)
+            c.encode("VCU2AI_Drive_F", {"front_axle_trq_nm": self.torque_f, "front_axle_trq_request_nm": self.torque_f,
                                         "front_axle_trq_max_nm": self.trq_max_f}, t),
             c.encode("VCU2AI_Drive_R", {"rear_axle_trq_nm": self.torque_r, "rear_axle_trq_request_nm": self.torque_r,
                                         "rear_axle_trq_max_nm": self.trq_max_r}, t),

@@ -159,6 +159,19 @@ def test_ai_never_sends_a_reserved_identifier():
     assert ids == {c.frame_id(n) for n in AI2VCU} and not ids & RESERVED_IDS
 
 
+def test_a_value_equal_to_an_earlier_raw_value_is_still_checked_in_si():
+    """The encoder caches by SI values and by raw values apart: after 1 deg (raw 1.0), a request of
+    1.0 rad is 57 deg, outside the steering range, and raises; it is never sent as 1 deg."""
+    c = Codec()
+    c.encode("AI2VCU_Steer", {"steer_request_rad": math.radians(1.0)})
+    with pytest.raises(CodecError, match="outside"):
+        c.encode("AI2VCU_Steer", {"steer_request_rad": 1.0})
+    # and SI values that quantise alike share one encoding, in either order of arrival
+    a = c.encode("AI2VCU_Steer", {"steer_request_rad": math.radians(10.0)})
+    b = c.encode("AI2VCU_Steer", {"steer_request_rad": math.radians(10.0) + 1e-7})
+    assert bytes(a.data) == bytes(b.data)
+
+
 def test_frame_dataclass_keeps_the_timestamp():
     c = Codec()
     m = c.encode("VCU2AI_Speeds", {}, timestamp=1.25)

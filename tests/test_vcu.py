@@ -185,6 +185,41 @@ def test_faults_in_driving_brake(change, fault):
     assert b.out.command.ebs and b.out.command.torque_nm == 0.0
 
 
+@pytest.mark.parametrize(
+    "change, bit, cause",
+    [
+        (lambda b: b.ai.update(torque=50.0, brake=10.0), "brake_plausibility_fault", 11),
+        (lambda b: b.ai.update(estop=1), "ai_estop_request", 1),
+        (lambda b: setattr(b.vcu.operator, "ebs_armed", False), "ebs_fault", 4),
+        (lambda b: b.ai.update(echo=False), "ai_comms_lost", 6),
+        (lambda b: setattr(b.vcu.operator, "res_pressed", True), None, 0),
+    ],
+)
+def test_the_status_frame_names_the_fault_and_its_shutdown_cause(change, bit, cause):
+    """VCU2AI_Status after an emergency: SHUTDOWN_REQUEST, FAULT_STATUS, the fault's own bit and
+    SHUTDOWN_CAUSE from the DBC's value table (the RES is the operator's, NO_SHUTDOWN); before it,
+    every fault bit clear and the cause 0. Drive frames echo the applied torque as the request."""
+    b = Bench()
+    b.go_driving()
+    b.ai.update(torque=40.0)
+    b.run(0.03)
+    frames = {b.c.decode(m).name: b.c.decode(m).values for m in b.out.frames}
+    st = frames["VCU2AI_Status"]
+    assert st["shutdown_cause"] == 0 and st["fault_status"] == 0 and st["shutdown_request"] == 0
+    assert not any(v for k, v in st.items() if k.endswith("_fault") or k.startswith("warn"))
+    for axle in ("front", "rear"):
+        drive = frames[f"VCU2AI_Drive_{axle[0].upper()}"]
+        assert drive[f"{axle}_axle_trq_request_nm"] == drive[f"{axle}_axle_trq_nm"] > 0.0
+    change(b)
+    b.run(0.15)
+    assert b.state == AS_EMERGENCY
+    st = next(b.c.decode(m) for m in b.out.frames if m.arbitration_id == 0x520).values
+    assert st["shutdown_request"] == 1 and st["shutdown_cause"] == cause
+    assert st["fault_status"] == 1
+    if bit is not None:
+        assert st[bit] == 1
+
+
 def test_finished_or_neutral_while_moving_brake():
     for change in (dict(mission_status=FINISHED), dict(direction=NEUTRAL)):
         b = Bench()

@@ -16,6 +16,7 @@ values outside a signal's range are counted in `CodecStats` and the frame is dro
 from __future__ import annotations
 
 import math
+import operator
 from math import isfinite
 from dataclasses import dataclass
 from functools import lru_cache
@@ -148,9 +149,10 @@ class Codec:
         self._sigs: dict[str, list[_Sig]] = {}
         # frames repeat (status bits, limits, a car standing still): remember recent encodings and
         # decodings, keyed by the quantised values / the payload, so cantools runs once per variant
-        self._enc_cache: dict[tuple, bytes] = {}
         # per message: (frame id, length, the SI names in signal order) for the encoder's hot path
-        self._enc_spec: dict[str, tuple[int, int, tuple[str, ...]]] = {}
+        # per message: frame id, length, SI names in signal order, a getter of them, and the caches
+        # of its encodings by SI values and by raw values
+        self._enc_spec: dict[str, tuple] = {}
         self._conv: dict[str, tuple[tuple, ...]] = {}  # per message: each signal's (dbc, si, factor, scale, min, max)
         self._prev: dict[str, tuple[tuple, list]] = {}  # per message: the last SI values encoded and their raw values
         for m in self.db.messages:
@@ -159,7 +161,10 @@ class Codec:
                      s.minimum, s.maximum, s.scale)
                 for s in m.signals
             ]
-            self._enc_spec[m.name] = (m.frame_id, m.length, tuple(s.si for s in self._sigs[m.name]))
+            names = tuple(s.si for s in self._sigs[m.name])
+            getter = operator.itemgetter(*names) if len(names) > 1 else (lambda d, k=names[0]: (d[k],))
+            # SI values and raw values are cached apart: 1.0 (rad) and 1.0 (deg) are different requests
+            self._enc_spec[m.name] = (m.frame_id, m.length, names, getter, {}, {})
             self._conv[m.name] = tuple((s.dbc, s.si, s.factor, s.scale, s.minimum, s.maximum) for s in self._sigs[m.name])
 
     def frame_id(self, name: str) -> int:
@@ -170,16 +175,19 @@ class Codec:
 
     def encode(self, name: str, values: dict, timestamp: float = 0.0) -> can.Message:
         """SI values -> can.Message. Missing signals are 0; a value out of range raises CodecError."""
-        frame_id, length, names = self._enc_spec[name]
-        si_key = (name, *map(values.get, names))  # None for a missing signal (encoded as 0)
-        data = self._enc_cache.get(si_key)
+        frame_id, length, names, getter, si_cache, _ = self._enc_spec[name]
+        try:
+            key = getter(values)  # every signal given: the values in signal order
+        except KeyError:
+            key = tuple(map(values.get, names))  # None for a missing signal (encoded as 0)
+        data = si_cache.get(key)
         if data is None:
-            data = self._encode_miss(name, si_key)
+            data = self._encode_miss(name, key)
         return make_message(frame_id, data, length, timestamp)
 
-    def _encode_miss(self, name: str, si_key: tuple) -> bytes:
+    def _encode_miss(self, name: str, values: tuple) -> bytes:
         conv = self._conv[name]
-        values = si_key[1:]
+        _, _, _, _, si_cache, raw_cache = self._enc_spec[name]
         # a frame's signals mostly repeat from its previous encoding (one value changed): a signal
         # whose value equals the last one's takes the last one's raw value (a function of the value)
         prev_values, prev_raw = self._prev.get(name, (values, (None,) * len(conv)))
@@ -201,8 +209,8 @@ class Codec:
                 x = lo if x < lo else (hi if x > hi else x)
             xs.append(x)
         self._prev[name] = (values, xs)
-        key = (name, *xs)
-        data = self._enc_cache.get(key)
+        raw_key = tuple(xs)
+        data = raw_cache.get(raw_key)  # SI values that quantise alike share one cantools encoding
         if data is None:
             raw = {c[0]: x for c, x in zip(conv, xs)}
             # ranges are checked above; cantools still refuses what the bits cannot hold
@@ -210,10 +218,12 @@ class Codec:
                 data = self._by_name[name].encode(raw, scaling=True, strict=False)
             except Exception as e:  # noqa: BLE001 - cantools raises several types
                 raise CodecError(f"{name}: cannot encode ({e})") from None
-            if len(self._enc_cache) > 8192:
-                self._enc_cache.clear()
-            self._enc_cache[key] = data
-        self._enc_cache[si_key] = data
+            if len(raw_cache) > 4096:
+                raw_cache.clear()
+            raw_cache[raw_key] = data
+        if len(si_cache) > 4096:
+            si_cache.clear()
+        si_cache[values] = data
         return data
 
     def decode(self, m: can.Message) -> Frame | None:
