@@ -46,8 +46,10 @@ def test_detections_published_and_remote_estop(rc):
     result = {}
 
     def run():
+        # on the wall clock: in lock-step the built-in driver's 3 laps may be over (in a few seconds)
+        # before the subscriber below is up; the e-stop ends the run
         result["res"] = run_lockstep(hard_track(0).scaled(rc.track.scale), rc, laps=3, can_spec="virtual:zenoh1",
-                                     zenoh_listen=endpoint, car="t1").result
+                                     zenoh_listen=endpoint, car="t1", clock="realtime").result
 
     hil = threading.Thread(target=run)
     hil.start()
