@@ -73,18 +73,24 @@ def _drain(bus: can.BusABC, vcu: Vcu, t: float, until: float | None = None) -> i
     """Feed the VCU what is on the bus. With `until`, keep waiting (wall clock) for the AI's full
     answer to this period: every AI2VCU message once, the status carrying the current handshake."""
     n = 0
+    decode, on_frame = vcu.codec.decode, vcu.on_frame
+    if until is None:  # what has arrived, no waiting
+        while (m := bus.recv(timeout=0.0)) is not None:
+            n += 1
+            if (f := decode(m)) is not None:
+                on_frame(f, t)
+        return n
     seen: set[str] = set()
     while True:
-        timeout = 0.0 if until is None else max(until - time.monotonic(), 0.0)
-        m = bus.recv(timeout=timeout)
+        m = bus.recv(timeout=max(until - time.monotonic(), 0.0))
         if m is None:
             return n
         n += 1
-        f = vcu.codec.decode(m)
+        f = decode(m)
         if f is not None:
-            vcu.on_frame(f, t)
+            on_frame(f, t)
             seen.add(f.name)
-        if until is not None and len(seen) == len(AI2VCU):
+        if len(seen) == len(AI2VCU):
             return n
 
 

@@ -126,22 +126,24 @@ def _wheel_advance_kernel(ws, slip, rw, dt, angle):  # pragma: no cover - compil
             angle[i, k] += ws[i, k] * (1.0 + slip) / rw * dt
 
 
-def _wheel_read_kernel(ws, slip, rw, angle, ppr, z, s_rpm, s_steer, s_odom_v, s_odom_r, s_yaw, bias, vx, r, steer,
-                       imu, rpm, pulses, steer_out, odom_v, odom_r, yaw):  # pragma: no cover - compiled
+def _wheel_read_kernel(ws, slip, p, angle, z, bias, vx, r, steer, imu, f, pulses):  # pragma: no cover - compiled
     """`WheelSensors.read`'s numpy expressions per car, with the noise `z` the generator drew in the
-    numpy path's order (wheel rpm (n, 4), steering, odometry speed, odometry yaw rate, IMU)."""
+    numpy path's order (wheel rpm (n, 4), steering, odometry speed, odometry yaw rate, IMU). `p`:
+    wheel radius, pulses per revolution and the five noise scales; out: `f` (rpm (n, 4), then
+    steering, odometry speed, odometry yaw rate and IMU yaw rate, n each) and `pulses` (n, 4)."""
+    rw, ppr, s_rpm, s_steer, s_odom_v, s_odom_r, s_yaw = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
     n = vx.shape[0]
     for i in range(n):
         for k in range(4):
             x = ws[i, k] * (1.0 + slip) / rw * 60.0 / (2 * math.pi) + s_rpm * z[4 * i + k]
             x = np.rint(x)
-            rpm[i, k] = x if x > 0.0 else 0.0
+            f[4 * i + k] = x if x > 0.0 else 0.0
             pulses[i, k] = np.int64(math.floor(angle[i, k] / (2 * math.pi) * ppr)) % 65536
-        steer_out[i] = steer[i] + s_steer * z[4 * n + i]
-        odom_v[i] = vx[i] * (1.0 + s_odom_v * z[5 * n + i])
-        odom_r[i] = r[i] + s_odom_r * z[6 * n + i]
+        f[4 * n + i] = steer[i] + s_steer * z[4 * n + i]
+        f[5 * n + i] = vx[i] * (1.0 + s_odom_v * z[5 * n + i])
+        f[6 * n + i] = r[i] + s_odom_r * z[6 * n + i]
         if imu:
-            yaw[i] = r[i] + bias[i] + s_yaw * z[7 * n + i]
+            f[7 * n + i] = r[i] + bias[i] + s_yaw * z[7 * n + i]
 
 
 try:  # numba compiles the three kernels; without it the numpy expressions below run
@@ -164,8 +166,7 @@ def _warm_up() -> None:
     ws, z1, angle = np.zeros((1, 4)), np.zeros(1), np.zeros((1, 4))
     _wheel_speed(z1, z1, z1, z1, np.zeros((4, 2)), np.zeros((1, 4)))
     _wheel_advance(ws, 0.0, 1.0, 0.01, angle)
-    _wheel_read(ws, 0.0, 1.0, angle, 1.0, np.zeros(8), 1.0, 1.0, 1.0, 1.0, 1.0, z1, z1, z1, z1, True,
-                np.zeros((1, 4)), np.zeros((1, 4), np.int64), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1))
+    _wheel_read(ws, 0.0, np.ones(7), angle, np.zeros(8), z1, z1, z1, z1, True, np.zeros(8), np.zeros((1, 4), np.int64))
 
 
 class WheelSensors:
@@ -182,6 +183,11 @@ class WheelSensors:
         self.angle = np.zeros((n, 4))  # true wheel rotation, rad
         self.bias = rng.normal(0.0, profile.sensors.yaw_rate_bias_radps, n)
         self.compiled = _wheel_read is not None and not numba.config.DISABLE_JIT  # else the numpy path
+        sn = profile.sensors
+        self._kparams = np.array([profile.vehicle.wheel_radius_m, profile.encoder.pulses_per_rev, sn.wheel_speed_noise_rpm,
+                                  sn.steer_noise_rad, sn.odom_speed_noise_frac, sn.odom_yaw_rate_noise_radps,
+                                  sn.yaw_rate_noise_radps], float)
+        self._imu = bool(sn.imu)
         if self.compiled:
             _warm_up()
 
@@ -218,15 +224,13 @@ class WheelSensors:
         # one draw for every noise term, in the numpy path's order: the same numbers it would draw
         z = self.rng.standard_normal(n * (8 if s.imu else 7))
         f = np.empty(n * (8 if s.imu else 7))  # one block: rpm (n, 4), then a row per per-car reading
-        out = {"wheel_rpm": f[:4 * n].reshape(n, 4), "wheel_pulses": np.empty((n, 4), np.int64),
-               "steer_rad": f[4 * n:5 * n], "odom_speed_mps": f[5 * n:6 * n], "odom_yaw_rate_radps": f[6 * n:7 * n]}
-        yaw = f[7 * n:]
-        _wheel_read(ws, float(slip), self.p.vehicle.wheel_radius_m, self.angle, float(self.p.encoder.pulses_per_rev), z,
-                    s.wheel_speed_noise_rpm, s.steer_noise_rad, s.odom_speed_noise_frac, s.odom_yaw_rate_noise_radps,
-                    s.yaw_rate_noise_radps, self.bias, state.vx, state.r, state.steer, bool(s.imu), out["wheel_rpm"],
-                    out["wheel_pulses"], out["steer_rad"], out["odom_speed_mps"], out["odom_yaw_rate_radps"], yaw)
+        pulses = np.empty((n, 4), np.int64)
+        _wheel_read(ws, float(slip), self._kparams, self.angle, z, self.bias, state.vx, state.r, state.steer, self._imu,
+                    f, pulses)
+        out = {"wheel_rpm": f[:4 * n].reshape(n, 4), "wheel_pulses": pulses, "steer_rad": f[4 * n:5 * n],
+               "odom_speed_mps": f[5 * n:6 * n], "odom_yaw_rate_radps": f[6 * n:7 * n]}
         if s.imu:
-            out["yaw_rate_radps"] = yaw
+            out["yaw_rate_radps"] = f[7 * n:]
         return out
 
     def read_reference(self, state, slip: np.ndarray | float = 0.0, speed: np.ndarray | None = None) -> dict[str, np.ndarray]:

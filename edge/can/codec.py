@@ -153,7 +153,8 @@ class Codec:
         # per message: frame id, length, SI names in signal order, a getter of them, and the caches
         # of its encodings by SI values and by raw values
         self._enc_spec: dict[str, tuple] = {}
-        self._conv: dict[str, tuple[tuple, ...]] = {}  # per message: each signal's (dbc, si, factor, scale, min, max)
+        self._conv: dict[str, tuple[tuple, ...]] = {}  # per message: each signal's (dbc, si, factor, scale, min, max, integer)
+        self._dbc_names: dict[str, tuple[str, ...]] = {}
         self._prev: dict[str, tuple[tuple, list]] = {}  # per message: the last SI values encoded and their raw values
         for m in self.db.messages:
             self._sigs[m.name] = [
@@ -165,7 +166,10 @@ class Codec:
             getter = operator.itemgetter(*names) if len(names) > 1 else (lambda d, k=names[0]: (d[k],))
             # SI values and raw values are cached apart: 1.0 (rad) and 1.0 (deg) are different requests
             self._enc_spec[m.name] = (m.frame_id, m.length, names, getter, {}, {})
-            self._conv[m.name] = tuple((s.dbc, s.si, s.factor, s.scale, s.minimum, s.maximum) for s in self._sigs[m.name])
+            self._dbc_names[m.name] = tuple(s.dbc for s in self._sigs[m.name])
+            self._conv[m.name] = tuple((s.dbc, s.si, s.factor, s.scale, s.minimum, s.maximum,
+                                        type(s.scale) is int and s.scale == 1 and s.factor == 1.0)
+                                       for s in self._sigs[m.name])
 
     def frame_id(self, name: str) -> int:
         return self._by_name[name].frame_id
@@ -192,17 +196,24 @@ class Codec:
         # whose value equals the last one's takes the last one's raw value (a function of the value)
         prev_values, prev_raw = self._prev.get(name, (values, (None,) * len(conv)))
         xs = []
-        for (dbc, si, factor, scale, lo, hi), v, pv, px in zip(conv, values, prev_values, prev_raw):
+        for c, v, pv, px in zip(conv, values, prev_values, prev_raw):
             if px is not None and v == pv:
                 xs.append(px)
                 continue
+            dbc, si, factor, scale, lo, hi, integer = c
             if v is None:
                 v = 0
-            x = v / factor if factor != 1.0 else v
-            if not isfinite(x):
-                raise CodecError(f"{name}.{si} = {v!r} is not finite")
-            # quantise to the signal's resolution first, so a value a hair past a limit is clamped
-            x = round(x / scale) * scale
+            if integer:  # scale 1, SI unit = DBC unit: counts, rpm, states
+                try:
+                    x = round(v)  # round(v / 1) * 1
+                except (OverflowError, ValueError):
+                    raise CodecError(f"{name}.{si} = {v!r} is not finite") from None
+            else:
+                x = v / factor if factor != 1.0 else v
+                if not isfinite(x):
+                    raise CodecError(f"{name}.{si} = {v!r} is not finite")
+                # quantise to the signal's resolution first, so a value a hair past a limit is clamped
+                x = round(x / scale) * scale
             if lo is not None:
                 if not (lo - 1e-9 <= x <= hi + 1e-9):
                     raise CodecError(f"{name}.{si} = {v!r} outside [{lo}, {hi}] (DBC units)")
@@ -212,7 +223,7 @@ class Codec:
         raw_key = tuple(xs)
         data = raw_cache.get(raw_key)  # SI values that quantise alike share one cantools encoding
         if data is None:
-            raw = {c[0]: x for c, x in zip(conv, xs)}
+            raw = dict(zip(self._dbc_names[name], xs))
             # ranges are checked above; cantools still refuses what the bits cannot hold
             try:
                 data = self._by_name[name].encode(raw, scaling=True, strict=False)
@@ -247,7 +258,7 @@ class Codec:
             self.stats.malformed += 1
             return None
         out = {}
-        for dbc, si, factor, _, lo, hi in self._conv[name]:
+        for dbc, si, factor, _, lo, hi, _ in self._conv[name]:
             x = raw[dbc]
             if lo is not None and not (lo - 1e-9 <= x <= hi + 1e-9):
                 self.stats.out_of_range += 1
