@@ -165,7 +165,8 @@ class Codec:
             names = tuple(s.si for s in self._sigs[m.name])
             getter = operator.itemgetter(*names) if len(names) > 1 else (lambda d, k=names[0]: (d[k],))
             # SI values and raw values are cached apart: 1.0 (rad) and 1.0 (deg) are different requests
-            self._enc_spec[m.name] = (m.frame_id, m.length, names, getter, {}, {})
+            integer = all(type(s.scale) is int and s.scale == 1 and s.factor == 1.0 for s in self._sigs[m.name])
+            self._enc_spec[m.name] = (m.frame_id, m.length, names, getter, {}, None if integer else {})
             self._dbc_names[m.name] = tuple(s.dbc for s in self._sigs[m.name])
             self._conv[m.name] = tuple((s.dbc, s.si, s.factor, s.scale, s.minimum, s.maximum,
                                         type(s.scale) is int and s.scale == 1 and s.factor == 1.0)
@@ -220,8 +221,10 @@ class Codec:
                 x = lo if x < lo else (hi if x > hi else x)
             xs.append(x)
         self._prev[name] = (values, xs)
-        raw_key = tuple(xs)
-        data = raw_cache.get(raw_key)  # SI values that quantise alike share one cantools encoding
+        # SI values that quantise alike share one cantools encoding (for a frame of integer signals
+        # the SI values are the raw values, and the SI cache above has already missed)
+        raw_key = tuple(xs) if raw_cache is not None else None
+        data = raw_cache.get(raw_key) if raw_cache is not None else None
         if data is None:
             raw = dict(zip(self._dbc_names[name], xs))
             # ranges are checked above; cantools still refuses what the bits cannot hold
@@ -229,9 +232,10 @@ class Codec:
                 data = self._by_name[name].encode(raw, scaling=True, strict=False)
             except Exception as e:  # noqa: BLE001 - cantools raises several types
                 raise CodecError(f"{name}: cannot encode ({e})") from None
-            if len(raw_cache) > 4096:
-                raw_cache.clear()
-            raw_cache[raw_key] = data
+            if raw_cache is not None:
+                if len(raw_cache) > 4096:
+                    raw_cache.clear()
+                raw_cache[raw_key] = data
         if len(si_cache) > 4096:
             si_cache.clear()
         si_cache[values] = data
