@@ -207,7 +207,8 @@ class RaceControl:
         new_cp = np.zeros(self.claimed.shape, bool)
         lim = math.inf if self.max_time_s is None else float(self.max_time_s)
         events = _update_numba(
-            float(t), float(dt), _contiguous(state.x), _contiguous(state.y), _contiguous(state.yaw), self._seg, float(self.L), self._edges, self.wheel_pos,
+            float(t), float(dt), _contiguous(state.x), _contiguous(state.y), _contiguous(state.yaw), self._seg,
+            float(self.L), self._edges, self.wheel_pos,
             self.cones, self.car_size[0] / 2.0 + self.cone_r, self.car_size[1] / 2.0 + self.cone_r,
             self.checkpoints, float(self.cp_radius) ** 2, float(self.stall_s), float(self.dnf_off_s), lim,
             int(self.target_laps), CONE_PENALTY_S,

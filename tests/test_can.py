@@ -170,6 +170,13 @@ def test_a_value_equal_to_an_earlier_raw_value_is_still_checked_in_si():
     a = c.encode("AI2VCU_Steer", {"steer_request_rad": math.radians(10.0)})
     b = c.encode("AI2VCU_Steer", {"steer_request_rad": math.radians(10.0) + 1e-7})
     assert bytes(a.data) == bytes(b.data)
+    # integer signals take numpy scalars as plain numbers, and refuse what is not finite
+    plain = c.encode("AI2VCU_Status", {"handshake": True, "mission_status": 2, "lap_counter": 3})
+    numpy = c.encode("AI2VCU_Status", {"handshake": np.True_, "mission_status": np.int64(2), "lap_counter": np.float64(3.0)})
+    assert bytes(plain.data) == bytes(numpy.data)
+    for bad in (float("nan"), float("inf"), np.float64("-inf")):
+        with pytest.raises(CodecError, match="not finite"):
+            c.encode("VCU2AI_Speeds", {"fl_wheel_speed_rpm": bad})
 
 
 def test_frame_dataclass_keeps_the_timestamp():

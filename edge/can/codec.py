@@ -48,6 +48,10 @@ _MESSAGE_SLOTS = {"arbitration_id", "bitrate_switch", "channel", "data", "dlc", 
 _FAST_MESSAGE = set(getattr(can.Message, "__slots__", ())) - {"__weakref__"} == _MESSAGE_SLOTS
 
 
+_new = object.__new__
+_PLAIN = (int, float, bool)  # what an integer signal's fast path takes (numpy scalars take the general one)
+
+
 def make_message(arbitration_id: int, data, dlc: int, timestamp: float = 0.0, *, is_extended_id: bool = False,
                  is_remote_frame: bool = False, is_error_frame: bool = False, channel=None, is_fd: bool = False,
                  is_rx: bool = True, bitrate_switch: bool = False, error_state_indicator: bool = False) -> can.Message:
@@ -79,9 +83,6 @@ def copy_message(msg: can.Message, timestamp: float, channel, is_rx: bool) -> ca
                         is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, channel=channel,
                         is_fd=msg.is_fd, is_rx=is_rx, bitrate_switch=msg.bitrate_switch,
                         error_state_indicator=msg.error_state_indicator)
-
-
-_new = object.__new__
 
 
 class CodecError(ValueError):
@@ -148,10 +149,10 @@ class Codec:
         self._by_name = {m.name: m for m in self.db.messages}
         self._sigs: dict[str, list[_Sig]] = {}
         # frames repeat (status bits, limits, a car standing still): remember recent encodings and
-        # decodings, keyed by the quantised values / the payload, so cantools runs once per variant
-        # per message: (frame id, length, the SI names in signal order) for the encoder's hot path
-        # per message: frame id, length, SI names in signal order, a getter of them, and the caches
-        # of its encodings by SI values and by raw values
+        # decodings, keyed by the values / the payload, so cantools runs once per variant. Per
+        # message: frame id, length, SI names in signal order, a getter of them, and the caches of
+        # its encodings by SI values and by raw values, kept apart (1.0 rad and 1.0 deg are
+        # different requests); a frame of integer signals has no raw cache (its SI values are its raw values)
         self._enc_spec: dict[str, tuple] = {}
         self._conv: dict[str, tuple[tuple, ...]] = {}  # per message: each signal's (dbc, si, factor, scale, min, max, integer)
         self._dbc_names: dict[str, tuple[str, ...]] = {}
@@ -164,7 +165,6 @@ class Codec:
             ]
             names = tuple(s.si for s in self._sigs[m.name])
             getter = operator.itemgetter(*names) if len(names) > 1 else (lambda d, k=names[0]: (d[k],))
-            # SI values and raw values are cached apart: 1.0 (rad) and 1.0 (deg) are different requests
             integer = all(type(s.scale) is int and s.scale == 1 and s.factor == 1.0 for s in self._sigs[m.name])
             self._enc_spec[m.name] = (m.frame_id, m.length, names, getter, {}, None if integer else {})
             self._dbc_names[m.name] = tuple(s.dbc for s in self._sigs[m.name])
@@ -204,7 +204,7 @@ class Codec:
             dbc, si, factor, scale, lo, hi, integer = c
             if v is None:
                 v = 0
-            if integer:  # scale 1, SI unit = DBC unit: counts, rpm, states
+            if integer and type(v) in _PLAIN:  # scale 1, SI unit = DBC unit: counts, rpm, states
                 try:
                     x = round(v)  # round(v / 1) * 1
                 except (OverflowError, ValueError):
