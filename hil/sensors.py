@@ -126,6 +126,12 @@ def _wheel_advance_kernel(ws, slip, rw, dt, angle):  # pragma: no cover - compil
             angle[i, k] += ws[i, k] * (1.0 + slip) / rw * dt
 
 
+def _wheel_speed_advance_kernel(vx, vy, r, steer, pos, slip, rw, dt, angle, out):  # pragma: no cover - compiled
+    """The two kernels above in one call (the world's step: the rolling speeds, then the angles)."""
+    _wheel_speed(vx, vy, r, steer, pos, out)
+    _wheel_advance(out, slip, rw, dt, angle)
+
+
 def _wheel_read_kernel(ws, slip, p, angle, z, bias, vx, r, steer, imu, f, pulses):  # pragma: no cover - compiled
     """`WheelSensors.read`'s numpy expressions per car, with the noise `z` the generator drew in the
     numpy path's order (wheel rpm (n, 4), steering, odometry speed, odometry yaw rate, IMU). `p`:
@@ -146,14 +152,15 @@ def _wheel_read_kernel(ws, slip, p, angle, z, bias, vx, r, steer, imu, f, pulses
             f[7 * n + i] = r[i] + bias[i] + s_yaw * z[7 * n + i]
 
 
-try:  # numba compiles the three kernels; without it the numpy expressions below run
+try:  # numba compiles the kernels; without it the numpy expressions below run
     import numba
 
     _wheel_speed = numba.njit(cache=True, fastmath=False)(_wheel_speed_kernel)
     _wheel_read = numba.njit(cache=True, fastmath=False)(_wheel_read_kernel)
     _wheel_advance = numba.njit(cache=True, fastmath=False)(_wheel_advance_kernel)
+    _wheel_speed_advance = numba.njit(cache=True, fastmath=False)(_wheel_speed_advance_kernel)
 except ImportError:  # pragma: no cover - numba is a base dependency
-    _wheel_speed = _wheel_read = _wheel_advance = None
+    _wheel_speed = _wheel_read = _wheel_advance = _wheel_speed_advance = None
 
 
 _SCALARS = (float, int)  # a plain-number slip takes the kernels (an array of them, the numpy path)
@@ -166,6 +173,7 @@ def _warm_up() -> None:
     ws, z1, angle = np.zeros((1, 4)), np.zeros(1), np.zeros((1, 4))
     _wheel_speed(z1, z1, z1, z1, np.zeros((4, 2)), np.zeros((1, 4)))
     _wheel_advance(ws, 0.0, 1.0, 0.01, angle)
+    _wheel_speed_advance(z1, z1, z1, z1, np.zeros((4, 2)), 0.0, 1.0, 0.01, angle, ws)
     _wheel_read(ws, 0.0, np.ones(7), angle, np.zeros(8), z1, z1, z1, z1, True, np.zeros(8), np.zeros((1, 4), np.int64))
 
 
@@ -214,6 +222,18 @@ class WheelSensors:
             _wheel_advance(ws, float(slip), self.p.vehicle.wheel_radius_m, float(dt), self.angle)
             return
         self.angle += ws * (1.0 + np.asarray(slip)) / self.p.vehicle.wheel_radius_m * dt
+
+    def speed_and_advance(self, state, dt: float, slip: np.ndarray | float = 0.0) -> np.ndarray:
+        """`true_wheel_speed(state)`, then `advance(state, dt, slip, that)`, in one kernel call;
+        returns the rolling speeds (for `read` in the same state)."""
+        if not self.compiled or type(slip) not in _SCALARS:
+            speed = self.true_wheel_speed(state)
+            self.advance(state, dt, slip, speed)
+            return speed
+        out = np.empty((state.n, 4))
+        _wheel_speed_advance(state.vx, state.vy, state.r, state.steer, self.pos, float(slip),
+                             self.p.vehicle.wheel_radius_m, float(dt), self.angle, out)
+        return out
 
     def read(self, state, slip: np.ndarray | float = 0.0, speed: np.ndarray | None = None) -> dict[str, np.ndarray]:
         if not self.compiled or type(slip) not in _SCALARS:

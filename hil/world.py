@@ -79,8 +79,7 @@ class World:
         self.vehicle.step(self.state, cmd)
         slip_f = self._fault("wheel_slip")
         slip = slip_f.p("slip", 0.0) if slip_f is not None else 0.0
-        speed = self.wheels.true_wheel_speed(self.state)  # the state read_wheels sees below, too
-        self.wheels.advance(self.state, self.dt, slip, speed)
+        speed = self.wheels.speed_and_advance(self.state, self.dt, slip)  # the state read_wheels sees below, too
         self.steps += 1
         self.t = self.steps * self.dt
         race = self.race.update(self.t, self.state)

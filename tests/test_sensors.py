@@ -201,7 +201,7 @@ def test_compiled_wheel_sensors_draw_and_compute_what_the_numpy_path_does(rc, ad
     generator state in, the same numbers out, bit for bit, for several cars, both profiles (rc-1-10
     without an IMU, ads-dv with one), a steered car sliding sideways, and a wheel-slip fault."""
     for profile in (rc, ads_dv):
-        a, b = (WheelSensors(profile, 3, np.random.default_rng(7)) for _ in range(2))
+        a, b, c = (WheelSensors(profile, 3, np.random.default_rng(7)) for _ in range(3))
         assert a.compiled
         b.compiled = False
         s = CarState.at(np.zeros((3, 3)), np.array([4.0, 0.0, 11.0]))
@@ -214,6 +214,7 @@ def test_compiled_wheel_sensors_draw_and_compute_what_the_numpy_path_does(rc, ad
             a.advance(s, 0.01, slip, ws_a)
             b.advance(s, 0.01, slip, ws_b)
             assert np.array_equal(a.angle, b.angle)
+            assert np.array_equal(c.speed_and_advance(s, 0.01, slip), ws_a) and np.array_equal(c.angle, a.angle)
             ra, rb = a.read(s, slip, ws_a), b.read(s, slip, ws_b)
             assert ra.keys() == rb.keys() and ("yaw_rate_radps" in ra) == bool(profile.sensors.imu)
             for k in ra:
