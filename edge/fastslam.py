@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.detections import COLOUR_CODE
-from edge.fastslam_kernel import associate, closure_correction_py, existence, update_landmarks
+from edge.fastslam_kernel import associate, closure_correction_py, existence, near_slots, update_landmarks
 
 UNKNOWN = COLOUR_CODE["unknown"]
 
@@ -226,18 +226,22 @@ class FastSlam:
         used = np.zeros_like(self.active)
         closures = np.zeros(n, bool)  # particles whose prior a loop closure moved this frame
         merged = np.zeros(n, np.int64)  # landmarks merged into a twin, per particle
-        # only the slots in use matter (landmarks fill from slot 0; deletions leave holes)
-        in_use = np.flatnonzero(self.active.any(axis=0))
-        m_used = int(in_use[-1]) + 1 if len(in_use) else 0
         # only landmarks near the car (in some particle) can match this frame: every observation is
         # within range, a match within the gate of it. The rest of the map is left out of the search.
         reach = 1.5 * c.max_range_m + 1.0
-        near = ((self.lm[:, :m_used, 0] - mu[:, :1]) ** 2 + (self.lm[:, :m_used, 1] - mu[:, 1:2]) ** 2 < reach * reach)
-        slots = np.flatnonzero((near & self.active[:, :m_used]).any(axis=0))
+        if self.kernels:
+            buf = np.empty(self.active.shape[1], np.int64)
+            slots = buf[:near_slots(self.lm, self.active, mu, reach * reach, buf)]
+        else:
+            # only the slots in use matter (landmarks fill from slot 0; deletions leave holes)
+            in_use = np.flatnonzero(self.active.any(axis=0))
+            m_used = int(in_use[-1]) + 1 if len(in_use) else 0
+            near = ((self.lm[:, :m_used, 0] - mu[:, :1]) ** 2 + (self.lm[:, :m_used, 1] - mu[:, 1:2]) ** 2 < reach * reach)
+            slots = np.flatnonzero((near & self.active[:, :m_used]).any(axis=0))
         m_near = len(slots)
         kk = min(4, m_near)
         if self.kernels:
-            associate(mu, sig, self.lm, self.lm_cov, self.lm_colour, self.active, slots.astype(np.int64), xy, cov,
+            associate(mu, sig, self.lm, self.lm_cov, self.lm_colour, self.active, slots, xy, cov,
                       colour.astype(np.int8), UNKNOWN, c.gate_chi2, c.new_landmark_chi2, kk, self.logw, matched, used,
                       self.lm_odo, self.odo_m, c.loop_closure_after_m, c.drift_pos_frac, c.drift_heading_radpm,
                       c.drift_max_pos_m, c.drift_max_heading_rad, c.loop_closure_min_obs, closures,

@@ -500,6 +500,23 @@ def _existence(pose, lm, active, used, lm_exist, lm_last, slots, t, has_t, max_v
     return deleted
 
 
+def _near_slots(lm, active, mu, reach2, out):  # pragma: no cover - compiled
+    """The numpy path's prefilter in one pass: the slots (ascending, into `out`; returns how many)
+    holding a landmark that some particle has active within `reach2` (squared) of its proposal mean."""
+    n, cap = active.shape
+    k = 0
+    for j in range(cap):
+        for i in range(n):
+            if active[i, j]:
+                dx = lm[i, j, 0] - mu[i, 0]
+                dy = lm[i, j, 1] - mu[i, 1]
+                if dx**2 + dy**2 < reach2:
+                    out[k] = j
+                    k += 1
+                    break
+    return k
+
+
 closure_correction_py = _closure_correction  # the numpy reference calls it per particle, as Python
 
 if HAVE_NUMBA:
@@ -513,5 +530,6 @@ if HAVE_NUMBA:
     _closure_correction = numba.njit(cache=True, fastmath=False)(_closure_correction)
     associate = numba.njit(cache=True, fastmath=False)(_associate)
     update_landmarks = numba.njit(cache=True, fastmath=False)(_update_landmarks)
+    near_slots = numba.njit(cache=True, fastmath=False)(_near_slots)
 else:  # pragma: no cover
-    associate = update_landmarks = existence = None
+    associate = update_landmarks = existence = near_slots = None

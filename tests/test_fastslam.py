@@ -306,3 +306,28 @@ def test_the_seed_summary_counts_each_goal_at_the_profile_scale():
     assert (s["pose_goal_met"], s["map_goal_met"], s["final_goal_met"], s["diverged"]) == (2, 1, 2, 1)
     assert s["median_pose_rmse_m"] == 0.06 and s["worst_pose_rmse_m"] == 0.07
     assert s["median_map_rmse_m"] == pytest.approx(0.045) and s["worst_map_rmse_m"] == 0.05
+
+
+def test_the_compiled_near_slot_prefilter_is_the_numpy_one():
+    """The slots the association searches (a landmark some particle has active within reach of
+    its proposal mean): the kernel against the numpy path's expression, over maps with holes, a
+    particle far off, and landmarks at exactly the reach."""
+    from edge.fastslam_kernel import near_slots
+
+    rng = np.random.default_rng(4)
+    for trial in range(30):
+        n, cap = int(rng.integers(1, 40)), int(rng.integers(1, 200))
+        lm = rng.uniform(-50, 50, (n, cap, 2))
+        active = rng.random((n, cap)) < rng.uniform(0.0, 1.0)
+        mu = rng.uniform(-20, 20, (n, 3))
+        reach = float(rng.uniform(5, 40))
+        if trial % 3 == 0 and cap > 1:
+            lm[0, 0] = mu[0, :2] + [reach, 0.0]  # exactly at the reach: outside (strict)
+            active[:, -1] = False
+        in_use = np.flatnonzero(active.any(axis=0))
+        m = int(in_use[-1]) + 1 if len(in_use) else 0
+        near = (lm[:, :m, 0] - mu[:, :1]) ** 2 + (lm[:, :m, 1] - mu[:, 1:2]) ** 2 < reach * reach
+        want = np.flatnonzero((near & active[:, :m]).any(axis=0))
+        out = np.empty(cap, np.int64)
+        got = out[:near_slots(lm, active, mu, reach * reach, out)]
+        assert np.array_equal(got, want)
