@@ -314,5 +314,7 @@ class EdgeCore:
     def health(self, t: float) -> dict:
         return {"t": t, "ok": self.sup.fault is None and self.slam.health.healthy, "fault": self.sup.fault,
                 "faults": self.sup.faults[-5:], "as_state": AS_NAMES.get(self.ai.as_state, str(self.ai.as_state)),
-                "mission_status": self.ai.mission_status, "laps": self.laps.laps, "lap_times_s": list(self.laps.lap_times),
+                "mission_status": self.ai.mission_status,
+                "vcu_shutdown_cause": self.codec.choice("VCU2AI_Status", "shutdown_cause", self.ai.shutdown_cause),
+                "laps": self.laps.laps, "lap_times_s": list(self.laps.lap_times),
                 "slam": self.slam.health.as_dict(), "counters": self.count.as_dict(), "codec": self.codec.stats.as_dict()}

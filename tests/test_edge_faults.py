@@ -72,6 +72,7 @@ def assert_safe_stop(run, frames, within_s, fault, vcu_fault="AI ESTOP_REQUEST")
 def test_clean_drive_has_no_fault(setup):
     run, _ = drive(setup)
     assert run.core.sup.fault is None
+    assert run.core.health(run.world.t)["vcu_shutdown_cause"] == "NO_SHUTDOWN"
     assert run.result["final_state"] == "AS_DRIVING"
     assert run.world.state.vx[0] > 1.0
 
@@ -105,6 +106,8 @@ def test_policy_returns_nan(setup):
     pol.t_now = lambda: clock["t"]
     run, frames = drive(setup, tamper, policy=pol)
     assert_safe_stop(run, frames, 0.02, "policy_fault")
+    # the VCU names why it shut down (SHUTDOWN_CAUSE), and the car's health reports it
+    assert run.core.health(run.world.t)["vcu_shutdown_cause"] == "AI_COMPUTER_REQUEST"
 
 
 def test_res_pressed_brings_the_car_to_a_stop(setup):

@@ -68,6 +68,7 @@ class AiHalf:
         self.wheel_rpm = (0.0, 0.0, 0.0, 0.0)
         self.steer_actual_rad = 0.0
         self.mission_status = NOT_SELECTED
+        self.shutdown_cause = 0  # the VCU's SHUTDOWN_CAUSE (DBC value table; 0 NO_SHUTDOWN)
         self.request = Request()
         self.vcu_frames = 0
         self.last_vcu_t: float | None = None
@@ -81,6 +82,7 @@ class AiHalf:
             self.handshake = int(v["handshake"])
             self.as_state = int(v["as_state"])
             self.ami_state = int(v["ami_state"])
+            self.shutdown_cause = int(v["shutdown_cause"])
         elif f.name == "VCU2AI_Steer":
             self.angle_max_rad = float(v["angle_max_rad"])
             self.steer_actual_rad = float(v["angle_rad"])

@@ -172,6 +172,13 @@ class Codec:
                                         type(s.scale) is int and s.scale == 1 and s.factor == 1.0)
                                        for s in self._sigs[m.name])
 
+    def choice(self, name: str, si: str, value: int) -> str:
+        """The DBC's name for an enumerated signal's value (`choice("VCU2AI_Status", "shutdown_cause",
+        1)` -> "AI_COMPUTER_REQUEST"), or the number as text where the DBC names none."""
+        dbc = next((s.dbc for s in self._sigs[name] if s.si == si), None)
+        choices = self._by_name[name].get_signal_by_name(dbc).choices if dbc else None
+        return str(choices[value]) if choices and value in choices else str(value)
+
     def frame_id(self, name: str) -> int:
         return self._by_name[name].frame_id
 
