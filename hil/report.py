@@ -6,8 +6,8 @@ From the drive log alone (edge/drivelog.py), no simulation truth needed:
   and the faults marked;
 - `laps.png`: the lap times;
 - `latency.png`: the core's compute time per tick and per detection frame (`/loop/latency`);
-- `report.json`: the figures' numbers (duration, laps, lap times, states, faults, latency
-  percentiles); `index.html` shows all of it.
+- `report.json`: the figures' numbers (duration, laps, lap times, states, faults, the VCU's last
+  SHUTDOWN_CAUSE, latency percentiles); `index.html` shows all of it.
 """
 
 from __future__ import annotations
@@ -63,6 +63,8 @@ def summarise(records, by: dict | None = None) -> dict:
             "duration_s": round(max(ts) - min(ts), 3) if ts else 0.0, "records": len(records),
             "laps": len(laps), "lap_times_s": [round(d["lap_time_s"], 3) for d in laps], "as_states": states,
             "final_state": states[-1][1] if states else None, "faults": faults[:50], "supervisor_faults": latched,
+            # why the VCU last said it shut down (SHUTDOWN_CAUSE; None in logs from before the car kept it)
+            "vcu_shutdown_cause": next((h["vcu_shutdown_cause"] for h in reversed(health) if "vcu_shutdown_cause" in h), None),
             "latency": lat}
 
 
@@ -156,7 +158,7 @@ def report(log: str | Path, out: str | Path) -> dict:
     (out / "report.json").write_text(json.dumps(s, indent=1, default=str) + "\n")
     rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(s[k]))}</td></tr>" for k in (
         "profile", "policy", "model_sha256", "duration_s", "laps", "lap_times_s", "final_state", "supervisor_faults",
-        "latency", "truncated", "log"))
+        "vcu_shutdown_cause", "latency", "truncated", "log"))
     imgs = "".join(f"<h2>{html.escape(title)}</h2><img src='{name}' style='max-width:100%'>" for name, title, _ in figs)
     states = "".join(f"<li>{t} s: {html.escape(st)}</li>" for t, st in s["as_states"])
     faults = "".join(f"<li>{f['t']} s: {html.escape(json.dumps(f, default=str))}</li>" for f in s["faults"]) or "<li>none</li>"

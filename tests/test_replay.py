@@ -103,6 +103,20 @@ def test_report_draws_the_drive_from_its_log(drive, tmp_path):
     assert json.loads((tmp_path / "rep" / "report.json").read_text())["duration_s"] == s["duration_s"]
 
 
+def test_the_report_names_the_vcus_last_shutdown_cause():
+    """The summary takes SHUTDOWN_CAUSE from the last health record that carries it (None in a log
+    from before the car kept it, such as the committed drive)."""
+    from edge.replay import LogRecord
+    from hil.report import summarise
+
+    recs = [LogRecord("/meta/drive", {"profile": "rc-1-10"}),
+            LogRecord("/state/health", {"t": 1.0, "vcu_shutdown_cause": "NO_SHUTDOWN"}),
+            LogRecord("/state/health", {"t": 2.0, "vcu_shutdown_cause": "AI_COMMS_FAULT"}),
+            LogRecord("/state/health", {"t": 3.0})]
+    assert summarise(recs)["vcu_shutdown_cause"] == "AI_COMMS_FAULT"
+    assert summarise(recs[:1] + recs[3:])["vcu_shutdown_cause"] is None
+
+
 def test_the_log_carries_foxglove_schemas_for_a_3d_view(drive):
     import json
 
