@@ -238,18 +238,18 @@ class WheelSensors:
     def read(self, state, slip: np.ndarray | float = 0.0, speed: np.ndarray | None = None) -> dict[str, np.ndarray]:
         if not self.compiled or type(slip) not in _SCALARS:
             return self.read_reference(state, slip, speed)
-        s = self.p.sensors
         n = state.n
         ws = self.true_wheel_speed(state) if speed is None else speed
+        size = n * (8 if self._imu else 7)
         # one draw for every noise term, in the numpy path's order: the same numbers it would draw
-        z = self.rng.standard_normal(n * (8 if s.imu else 7))
-        f = np.empty(n * (8 if s.imu else 7))  # one block: rpm (n, 4), then a row per per-car reading
+        z = self.rng.standard_normal(size)
+        f = np.empty(size)  # one block: rpm (n, 4), then a row per per-car reading
         pulses = np.empty((n, 4), np.int64)
         _wheel_read(ws, float(slip), self._kparams, self.angle, z, self.bias, state.vx, state.r, state.steer, self._imu,
                     f, pulses)
         out = {"wheel_rpm": f[:4 * n].reshape(n, 4), "wheel_pulses": pulses, "steer_rad": f[4 * n:5 * n],
                "odom_speed_mps": f[5 * n:6 * n], "odom_yaw_rate_radps": f[6 * n:7 * n]}
-        if s.imu:
+        if self._imu:
             out["yaw_rate_radps"] = f[7 * n:]
         return out
 

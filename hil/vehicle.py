@@ -161,8 +161,7 @@ class VehicleModel:
             for v, buf in zip(vals, bufs):
                 buf[0] = v
             return bufs
-        return tuple(np.ascontiguousarray(_per_car(v, n, buf.dtype)) if type(v) not in _SCALARS else np.full(n, v, buf.dtype)
-                     for v, buf in zip(vals, bufs))
+        return tuple(np.ascontiguousarray(_per_car(v, n, buf.dtype)) for v, buf in zip(vals, bufs))
 
     def _params(self) -> np.ndarray:
         p = getattr(self, "_kparams", None)

@@ -143,7 +143,6 @@ class Codec:
     def __init__(self, dbc: str | Path = DBC_PATH):
         self.db = load_database(str(dbc))
         self.stats = CodecStats()
-        self._by_id = {m.frame_id: m for m in self.db.messages}
         # per identifier: (name, length, message, its decodings by payload)
         self._dec_spec = {m.frame_id: (m.name, m.length, m, {}) for m in self.db.messages}
         self._by_name = {m.name: m for m in self.db.messages}
@@ -163,14 +162,14 @@ class Codec:
                      s.minimum, s.maximum, s.scale)
                 for s in m.signals
             ]
-            names = tuple(s.si for s in self._sigs[m.name])
+            conv = self._conv[m.name] = tuple(
+                (s.dbc, s.si, s.factor, s.scale, s.minimum, s.maximum, type(s.scale) is int and s.scale == 1 and s.factor == 1.0)
+                for s in self._sigs[m.name])
+            names = tuple(c[1] for c in conv)
             getter = operator.itemgetter(*names) if len(names) > 1 else (lambda d, k=names[0]: (d[k],))
-            integer = all(type(s.scale) is int and s.scale == 1 and s.factor == 1.0 for s in self._sigs[m.name])
+            integer = all(c[6] for c in conv)
             self._enc_spec[m.name] = (m.frame_id, m.length, names, getter, {}, None if integer else {})
-            self._dbc_names[m.name] = tuple(s.dbc for s in self._sigs[m.name])
-            self._conv[m.name] = tuple((s.dbc, s.si, s.factor, s.scale, s.minimum, s.maximum,
-                                        type(s.scale) is int and s.scale == 1 and s.factor == 1.0)
-                                       for s in self._sigs[m.name])
+            self._dbc_names[m.name] = tuple(c[0] for c in conv)
 
     def choice(self, name: str, si: str, value: int) -> str:
         """The DBC's name for an enumerated signal's value (`choice("VCU2AI_Status", "shutdown_cause",
@@ -230,8 +229,8 @@ class Codec:
         self._prev[name] = (values, xs)
         # SI values that quantise alike share one cantools encoding (for a frame of integer signals
         # the SI values are the raw values, and the SI cache above has already missed)
-        raw_key = tuple(xs) if raw_cache is not None else None
-        data = raw_cache.get(raw_key) if raw_cache is not None else None
+        raw_key = tuple(xs)
+        data = None if raw_cache is None else raw_cache.get(raw_key)
         if data is None:
             raw = dict(zip(self._dbc_names[name], xs))
             # ranges are checked above; cantools still refuses what the bits cannot hold
