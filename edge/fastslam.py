@@ -19,6 +19,10 @@ doubling (amortised). No Python loop runs over particles.
   particle's prior moves onto the old map before the update (`fastslam_kernel._closure_correction`).
   Two landmarks of compatible colour that one observation matches and that are one point by their
   covariances are the same cone mapped twice: the one seen fewer times is dropped.
+- The back end (`edge/lap_smoother.py`): the filter keeps a history of its frames and, while
+  exploring and after each loop closure, has a pose graph smooth the path and the map so far (in
+  a worker thread); the result is applied a fixed number of frames later, so replay is exact.
+  Every particle then takes the smoothed map and the rigid correction of its pose.
 - Bad input never raises: non-finite values, time going backwards, empty frames and frames over
   `max_observations` are counted in `health`.
 
@@ -28,6 +32,7 @@ Seeded: all randomness comes from the generator made from `seed`.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,6 +72,28 @@ class SlamConfig:
     drift_max_heading_rad: float = 0.015
     loop_closure_min_obs: int = 3
     merge_chi2: float = 6.0  # two landmarks one observation matches, closer than this by their covariances: one cone
+    # the pose-graph back end (edge/lap_smoother.py): once the car is back on old ground (a loop
+    # closure) and has driven smooth_after_m further, the path and map so far are smoothed (in a
+    # worker thread) and the result is applied smooth_apply_frames frames later, whenever it finished,
+    # so that a replay reproduces the drive exactly. A closure counts when the car comes back after
+    # smooth_min_gap_m of driving without re-observing old landmarks (so once after lap 1, not on and on
+    # through lap 2, where every cone was last seen a lap ago).
+    smooth: bool = True
+    smooth_after_m: float = 7.5
+    smooth_apply_frames: int = 12
+    # ... plus this many per frame of history: a solve takes about 0.25 ms a frame here (one lap of FSG,
+    # 900 frames: 0.2 s), so at 25 Hz it is applied after 4x that (long histories never stall the loop)
+    smooth_apply_per_frame: float = 1.0 / 40.0
+    smooth_min_gap_m: float = 30.0
+    smooth_keyframe_every: int = 1  # frames per pose in the graph (the others ride on its odometry; 3 lost
+    # accuracy: their observations take the odometry's uncertainty since the keyframe)
+    # while exploring (no old landmark re-observed for smooth_min_gap_m), the recent path every this far
+    # driven (0: only at loops): FastSLAM's own estimate drifts about twice as fast as the batch solution
+    smooth_every_m: float = 15.0
+    smooth_max_frames: int = 6000  # history kept for the graph, 4 min at 25 Hz (older frames are forgotten;
+    # a quarter more between trims)
+    smooth_assoc_radius_m: float = 1.0
+    smooth_threaded: bool = True  # False: solved inline when submitted (the same result, applied at the same frame)
     seed: int = 0
     use_numba: bool = True  # the compiled association (edge/fastslam_kernel.py); False: the numpy reference
 
@@ -80,7 +107,11 @@ class SlamConfig:
                    # loop closure in units of the cameras' range (drift per range driven) and of the
                    # track scale (the cone spacing that bounds a safe correction)
                    loop_closure_after_m=2.0 * s.max_range_m, drift_heading_radpm=7.5e-4 / s.max_range_m,
-                   drift_max_pos_m=0.3 * profile.track.scale)
+                   drift_max_pos_m=0.3 * profile.track.scale,
+                   # the back end's distances in the same units
+                   smooth_after_m=0.5 * s.max_range_m, smooth_min_gap_m=2.0 * s.max_range_m,
+                   smooth_every_m=1.0 * s.max_range_m,
+                   smooth_assoc_radius_m=1.0 * profile.track.scale)
         cfg.update(over)
         return cls(**cfg)
 
@@ -98,11 +129,38 @@ class Health:
     deleted_landmarks: int = 0
     loop_closures: int = 0  # particle-frames whose prior a loop closure moved onto the old map
     merged_landmarks: int = 0  # landmarks dropped as a twin of another (the same cone mapped twice)
+    smoothings: int = 0  # pose-graph smoothings applied to the map and the particles
+    smoothings_refused: int = 0  # solved but not applied (no gain, or a correction beyond the bounds)
     last_ess: float = 0.0
     healthy: bool = True
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
+
+
+_EXECUTOR = None
+
+
+def _executor():
+    """One worker thread per process for the back end's solves (scipy releases the GIL in them)."""
+    global _EXECUTOR
+    if _EXECUTOR is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _EXECUTOR = ThreadPoolExecutor(1, thread_name_prefix="slam-smoother")
+    return _EXECUTOR
+
+
+def _smooth_job(est, odo, odo_cov, obs, lm, lm_cov, lm_colour, every, cfg):
+    """The back end's solve (run in the worker thread): the frames' observations packed, then
+    `edge.lap_smoother.smooth_frames`."""
+    from edge.lap_smoother import smooth_frames
+
+    frame_of = np.concatenate([np.full(len(o[0]), i, np.int64) for i, o in enumerate(obs)])
+    z = np.concatenate([o[0] for o in obs]).reshape(-1, 2)
+    z_cov = np.concatenate([o[1] for o in obs]).reshape(-1, 2, 2)
+    z_col = np.concatenate([o[2] for o in obs]).astype(np.int8)
+    return smooth_frames(est, odo, odo_cov, frame_of, z, z_cov, z_col, lm, lm_cov, lm_colour, every, cfg)
 
 
 def _rot(theta):
@@ -134,6 +192,20 @@ class FastSlam:
         self.t: float | None = None
         self.odo_m = 0.0  # distance driven (odometer), m
         self.health = Health()
+        # the back end's history: per frame the estimate, the odometry since the frame before (in
+        # that frame's coordinates, with its covariance) and the observations
+        self._odo = [0.0, 0.0, 0.0]
+        self._odo_cov = np.zeros((3, 3))
+        self._hist_pose = np.zeros((256, 3))
+        self._hist_odo = np.zeros((256, 3))
+        self._hist_odo_cov = np.zeros((256, 3, 3))
+        self._hist_obs: list[tuple] = []  # (xy, cov, colour) per frame
+        self._frames = 0  # frames applied (update calls that were not refused)
+        self._smooth_trigger: float | None = None  # odometer at the loop closure that asks for a smoothing
+        self._revisit_odo = -math.inf  # odometer when the best particle last re-observed old landmarks
+        self._smooth_odo = 0.0  # odometer at the last smoothing submitted
+        self._old_hits: deque = deque()  # (odometer, old landmarks matched) of recent frames
+        self._pending: dict | None = None  # a submitted smoothing: its job and what to apply it against
 
     # -- storage ---------------------------------------------------------------------------
     def _alloc(self, m: int) -> None:
@@ -193,26 +265,67 @@ class FastSlam:
         gu = np.array([[dt * ch, -dt * sh, -0.5 * v * dt * dt * sh],
                        [dt * sh, dt * ch, 0.5 * v * dt * dt * ch],
                        [0.0, 0.0, dt]])
-        self.pose_cov += gu @ np.diag([sv * sv, sl * sl, sw * sw]) @ gu.T
+        q = np.diag([sv * sv, sl * sl, sw * sw])
+        self.pose_cov += gu @ q @ gu.T
+        if c.smooth:  # the same motion in the last frame's coordinates, for the back end
+            o = self._odo
+            tl = o[2] + 0.5 * yaw_rate * dt + slip_rad
+            cl, sl_ = math.cos(tl), math.sin(tl)
+            o[0] += v * dt * cl
+            o[1] += v * dt * sl_
+            o[2] += yaw_rate * dt
+            gl = np.array([[dt * cl, -dt * sl_, -0.5 * v * dt * dt * sl_],
+                           [dt * sl_, dt * cl, 0.5 * v * dt * dt * cl],
+                           [0.0, 0.0, dt]])
+            self._odo_cov += gl @ q @ gl.T
 
     # -- observations ----------------------------------------------------------------------
     def update(self, xy: np.ndarray, cov: np.ndarray, colour: np.ndarray, t: float | None = None,
                confidence: np.ndarray | None = None) -> None:
         """One frame of observations in the car frame: xy (K, 2), cov (K, 2, 2), colour (K,)."""
         c = self.cfg
+        closures = self.health.loop_closures
+        best = int(np.argmax(self.logw))
+        seen_odo = self.lm_odo[best].copy() if c.smooth else None  # odometer when its landmarks were last seen
+        kept = self._update(xy, cov, colour, t)
+        if kept is None or not c.smooth:
+            return
+        xy, cov, colour, matched = kept
+        # back on old ground: a loop closure moved a prior, or the best particle matched landmarks it
+        # last saw more than loop_closure_after_m ago (the drift was small enough to gate them)
+        old = 0
+        if matched is not None and c.loop_closure_after_m > 0:
+            k = matched[:, best]
+            old = int((self.odo_m - seen_odo[k[k >= 0]] > c.loop_closure_after_m).sum())
+        # old landmarks matched over the last smooth_after_m driven (they come into view one or two a frame)
+        if old:
+            self._old_hits.append((self.odo_m, old))
+        while self._old_hits and self.odo_m - self._old_hits[0][0] > c.smooth_after_m:
+            self._old_hits.popleft()
+        closed = self.health.loop_closures > closures or sum(h[1] for h in self._old_hits) >= c.loop_closure_min_obs
+        # a loop is closed when the car comes back after exploring: not while it drives on ground it
+        # keeps re-observing (lap 2 on: every cone ahead was last seen a lap ago)
+        back = closed and self.odo_m - self._revisit_odo > c.smooth_min_gap_m
+        if closed:
+            self._revisit_odo = self.odo_m
+        self._back_end(xy, cov, colour, back, self.odo_m - self._revisit_odo > c.smooth_min_gap_m)
+
+    def _update(self, xy, cov, colour, t):
+        """The filter's step; returns the observations it used (None: the frame was refused)."""
+        c = self.cfg
         xy = np.asarray(xy, float).reshape(-1, 2)
         cov = np.asarray(cov, float).reshape(-1, 2, 2)
         colour = np.asarray(colour).reshape(-1)
         if t is not None and self.t is not None and t < self.t - 1e-9:
             self.health.time_backwards += 1
-            return
+            return None
         ok = np.all(np.isfinite(xy), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
         self.health.non_finite_inputs += int((~ok).sum())
         xy, cov, colour = xy[ok], cov[ok], colour[ok]
         if len(xy) == 0:
             self.health.empty_frames += 1
             self._resolve_proposal(np.zeros((self.cfg.particles, 3)), None)
-            return
+            return xy, cov, colour, None
         if len(xy) > c.max_observations:
             self.health.capped_observations += len(xy) - c.max_observations
             order = np.argsort(np.hypot(xy[:, 0], xy[:, 1]))[: c.max_observations]  # nearest are best measured
@@ -334,6 +447,7 @@ class FastSlam:
         self._update_landmarks(xy, cov, colour, matched, used, slots)
         self.last_matched = matched  # (K, N): landmark per observation and particle, -1 none, -2 new
         self._normalise_and_resample()
+        return xy, cov, colour, matched
 
     def _merge_twins_reference(self, rows, best, cand, d2, slots, avail, merged) -> np.ndarray:
         """The kernel's twin merge for the numpy path: for the particles `rows` whose best candidate
@@ -516,6 +630,122 @@ class FastSlam:
         cumulative = np.cumsum(w)
         cumulative[-1] = 1.0
         return np.searchsorted(cumulative, positions)
+
+    # -- the back end (edge/lap_smoother.py) ------------------------------------------------
+    def _back_end(self, xy, cov, colour, closed: bool, exploring: bool) -> None:
+        """Record the frame; after a loop closure submit a smoothing of the whole history, while
+        exploring one of the recent path now and then, and apply a submitted one when its frame
+        comes."""
+        c = self.cfg
+        n = len(self._hist_obs)
+        if self._pending is None and n >= c.smooth_max_frames + max(1, c.smooth_max_frames // 4):
+            drop = n - c.smooth_max_frames + 1  # forget the oldest (never while a job holds the history)
+            for h in (self._hist_pose, self._hist_odo, self._hist_odo_cov):
+                h[: n - drop] = h[drop:n]
+            del self._hist_obs[:drop]
+            n -= drop
+        if n == len(self._hist_pose):
+            grow = max(64, n)
+            self._hist_pose = np.concatenate([self._hist_pose, np.zeros((grow, 3))])
+            self._hist_odo = np.concatenate([self._hist_odo, np.zeros((grow, 3))])
+            self._hist_odo_cov = np.concatenate([self._hist_odo_cov, np.zeros((grow, 3, 3))])
+        self._hist_pose[n] = self.estimate()[0]
+        self._hist_odo[n] = self._odo
+        self._hist_odo_cov[n] = self._odo_cov
+        self._hist_obs.append((xy, cov, colour))
+        self._odo, self._odo_cov = [0.0, 0.0, 0.0], np.zeros((3, 3))
+        self._frames += 1
+        if self._pending is not None and self._frames >= self._pending["apply_at"]:
+            self._apply_smoothing(self._pending)
+            self._pending = None
+        if closed and self._smooth_trigger is None:
+            self._smooth_trigger = self.odo_m
+        if self._pending is not None:
+            return
+        # the whole (bounded) history each time: a window held at its first pose lets the landmarks
+        # seen before it slide, and a path jump near its end (a loop closure's) is undone
+        if self._smooth_trigger is not None and self.odo_m >= self._smooth_trigger + c.smooth_after_m:
+            self._smooth_trigger = None
+            self._submit_smoothing()
+        elif exploring and c.smooth_every_m > 0 and self.odo_m - self._smooth_odo >= c.smooth_every_m:
+            self._submit_smoothing()
+
+    def _submit_smoothing(self) -> None:
+        """Smooth the history (its first frame held where it is) in the worker."""
+        from edge.lap_smoother import SmootherConfig
+
+        c = self.cfg
+        n, start = len(self._hist_obs), 0
+        self._smooth_odo = self.odo_m
+        i = int(np.argmax(self.logw))
+        slots = np.flatnonzero(self.active[i])
+        lm = self.lm[i, slots].copy()
+        # copies of everything the job reads (the frames' observation arrays are never written again)
+        args = (self._hist_pose[start:n].copy(), self._hist_odo[start:n].copy(),
+                self._hist_odo_cov[start:n].copy(),
+                self._hist_obs[start:n], lm, self.lm_cov[i, slots].copy(), self.lm_colour[i, slots].copy(),
+                c.smooth_keyframe_every, SmootherConfig(assoc_radius_m=c.smooth_assoc_radius_m))
+        if c.smooth_threaded:
+            job = _executor().submit(_smooth_job, *args)
+        else:
+            from concurrent.futures import Future
+
+            job = Future()
+            try:
+                job.set_result(_smooth_job(*args))
+            except Exception as e:  # noqa: BLE001 - as a worker's failure: refused when applied
+                job.set_exception(e)
+        delay = c.smooth_apply_frames + int(c.smooth_apply_per_frame * n)
+        self._pending = {"job": job, "apply_at": self._frames + delay, "start": start, "frames": n,
+                         "est": args[0][-1], "slots": slots, "lm": lm}
+
+    def _apply_smoothing(self, p: dict) -> None:
+        """Move the map and the particles onto the smoothed solution. The car has driven on since
+        the job's last frame; what changed since rides along rigidly."""
+        c = self.cfg
+        try:
+            frame_poses, res = p["job"].result()
+        except Exception:  # noqa: BLE001 - a failed solve leaves the filter as it is
+            self.health.smoothings_refused += 1
+            return
+        new_k, est_k = frame_poses[-1], p["est"]
+        # the rigid correction at the job's last frame: filter estimate -> smoothed pose
+        dth = float((new_k[2] - est_k[2] + np.pi) % (2 * np.pi) - np.pi)
+        cr, sr = math.cos(dth), math.sin(dth)
+        rot = np.array([[cr, -sr], [sr, cr]])
+        shift = new_k[:2] - rot @ est_k[:2]
+        ok = (np.all(np.isfinite(frame_poses)) and np.all(np.isfinite(res.landmarks)) and res.cost_after < res.cost_before
+              # never a correction of the car beyond twice what the closure search lets drift explain
+              and math.hypot(*(new_k[:2] - est_k[:2])) <= 2.0 * c.drift_max_pos_m
+              and abs(dth) <= 2.0 * c.drift_max_heading_rad)
+        if not ok:
+            self.health.smoothings_refused += 1
+            return
+        i = int(np.argmax(self.logw))
+        new_lm = self.lm[i] @ rot.T + shift  # landmarks new since the job ride along with the car
+        slots, old = p["slots"], p["lm"]
+        same = self.active[i, slots] & (np.hypot(*(self.lm[i, slots] - old).T) < c.smooth_assoc_radius_m)
+        new_lm[slots[same]] = self.lm[i, slots[same]]  # the job's landmarks that nothing constrained stay put
+        keep = same & res.observed
+        s = slots[keep]
+        new_lm[s] = res.landmarks[keep] + (self.lm[i, s] - old[keep])  # the smoothed place, plus any update since
+        lm_cov = rot @ self.lm_cov[i] @ rot.T
+        # every particle takes the smoothed map (into its own storage) and the rigid correction of its pose
+        for arr, val in ((self.lm, new_lm), (self.lm_cov, lm_cov), (self.lm_colour, self.lm_colour[i].copy()),
+                         (self.lm_seen, self.lm_seen[i].copy()), (self.lm_exist, self.lm_exist[i].copy()),
+                         (self.active, self.active[i].copy()), (self.lm_last, self.lm_last[i].copy()),
+                         (self.lm_odo, self.lm_odo[i].copy())):
+            arr[:] = val
+        self.pose[:, :2] = self.pose[:, :2] @ rot.T + shift
+        self.pose[:, 2] = (self.pose[:, 2] + dth + np.pi) % (2 * np.pi) - np.pi
+        self.logw = np.zeros(c.particles)
+        # the history follows the smoothed path (the frames since by the same rigid correction)
+        n, h = p["frames"], self._hist_pose
+        h[p["start"]:n] = frame_poses
+        m = len(self._hist_obs)
+        h[n:m, :2] = h[n:m, :2] @ rot.T + shift
+        h[n:m, 2] = (h[n:m, 2] + dth + np.pi) % (2 * np.pi) - np.pi
+        self.health.smoothings += 1
 
     # -- outputs ---------------------------------------------------------------------------
     def weights(self) -> np.ndarray:

@@ -69,8 +69,10 @@ def test_loop_closure_pulls_the_pose_back_onto_the_first_laps_map(ads_dv):
     """A yaw-rate bias bends the first lap's map; back at the start, the particles' own covariance
     is too small for the first landmarks to gate, so without loop closure the filter maps them
     again where its drifted pose puts them. With it, several observations agreeing on one rigid
-    correction move the particles' prior onto the old map."""
-    runs = {after: drive_circle(ads_dv, 20.0, 8.0, particles=30, odo_bias=0.005, laps=1.3, loop_closure_after_m=after)
+    correction move the particles' prior onto the old map. (The back end off: it alone brings the
+    first case back too, test_lap_smoother.py.)"""
+    runs = {after: drive_circle(ads_dv, 20.0, 8.0, particles=30, odo_bias=0.005, laps=1.3, loop_closure_after_m=after,
+                                smooth=False)
             for after in (0.0, 30.0)}
     (off, off_err, _, _), (on, on_err, _, _) = runs[0.0], runs[30.0]
     assert off.health.loop_closures == 0 and on.health.loop_closures > 0
@@ -222,10 +224,10 @@ def test_same_seed_same_estimate(rc):
 @pytest.mark.slow
 def test_slam_eval_on_fsg_meets_the_pose_goals(ads_dv):
     """A regression guard on three fixed seeds (2 laps of FSG, the car standing 5 s first): the gyro
-    bias is learnt at standstill, none diverges, each ends >= 3x nearer the truth than dead
-    reckoning, the medians stay within 0.25 m pose / map RMSE (measured at HEAD: 0.21 and 0.21).
-    Over 20 seeds the median is 0.17 m pose, 0.18 m map; every run meeting the goals is not yet
-    there (README, SLAM)."""
+    bias is learnt at standstill, none diverges, each ends >= 5x nearer the truth than dead
+    reckoning and meets the issue's goals, 0.2 m pose and 0.15 m map RMSE (measured with the
+    back end: 0.089 / 0.073, 0.073 / 0.056, 0.066 / 0.057 m; without it the medians were 0.21 m;
+    the 20-seed tables are in the README, SLAM)."""
     from hil.cli import DEFAULT_TRACK
     from hil.slam_eval import run_slam_eval
     from hil.trackio import load_track
@@ -235,10 +237,10 @@ def test_slam_eval_on_fsg_meets_the_pose_goals(ads_dv):
     for r in runs:
         assert not r["diverged"] and r["laps_completed"] == 2
         assert abs(r["gyro_bias_radps"] - r["gyro_bias_true_radps"]) < 2e-4
-        assert r["final_pose_error_m"] * 3 <= r["dead_reckoning_final_m"]
+        assert r["final_pose_error_m"] * 5 <= r["dead_reckoning_final_m"]
         assert r["association_error_rate"] < 0.01
-    assert np.median([r["pose_rmse_m"] for r in runs]) <= 0.25
-    assert np.median([r["map_rmse_m"] for r in runs]) <= 0.25
+        assert r["pose_rmse_m"] <= 0.2 and r["map_rmse_m"] <= 0.15, r
+        assert r["health"]["smoothings"] > 0
 
 
 def test_the_gyro_bias_is_learnt_at_standstill_only():

@@ -1,0 +1,195 @@
+"""The pose-graph back end (edge/lap_smoother.py) on synthetic loops with known answers, and its
+place in FastSLAM: applied after a loop closure, deterministic, refused when it would not help."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from edge.detections import COLOUR_CODE
+from edge.lap_smoother import SmootherConfig, associate, smooth_frames, solve
+
+BLUE, YELLOW, UNKNOWN = COLOUR_CODE["blue"], COLOUR_CODE["yellow"], COLOUR_CODE["unknown"]
+
+
+def drifted_loop(seed=0, laps=1.25, bias=0.004, radius=20.0, speed=8.0, dt=0.04):
+    """A car circling a ring of cones; its "filter" path drifts by a yaw-rate bias until it is
+    back at the start, where a loop closure puts it onto the first landmarks again (what FastSLAM
+    gives the back end). The map is what the drifted path saw first. Returns the inputs of
+    `smooth_frames` and the truth."""
+    rng = np.random.default_rng(seed)
+    a = np.linspace(0, 2 * np.pi, 42, endpoint=False)
+    cones = np.vstack([np.column_stack([r * np.sin(a), radius - r * np.cos(a)]) for r in (radius - 1.5, radius + 1.5)])
+    colour = np.array([BLUE] * len(a) + [YELLOW] * len(a), np.int8)
+    w = speed / radius
+    k = int(laps * 2 * np.pi / (w * dt))
+    th = w * dt * np.arange(k)
+    truth = np.column_stack([radius * np.sin(th), radius - radius * np.cos(th), th])
+    odo = np.zeros((k, 3))  # each step's chord in the earlier frame's coordinates, with a biased yaw
+    h = 0.5 * w * dt
+    odo[1:] = [2 * radius * math.sin(h) * math.cos(h), 2 * radius * math.sin(h) * math.sin(h), (w + bias) * dt]
+    odo_cov = np.tile(np.diag([0.02**2, 0.02**2, (0.01 * dt) ** 2 * 25]), (k, 1, 1))
+    est = truth.copy()
+    drift = np.cumsum(np.r_[0.0, np.full(k - 1, bias * dt)])
+    lap = int(2 * np.pi / (w * dt))
+    closed = np.arange(k) >= lap
+    est[:, 2] += np.where(closed, 0.0, drift)
+    # the drifted path: the true positions rotated about the start by the drift so far
+    c, s = np.cos(drift), np.sin(drift)
+    est[~closed, 0] = (c * truth[:, 0] - s * truth[:, 1])[~closed]
+    est[~closed, 1] = (s * truth[:, 0] + c * truth[:, 1])[~closed]
+    frame_of, z, z_col = [], [], []
+    first = {}
+    for f in range(k):
+        cf, sf = math.cos(truth[f, 2]), math.sin(truth[f, 2])
+        rel = (cones - truth[f, :2]) @ np.array([[cf, -sf], [sf, cf]])
+        vis = np.flatnonzero((rel[:, 0] > 1.0) & (np.hypot(*rel.T) < 12.0))
+        for j in vis:
+            zz = rel[j] + rng.normal(0.0, 0.03, 2)
+            frame_of.append(f)
+            z.append(zz)
+            z_col.append(colour[j])
+            if j not in first:
+                ce, se = math.cos(est[f, 2]), math.sin(est[f, 2])
+                first[j] = est[f, :2] + np.array([ce * zz[0] - se * zz[1], se * zz[0] + ce * zz[1]])
+    ids = np.array(sorted(first))
+    lm = np.array([first[j] for j in ids])
+    return dict(est=est, odo=odo, odo_cov=odo_cov, frame_of=np.array(frame_of), z=np.array(z),
+                z_cov=np.tile(np.eye(2) * 0.03**2, (len(z), 1, 1)), z_colour=np.array(z_col, np.int8), lm=lm,
+                lm_cov=np.tile(np.eye(2) * 0.03**2, (len(lm), 1, 1)), lm_colour=colour[ids]), truth, cones[ids]
+
+
+def _rmse(a, b):
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))
+
+
+def _smooth(inp, every=1):
+    return smooth_frames(inp["est"], inp["odo"], inp["odo_cov"], inp["frame_of"], inp["z"], inp["z_cov"],
+                         inp["z_colour"], inp["lm"], inp["lm_cov"], inp["lm_colour"], every)
+
+
+def test_smoothing_takes_the_first_laps_drift_out_of_the_map_and_the_path():
+    inp, truth, cones = drifted_loop()
+    before_map, before_path = _rmse(inp["lm"], cones), _rmse(inp["est"][:, :2], truth[:, :2])
+    assert before_map > 0.3  # the yaw-rate bias bent lap 1 by ~0.1 rad
+    poses, res = _smooth(inp)
+    after_map, after_path = _rmse(res.landmarks, cones), _rmse(poses[:, :2], truth[:, :2])
+    assert res.cost_after < 0.25 * res.cost_before  # what is left is the noise (chi-square ~ its dimensions)
+    assert after_map < 0.2 * before_map, (before_map, after_map)  # measured 0.79 -> 0.11 m
+    assert after_path < 0.2 * before_path, (before_path, after_path)  # 0.85 -> 0.11 m
+    assert res.observed.all()
+    # pure: the same inputs give the same answer
+    poses2, res2 = _smooth(inp)
+    np.testing.assert_array_equal(poses, poses2)
+    np.testing.assert_array_equal(res.landmarks, res2.landmarks)
+
+
+def test_keyframes_give_the_every_frame_solution():
+    inp, truth, cones = drifted_loop(seed=1)
+    p1, r1 = _smooth(inp, every=1)
+    p3, r3 = _smooth(inp, every=3)
+    assert np.abs(r3.landmarks - r1.landmarks).max() < 0.05  # measured 0.024 m
+    assert np.abs(p3[:, :2] - p1[:, :2]).max() < 0.06  # 0.042 m
+    assert _rmse(r3.landmarks, cones) < 0.2 * _rmse(inp["lm"], cones)
+
+
+def test_association_keeps_colours_apart_and_gates_by_distance():
+    poses = np.zeros((1, 3))
+    lm = np.array([[5.0, 0.0], [5.0, 3.0], [5.0, -3.0]])
+    lm_cov = np.tile(np.eye(2) * 0.01, (3, 1, 1))
+    lm_col = np.array([YELLOW, UNKNOWN, BLUE], np.int8)
+    z = np.array([[5.02, 0.0], [5.0, 3.02], [5.0, 0.01], [5.0, -2.0], [5.0, -3.0]])
+    col = np.array([BLUE, BLUE, UNKNOWN, BLUE, YELLOW], np.int8)
+    a = associate(poses, np.zeros(5, np.int64), z, np.tile(np.eye(2) * 0.01, (5, 1, 1)), col, lm, lm_cov, lm_col,
+                  SmootherConfig(assoc_radius_m=2.0))
+    # blue never takes the yellow cone; blue takes one of unknown colour; unknown takes either;
+    # a metre off is outside the gate; yellow never takes the blue cone
+    assert a.tolist() == [-1, 1, 0, -1, -1]
+
+
+def test_a_wrong_association_cannot_pull_the_map():
+    """Observations glued to the wrong landmark (a metre off) are down-weighted (Huber): the map
+    stays where the right ones put it."""
+    inp, truth, cones = drifted_loop(seed=2)
+    _, good = _smooth(inp)
+    bad = dict(inp)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(inp["z"]), 40, replace=False)
+    bad["z"] = inp["z"].copy()
+    bad["z"][pick] += rng.normal(0.0, 0.25, (40, 2))  # a quarter-metre outlier on 40 of the observations
+    _, res = _smooth(bad)
+    assert _rmse(res.landmarks, cones) < 1.5 * _rmse(good.landmarks, cones) + 0.01
+
+
+def test_solve_with_no_observations_keeps_the_odometry_chain():
+    est = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.5, 0.1]])
+    odo = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    res = solve(est, odo, np.tile(np.eye(3) * 1e-4, (2, 1, 1)), np.zeros(0, np.int64), np.zeros((0, 2)),
+                np.zeros((0, 2, 2)), np.zeros(0, np.int8), np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, np.int8))
+    np.testing.assert_allclose(res.poses, [[0, 0, 0], [1, 0, 0], [2, 0, 0]], atol=1e-6)
+    assert res.associations == 0
+
+
+# -- inside FastSLAM ------------------------------------------------------------------------
+
+def _circle(ads_dv, **config):
+    from test_fastslam import drive_circle
+
+    slam, errs, _, cones = drive_circle(ads_dv, 20.0, 8.0, particles=30, odo_bias=0.005, laps=1.5, **config)
+    m = slam.best_map()
+    d = np.linalg.norm(m["xy"][:, None] - cones[None], axis=-1).min(axis=1)
+    return slam, float(np.sqrt(np.mean(d[d < 0.5] ** 2))), errs
+
+
+@pytest.fixture(scope="module")
+def circle_runs(ads_dv):
+    return {name: _circle(ads_dv, **cfg) for name, cfg in
+            {"off": dict(smooth=False), "loop": dict(smooth_every_m=0.0), "on": {},
+             "inline": dict(smooth_threaded=False),
+             # a correction of the car is bounded by the drift the closure search allows
+             "refused": dict(drift_max_pos_m=1e-6), "off_tight": dict(smooth=False, drift_max_pos_m=1e-6)}.items()}
+
+
+def test_fastslam_smooths_once_the_loop_closes_and_the_map_improves(circle_runs):
+    """A ring with an uncorrected 0.005 rad/s gyro bias, 1.5 laps: with smoothing only at loops
+    there is one (where lap 1 closes); by default also every smooth_every_m while exploring."""
+    off, loop, on = circle_runs["off"], circle_runs["loop"], circle_runs["on"]
+    assert off[0].health.smoothings == 0
+    assert loop[0].health.smoothings == 1 and loop[0].health.smoothings_refused == 0
+    assert loop[1] < 0.3 * off[1], (off[1], loop[1])  # map RMSE, measured 0.097 -> 0.018 m
+    assert on[0].health.smoothings > 5 and on[0].health.smoothings_refused == 0  # 9: lap 1 in 15 m steps, then the loop
+    assert on[1] < 0.7 * off[1], (off[1], on[1])  # 0.053 m
+    assert np.sqrt(np.mean(on[2] ** 2)) < np.sqrt(np.mean(off[2] ** 2))  # pose RMSE 0.072 -> 0.060 m
+
+
+def test_the_worker_thread_changes_nothing_but_where_it_runs(circle_runs):
+    on, inline = circle_runs["on"][0], circle_runs["inline"][0]
+    assert on.health.smoothings == inline.health.smoothings > 0
+    np.testing.assert_array_equal(on.pose, inline.pose)
+    np.testing.assert_array_equal(on.lm[on.active], inline.lm[inline.active])
+
+
+def test_a_refused_smoothing_leaves_the_filter_exactly_as_without_one(circle_runs):
+    off, on, refused = circle_runs["off_tight"][0], circle_runs["on"][0], circle_runs["refused"][0]
+    assert refused.health.smoothings == 0 and refused.health.smoothings_refused > 5
+    np.testing.assert_array_equal(off.pose, refused.pose)
+    np.testing.assert_array_equal(off.logw, refused.logw)
+
+
+def test_a_failing_solve_is_counted_and_the_drive_goes_on(ads_dv, monkeypatch):
+    import edge.lap_smoother as ls
+
+    def broken(*a, **k):
+        raise np.linalg.LinAlgError("singular")
+
+    monkeypatch.setattr(ls, "smooth_frames", broken)
+    slam, _, errs = _circle(ads_dv)
+    assert slam.health.smoothings == 0 and slam.health.smoothings_refused > 0
+    assert slam.health.healthy and np.isfinite(errs).all()
+
+
+def test_the_history_is_bounded(ads_dv):
+    slam, _, _ = _circle(ads_dv, smooth_max_frames=200)
+    assert 200 <= len(slam._hist_obs) <= 250 and slam.health.updates > 500 and slam.health.smoothings > 0
