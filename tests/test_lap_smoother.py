@@ -109,9 +109,10 @@ def test_association_keeps_colours_apart_and_gates_by_distance():
     assert a.tolist() == [-1, 1, 0, -1, -1]
 
 
-def test_a_wrong_association_cannot_pull_the_map():
-    """Observations glued to the wrong landmark (a metre off) are down-weighted (Huber): the map
-    stays where the right ones put it."""
+def test_outlying_observations_are_held_by_the_huber_weights():
+    """40 observations a quarter-metre off (sd) are down-weighted (Huber): the map stays about
+    where the others put it. (A consistent set of wrong matches at a loop closure is not caught:
+    README, SLAM, back end.)"""
     inp, truth, cones = drifted_loop(seed=2)
     _, good = _smooth(inp)
     bad = dict(inp)
