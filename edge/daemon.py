@@ -209,19 +209,24 @@ class EdgeDaemon:
         `sensor_wait_timeouts`; a HIL that never sends one is stopped being waited for."""
         if not self.expect_imu or t <= 0.0:
             return  # no IMU on this car, or the first period (the world has not stepped yet)
-        deadline = time.monotonic() + wait_s
+        waited = 0.0  # only time spent waiting for the inbox counts: not the core's own work on
+        # what it took (a detection frame may wait for SLAM's back end to finish a solve)
         while self.core.imu_stamp < t - 1e-9:
-            left = deadline - time.monotonic()
+            left = wait_s - waited
             if left <= 0:
                 self.sensor_wait_timeouts += 1
                 if self.core.count.imu == 0 and self.sensor_wait_timeouts >= 20:
                     self.expect_imu = False  # this HIL publishes no IMU: take inputs as they come
                 self._drain_zenoh()
                 return
+            t0 = time.monotonic()
             try:
-                self._handle(*self.inbox.get(timeout=left))
+                item = self.inbox.get(timeout=left)
             except queue.Empty:
+                waited += time.monotonic() - t0
                 continue
+            waited += time.monotonic() - t0
+            self._handle(*item)
 
     def _tick(self, t: float) -> None:
         self._input("/loop/tick", {"t": t}, t)

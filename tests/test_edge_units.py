@@ -90,3 +90,36 @@ def test_encoders_have_their_documented_shape_and_see_the_track(name, shape):
         assert set(np.unique(obs)) == {0.0, 1.0, 2.0, 3.0}
     with pytest.raises(ConeracerError, match="unknown observation encoder"):
         make_encoder("pixels", rc)
+
+
+def test_the_lock_step_sensor_wait_counts_waiting_not_the_cores_own_work():
+    """In lock-step the daemon takes zenoh inputs up to this period's IMU sample, waiting at most
+    wait_s for them. Time the core spends on what it took (a camera frame that waits for SLAM's
+    back end) is not the HIL being late: no timeout. A HIL that sends nothing still times out."""
+    import queue
+    import time
+    from types import SimpleNamespace
+
+    from edge.daemon import EdgeDaemon
+
+    def stub(items):
+        core = SimpleNamespace(imu_stamp=0.0, count=SimpleNamespace(imu=1))
+        s = SimpleNamespace(expect_imu=True, core=core, sensor_wait_timeouts=0, inbox=queue.Queue(), drained=0)
+        for it in items:
+            s.inbox.put(it)
+
+        def handle(kind, stamp):
+            time.sleep(0.03)  # the core's work on one input
+            if kind == "imu":
+                core.imu_stamp = stamp
+
+        s._handle = handle
+        s._drain_zenoh = lambda: setattr(s, "drained", s.drained + 1)
+        return s
+
+    busy = stub([("cones", 0.1), ("cones", 0.1), ("cones", 0.1), ("imu", 0.1)])  # 0.12 s of work
+    EdgeDaemon._await_sensors(busy, 0.1, wait_s=0.05)
+    assert busy.sensor_wait_timeouts == 0 and busy.core.imu_stamp == 0.1 and busy.drained == 0
+    silent = stub([])
+    EdgeDaemon._await_sensors(silent, 0.1, wait_s=0.05)
+    assert silent.sensor_wait_timeouts == 1 and silent.drained == 1
