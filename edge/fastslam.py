@@ -21,7 +21,8 @@ doubling (amortised). No Python loop runs over particles.
   covariances are the same cone mapped twice: the one seen fewer times is dropped.
 - The back end (`edge/lap_smoother.py`): the filter keeps a history of its frames and, while
   exploring and after each loop closure, has a pose graph smooth the path and the map so far (in
-  a worker thread); the result is applied a fixed number of frames later, so replay is exact.
+  a worker thread); the result is applied a number of frames later that depends on the
+  history's length only, so replay is exact.
   Every particle then takes the smoothed map and the rigid correction of its pose.
 - Bad input never raises: non-finite values, time going backwards, empty frames and frames over
   `max_observations` are counted in `health`.
@@ -633,9 +634,8 @@ class FastSlam:
 
     # -- the back end (edge/lap_smoother.py) ------------------------------------------------
     def _back_end(self, xy, cov, colour, closed: bool, exploring: bool) -> None:
-        """Record the frame; after a loop closure submit a smoothing of the whole history, while
-        exploring one of the recent path now and then, and apply a submitted one when its frame
-        comes."""
+        """Record the frame; after a loop closure, and while exploring every smooth_every_m, submit
+        a smoothing of the whole history; apply a submitted one when its frame comes."""
         c = self.cfg
         n = len(self._hist_obs)
         if self._pending is None and n >= c.smooth_max_frames + max(1, c.smooth_max_frames // 4):
@@ -675,15 +675,14 @@ class FastSlam:
         from edge.lap_smoother import SmootherConfig
 
         c = self.cfg
-        n, start = len(self._hist_obs), 0
+        n = len(self._hist_obs)
         self._smooth_odo = self.odo_m
         i = int(np.argmax(self.logw))
         slots = np.flatnonzero(self.active[i])
         lm = self.lm[i, slots].copy()
         # copies of everything the job reads (the frames' observation arrays are never written again)
-        args = (self._hist_pose[start:n].copy(), self._hist_odo[start:n].copy(),
-                self._hist_odo_cov[start:n].copy(),
-                self._hist_obs[start:n], lm, self.lm_cov[i, slots].copy(), self.lm_colour[i, slots].copy(),
+        args = (self._hist_pose[:n].copy(), self._hist_odo[:n].copy(), self._hist_odo_cov[:n].copy(),
+                list(self._hist_obs), lm, self.lm_cov[i, slots].copy(), self.lm_colour[i, slots].copy(),
                 c.smooth_keyframe_every, SmootherConfig(assoc_radius_m=c.smooth_assoc_radius_m))
         if c.smooth_threaded:
             job = _executor().submit(_smooth_job, *args)
@@ -696,7 +695,7 @@ class FastSlam:
             except Exception as e:  # noqa: BLE001 - as a worker's failure: refused when applied
                 job.set_exception(e)
         delay = c.smooth_apply_frames + int(c.smooth_apply_per_frame * n)
-        self._pending = {"job": job, "apply_at": self._frames + delay, "start": start, "frames": n,
+        self._pending = {"job": job, "apply_at": self._frames + delay, "frames": n,
                          "est": args[0][-1], "slots": slots, "lm": lm}
 
     def _apply_smoothing(self, p: dict) -> None:
@@ -741,7 +740,7 @@ class FastSlam:
         self.logw = np.zeros(c.particles)
         # the history follows the smoothed path (the frames since by the same rigid correction)
         n, h = p["frames"], self._hist_pose
-        h[p["start"]:n] = frame_poses
+        h[:n] = frame_poses
         m = len(self._hist_obs)
         h[n:m, :2] = h[n:m, :2] @ rot.T + shift
         h[n:m, 2] = (h[n:m, 2] + dth + np.pi) % (2 * np.pi) - np.pi

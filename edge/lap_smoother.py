@@ -15,8 +15,9 @@ The graph: one pose per camera frame (x, y, heading), one position per cone of t
 - a prior that holds the first pose where the drive started.
 
 It is solved by Gauss-Newton on the sparse normal equations (scipy's SuperLU), with Huber weights
-on the observations so that a wrong association cannot pull the map. `solve` is pure: the same
-inputs give the same result, so a drive replays exactly.
+on the observations so that a stray observation cannot pull the map (a consistent set of wrong
+matches at a loop closure can: README, SLAM). `solve` is pure: the same inputs give the same
+result, so a drive replays exactly.
 """
 
 from __future__ import annotations
@@ -207,13 +208,19 @@ def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def smooth_frames(est: np.ndarray, odo: np.ndarray, odo_cov: np.ndarray, frame_of: np.ndarray, z: np.ndarray,
                   z_cov: np.ndarray, z_colour: np.ndarray, lm: np.ndarray, lm_cov: np.ndarray, lm_colour: np.ndarray,
-                  every: int = 3, cfg: SmootherConfig = SmootherConfig()) -> tuple[np.ndarray, SmoothResult]:
+                  every: int = 1, cfg: SmootherConfig = SmootherConfig()) -> tuple[np.ndarray, SmoothResult]:
     """`solve` over keyframes: every `every`-th frame (and the last) is a pose of the graph; the
     frames between ride on their keyframe through the odometry, their observations moved into its
     coordinates. est (K, 3) the filter's pose per frame; odo[f], odo_cov[f] the motion from frame
     f - 1 to f in f - 1's coordinates (odo[0] unused). Returns every frame's smoothed pose."""
     k = len(est)
     every = max(1, int(every))
+    if every == 1:  # every frame a pose: nothing to compound (the same numbers as the loop below gives)
+        res = solve(est, odo[1:], odo_cov[1:] + np.diag([1e-10, 1e-10, 1e-12]), frame_of, z, z_cov, z_colour,
+                    lm, lm_cov, lm_colour, cfg)
+        poses = res.poses.copy()
+        poses[:, 2] = _wrap(poses[:, 2])
+        return poses, res
     is_kf = np.zeros(k, bool)
     is_kf[::every] = True
     is_kf[-1] = True
@@ -240,10 +247,10 @@ def smooth_frames(est: np.ndarray, odo: np.ndarray, odo_cov: np.ndarray, frame_o
     c, s = np.cos(r[:, 2]), np.sin(r[:, 2])
     rot = np.empty((len(r), 2, 2))
     rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, -s, s, c
-    zk = r[:, :2] + np.einsum("nij,nj->ni", rot, z)
+    rz = np.einsum("nij,nj->ni", rot, z)
+    zk = r[:, :2] + rz
     # the observation in keyframe coordinates carries the odometry's uncertainty since the keyframe:
     # d zk / d rel = [I | dR/dth z]
-    rz = np.einsum("nij,nj->ni", rot, z)
     jr = np.zeros((len(r), 2, 3))
     jr[:, 0, 0] = jr[:, 1, 1] = 1.0
     jr[:, 0, 2], jr[:, 1, 2] = -rz[:, 1], rz[:, 0]
