@@ -13,6 +13,12 @@ steering angle, and the profile (for scale and limits).
   behind it allowed), then cone to cone along the boundary, each step at most ~1.2 rad off the last,
   so the inner boundary of a hairpin stays one boundary. (Version 1 chained from a fixed point
   beside the car within a cone of its heading and lost a side whenever the car was turning hard.)
+- `boundary/3` (the default): as version 2, but orange cones may continue either side's chain.
+  Real layouts line the start/finish line with orange cones in place of blue and yellow ones
+  (QUT's have a 3.3 m gap on the right there), and version 2 ended both boundaries a metre ahead
+  of a car coming round to the line: the shipped boundary/2 model left the track there on 4 of
+  15 real layouts. The chain still starts from a cone of the side's own colour, and its turning
+  limit keeps it from stepping across the track to the other side's orange cones.
 - `bitmap/1` (the seed's input, at a size a small network can use): an egocentric raster, the car
   at the bottom centre facing up, 0.5 m cells at full scale; blue cones 1, yellow 2, car 3.
   Shape (1, H, W), float32.
@@ -20,6 +26,7 @@ steering angle, and the profile (for scale and limits).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +36,7 @@ import math
 from edge.detections import COLOUR_CODE
 from edge.polyline import to_car_frame
 
-BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
+BLUE, YELLOW, ORANGE = COLOUR_CODE["blue"], COLOUR_CODE["yellow"], COLOUR_CODE["orange"]
 
 
 def _resample(path: np.ndarray, k: int, ds: float) -> np.ndarray:
@@ -43,13 +50,17 @@ def _resample(path: np.ndarray, k: int, ds: float) -> np.ndarray:
     return np.column_stack([np.interp(s, cum, path[:, 0]), np.interp(s, cum, path[:, 1])])
 
 
-def order_boundary(pts: np.ndarray, scale: float, max_turn_rad: float = 1.2) -> np.ndarray:
-    """One side's cones (car frame) ordered along the boundary, starting near the car."""
-    if len(pts) == 0:
-        return pts
+def order_boundary(pts: np.ndarray, scale: float, max_turn_rad: float = 1.2, n_own: int | None = None) -> np.ndarray:
+    """One side's cones (car frame) ordered along the boundary, starting near the car. With
+    `n_own`, only `pts[:n_own]` are the side's own cones (the chain starts from one of them) and the
+    rest (orange) may continue it."""
+    n_own = len(pts) if n_own is None else n_own
+    if n_own == 0:
+        return pts[:0]
     step_max = 6.0 * scale
     # the first: the nearest, with cones behind the car counted farther than they are
-    k0 = int(np.argmin(np.hypot(pts[:, 0], pts[:, 1]) + 3.0 * np.maximum(-pts[:, 0], 0.0)))
+    own = pts[:n_own]
+    k0 = int(np.argmin(np.hypot(own[:, 0], own[:, 1]) + 3.0 * np.maximum(-own[:, 0], 0.0)))
     path = [pts[k0]]
     used = np.zeros(len(pts), bool)
     used[k0] = True
@@ -83,7 +94,7 @@ class BoundaryEncoder:
     horizon_m: float = 20.0  # at full scale
     min_seen: int = 2
     id: str = "boundary"
-    version: int = 2
+    version: int = 3
 
     @classmethod
     def for_profile(cls, profile, **kw) -> "BoundaryEncoder":
@@ -106,9 +117,11 @@ class BoundaryEncoder:
             keep &= np.asarray(seen) >= self.min_seen
         out = []
         w = 1.5 * self.scale
+        orange = local[keep & (colour == ORANGE)] if self.version >= 3 else local[:0]
         for code, default in ((BLUE, (0.0, w)), (YELLOW, (0.0, -w))):
             pts = local[keep & (colour == code)]
-            side = order_boundary(pts, self.scale) if len(pts) else np.array([default], float)
+            side = order_boundary(np.vstack([pts, orange]), self.scale, n_own=len(pts)) if len(pts) \
+                else np.array([default], float)
             out.append(_resample(side, self.k, self.spacing_m * self.scale) / h)
         v = np.concatenate([out[0].ravel(), out[1].ravel(),
                             [speed_mps / self.v_max, yaw_rate_radps / 2.0, steer_rad / self.steer_max]])
@@ -155,16 +168,20 @@ class BitmapEncoder:
 
 
 ENCODERS = {"boundary": BoundaryEncoder, "bitmap": BitmapEncoder}
+VERSIONS = {"boundary": (2, 3), "bitmap": (1,)}  # the versions this build can encode; the last is the default
 
 
 def make_encoder(name: str, profile):
-    """`boundary`, `boundary/2`, `bitmap` or `bitmap/1` for this profile."""
+    """`boundary` (its newest version), `boundary/2`, `boundary/3`, `bitmap` or `bitmap/1` for this
+    profile. An older version stays encodable so that a model trained on it still runs."""
     from edge.errors import ConeracerError
 
     ident, _, ver = name.partition("/")
     if ident not in ENCODERS:
         raise ConeracerError(f"unknown observation encoder {name!r}: use one of {', '.join(ENCODERS)}")
+    have = VERSIONS[ident]
+    if ver and (not ver.isdigit() or int(ver) not in have):
+        raise ConeracerError(f"encoder {name}: this build has {', '.join(f'{ident}/{v}' for v in have)}")
+    version = int(ver) if ver else have[-1]
     enc = ENCODERS[ident].for_profile(profile)
-    if ver and int(ver) != enc.version:
-        raise ConeracerError(f"encoder {name}: this build has {enc.name} only")
-    return enc
+    return enc if version == enc.version else dataclasses.replace(enc, version=version)

@@ -6,7 +6,8 @@
   metadata `encoder` (id/version), `action_table` (JSON) and `profile`. It runs a warm-up inference
   before it reports ready. A non-finite Q-value is a `PolicyFault`. A model whose metadata has
   `decision_period_s` (the trainer's: each action held that long) holds each action that long on
-  the car too, so it drives at the rate it was trained at.
+  the car too, so it drives at the rate it was trained at. A model whose metadata names a
+  `speed_envelope` (edge/envelope.py) gets its acceleration capped by that envelope, as in training.
 - `PurePursuitPolicy`: pure pursuit on the SLAM map (edge/map_pursuit.py), the fallback and baseline.
 
 Both answer `decide(view) -> Decision` where `view` is a `PolicyView` (pose, map, motion).
@@ -21,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from edge.actions import ActionTable
-from edge.encoder import make_encoder
+from edge.encoder import VERSIONS, make_encoder
+from edge.envelope import EnvelopeSpec, SpeedEnvelope
 from edge.errors import ConeracerError
 from edge.map_pursuit import MapPursuit, MapPursuitParams
 
@@ -80,7 +82,9 @@ class PurePursuitPolicy:
 class OnnxPolicy:
     name = "onnx"
 
-    def __init__(self, path: str | Path, profile):
+    def __init__(self, path: str | Path, profile, envelope: str | EnvelopeSpec | None = "model"):
+        """`envelope`: "model" (the one the model's metadata names, none if it names none), None
+        (none), or an `EnvelopeSpec` (an A/B of a model under an envelope it was not trained with)."""
         import onnxruntime as ort
 
         path = Path(path)
@@ -102,9 +106,14 @@ class OnnxPolicy:
                 raise PolicyError(f"model {path}: metadata has no {key!r} (export it with `coneracer export`)")
         if meta["profile"] != profile.name:
             raise PolicyError(f"model {path} was trained for profile {meta['profile']}, the car runs {profile.name}")
-        self.encoder = make_encoder(meta["encoder"].split("/")[0], profile)
+        ident = meta["encoder"].split("/")[0]
+        have = ", ".join(f"{ident}/{v}" for v in VERSIONS.get(ident, ())) or ", ".join(VERSIONS)
+        try:
+            self.encoder = make_encoder(meta["encoder"], profile)
+        except ConeracerError:
+            raise PolicyError(f"model expects encoder {meta['encoder']}, this car gives {have}") from None
         if meta["encoder"] != self.encoder.name:
-            raise PolicyError(f"model expects encoder {meta['encoder']}, this car gives {self.encoder.name}")
+            raise PolicyError(f"model expects encoder {meta['encoder']}, this car gives {have}")
         try:
             model_table = ActionTable.from_json(meta["action_table"])
         except (ValueError, KeyError, TypeError) as e:
@@ -133,11 +142,19 @@ class OnnxPolicy:
             raise PolicyError(f"model {path}: decision_period_s metadata {meta['decision_period_s']!r} is not a number") from None
         if not (0.0 <= self.period <= 0.5):
             raise PolicyError(f"model {path}: decision_period_s {self.period} is outside 0..0.5 s")
+        if envelope == "model":
+            try:
+                envelope = EnvelopeSpec.from_json(meta["speed_envelope"]) if meta.get("speed_envelope") else None
+            except ConeracerError as e:
+                raise PolicyError(f"model {path}: {e}") from None
+        self.envelope = SpeedEnvelope(profile, envelope) if envelope is not None else None
         self.q(np.zeros(self.encoder.shape, np.float32))  # warm-up before the car reports ready
         self.reset()
 
     def reset(self) -> None:
         self._held: tuple[float, Decision] | None = None
+        if self.envelope is not None:
+            self.envelope.reset()
 
     def q(self, obs: np.ndarray) -> np.ndarray:
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: obs[None, ...]})[0][0]
@@ -153,19 +170,24 @@ class OnnxPolicy:
             raise PolicyFault(f"model returned non-finite Q-values ({int((~np.isfinite(q)).sum())} of {len(q)})")
         k = int(np.argmax(q))
         steer, accel = self.table[k]
-        d = Decision(steer, accel, k, {"q_max": round(float(q[k]), 4)})
+        info = {"q_max": round(float(q[k]), 4)}
+        if self.envelope is not None:
+            v_ref = self.envelope.limit(v)
+            accel = self.envelope.cap(accel, v.speed_mps, v_ref)
+            info["v_ref"] = round(v_ref, 3)
+        d = Decision(steer, accel, k, info)
         if v.t is not None:
             self._held = (v.t, d)
         return d
 
 
-def load_policy(kind: str, profile, model: str | Path | None = None):
+def load_policy(kind: str, profile, model: str | Path | None = None, envelope="model"):
     if kind == "pure-pursuit":
         return PurePursuitPolicy(profile)
     if kind == "onnx":
         if model is None:
             raise PolicyError("policy onnx needs a model file (--model PATH)")
-        return OnnxPolicy(model, profile)
+        return OnnxPolicy(model, profile, envelope)
     raise PolicyError(f"unknown policy {kind!r}: use pure-pursuit or onnx")
 
 

@@ -92,6 +92,29 @@ def test_encoders_have_their_documented_shape_and_see_the_track(name, shape):
         make_encoder("pixels", rc)
 
 
+def test_boundary_3_continues_a_side_through_orange_cones_and_2_stays_encodable():
+    """At a start/finish line lined with orange cones in place of blue and yellow ones, version 3
+    carries each boundary on through them (each on its own side); version 2 (the older models')
+    stops the boundary at the last blue/yellow cone. Unknown versions are refused, named."""
+    rc = load_profile("rc-1-10")
+    v3, v2 = make_encoder("boundary", rc), make_encoder("boundary/2", rc)
+    assert (v3.name, v2.name) == ("boundary/3", "boundary/2")
+    xs = np.arange(0, 12) * 0.5
+    left, right = np.column_stack([xs, np.full(12, 0.45)]), np.column_stack([xs, np.full(12, -0.45)])
+    colour = np.array([0] * 12 + [1] * 12)
+    colour[[3, 4, 5, 6]] = 2  # orange on the left, 1.5-3 m ahead
+    colour[[12 + 2, 12 + 3, 12 + 4, 12 + 5, 12 + 6]] = 2  # and on the right, 1-3 m ahead
+    xy = np.concatenate([left, right])
+    h = v3.horizon_m * v3.scale
+    for enc, reaches in ((v3, True), (v2, False)):
+        obs = enc.encode(np.zeros(3), xy, colour, np.full(24, 3), 1.0, 0.0, 0.0)
+        lb, rb = obs[:16].reshape(8, 2) * h, obs[16:32].reshape(8, 2) * h
+        assert np.all(lb[:, 1] > 0.3) and np.all(rb[:, 1] < -0.3), "each side stays on its side"
+        assert (lb[-1, 0] > 4.0) == reaches and (rb[-1, 0] > 4.0) == reaches, (enc.name, lb[-1], rb[-1])
+    with pytest.raises(ConeracerError, match="this build has boundary/2, boundary/3"):
+        make_encoder("boundary/9", rc)
+
+
 def test_the_lock_step_sensor_wait_counts_waiting_not_the_cores_own_work():
     """In lock-step the daemon takes zenoh inputs up to this period's IMU sample, waiting at most
     wait_s for them. Time the core spends on what it took (a camera frame that waits for SLAM's

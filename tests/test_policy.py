@@ -38,7 +38,7 @@ def test_a_fitting_model_loads_and_picks_from_the_action_table(tmp_path, rc):
 
 @pytest.mark.parametrize("over, needle", [
     ({"profile": "ads-dv"}, "trained for profile ads-dv, the car runs rc-1-10"),
-    ({"encoder": "boundary/9"}, "model expects encoder boundary/9, this car gives boundary/2"),
+    ({"encoder": "boundary/9"}, "model expects encoder boundary/9, this car gives boundary/2, boundary/3"),
     ({"encoder": "bitmap/1"}, "model input shape"),
     ({"encoder": None}, "metadata has no 'encoder'"),
     ({"action_table": '{"profile": "rc-1-10", "steer_rad": [0.0], "accel_mps2": [1.0]}'}, "action table of 1 actions"),
@@ -150,3 +150,36 @@ def test_centre_point_thinning_keeps_what_the_plain_greedy_loop_keeps():
             p[rng.integers(len(p))] = np.nan
         assert merge_near(p, 0.75) == plain(p, 0.75)
     assert merge_near(np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]]), 0.75) == [0, 2]
+
+
+def test_a_model_trained_under_the_speed_envelope_gets_it_on_the_car(tmp_path, rc):
+    """`speed_envelope` in the metadata: the runner caps the chosen acceleration by the planner's
+    speed on the mapped path; the steering stays the network's. A model without the key, or one
+    loaded with envelope=None, drives the table's value. Bad metadata is refused, named."""
+    import dataclasses
+    import json
+
+    from edge.envelope import EnvelopeSpec, SpeedEnvelope
+
+    table = ActionTable.for_profile(rc)
+    k = int(np.flatnonzero((table.accel_mps2 == table.accel_mps2.max()) & (table.steer_rad > 0))[0])
+    b = np.zeros(len(table), np.float32)
+    b[k] = 10.0  # full throttle, steering left
+    spec = EnvelopeSpec(0.35).to_json()
+    pol = OnnxPolicy(linear_q_model(tmp_path / "env.onnx", rc, b=b, meta_over={"speed_envelope": spec}), rc)
+    fast = dataclasses.replace(view(rc), speed_mps=0.75 * rc.max_speed_mps)  # over what a 6 m mapped straight allows
+    v_ref = SpeedEnvelope(rc).limit(fast)
+    assert 0.0 < v_ref < fast.speed_mps
+    d = pol.decide(fast)
+    assert d.action == k and d.steer_rad == table[k][0], "the steering is the network's"
+    assert d.accel_mps2 < 0.0 and d.info["v_ref"] == pytest.approx(v_ref, abs=1e-3), "above v_ref: braking"
+    slow = dataclasses.replace(view(rc), speed_mps=0.0)
+    assert pol.decide(slow).accel_mps2 == table[k][1], "well below v_ref: the table's value"
+    plain = OnnxPolicy(linear_q_model(tmp_path / "plain.onnx", rc, b=b), rc)
+    assert plain.envelope is None and plain.decide(fast).accel_mps2 == table[k][1]
+    assert OnnxPolicy(tmp_path / "env.onnx", rc, envelope=None).decide(fast).accel_mps2 == table[k][1]
+    assert OnnxPolicy(tmp_path / "plain.onnx", rc, envelope=EnvelopeSpec(0.35)).decide(fast).accel_mps2 < 0.0
+    for bad, needle in ((json.dumps({"id": "other/1", "aggressiveness": 0.3}), "map-pursuit/1 only"),
+                        ("{", "not valid"), (json.dumps({"id": "map-pursuit/1", "aggressiveness": 3}), "must be in")):
+        with pytest.raises(PolicyError, match=needle):
+            OnnxPolicy(linear_q_model(tmp_path / "bad.onnx", rc, b=b, meta_over={"speed_envelope": bad}), rc)

@@ -105,6 +105,32 @@ def test_reset_draws_a_new_training_track_and_seeds_replay():
     assert np.array_equal(oa, ob)
 
 
+def test_the_speed_envelope_caps_what_full_throttle_does_in_the_env():
+    """With the envelope the env carries out an action as the car's runner will: full throttle
+    held from a standing start reaches the planner's speed and no more; without it, the cap."""
+    from edge.errors import ConeracerError
+
+    def top_speed(envelope):
+        env = ConeRacerEnv({"tracks": "hard", "track_pool": 3, "speed_envelope": envelope, "random_start": False})
+        env.reset(seed=0)
+        full = int(np.flatnonzero((env.table.steer_rad == 0.0) & (env.table.accel_mps2 == env.table.accel_mps2.max()))[0])
+        v = []
+        for _ in range(40):  # 2 s
+            _, _, term, trunc, _ = env.step(full)
+            v.append(float(env.world.state.vx[0]))
+            if term or trunc:
+                break
+        return max(v), env
+
+    free, _ = top_speed(0.0)
+    capped, env = top_speed(0.35)
+    v_ref = env.envelope.limit(env._last_view)
+    assert capped < 0.8 * free, (capped, free)
+    assert capped <= v_ref + 0.5, (capped, v_ref)
+    with pytest.raises(ConeracerError, match="speed_envelope"):
+        ConeRacerEnv({"speed_envelope": 2.0})
+
+
 def test_progress_reward_pays_for_driving_and_punishes_leaving_the_track():
     env = ConeRacerEnv({"tracks": "circle", "random_start": False, "reward_scale": 1.0})
     env.reset(seed=0)
@@ -143,7 +169,8 @@ def test_nstep_returns_and_the_protected_demonstrations():
     ns = NStep(3, 0.5)
     assert ns.push("o0", 0, 1.0, "o1", False, False) == []
     assert ns.push("o1", 1, 2.0, "o2", False, False) == []
-    (o, a, ret, nxt, disc), = ns.push("o2", 2, 4.0, "o3", False, False)
+    (o, a, ret, nxt, disc, label), = ns.push("o2", 2, 4.0, "o3", False, False)
+    assert label == -1
     assert (o, a, nxt) == ("o0", 0, "o3") and ret == pytest.approx(1 + 0.5 * 2 + 0.25 * 4) and disc == 0.125
     tail = ns.push("o3", 3, 8.0, "o4", True, True)  # terminal: the rest flush with no bootstrap
     assert [t[0] for t in tail] == ["o1", "o2", "o3"] and all(t[4] == 0.0 for t in tail)
@@ -157,6 +184,31 @@ def test_nstep_returns_and_the_protected_demonstrations():
     assert list(buf.obs[:3, 0]) == [0, 1, 2], "demonstrations are never overwritten"
     idx, w = buf.sample(8, 0.5)
     assert (idx < 3).sum() == 4 and np.all(w == 1.0)
+
+
+def test_expert_labels_travel_with_their_state_and_pull_the_greedy_action():
+    """expert_weight: a transition the agent took is stored with the expert's action in its first
+    state, and the large-margin loss makes that action the greedy one where the returns do not
+    tell the actions apart; with expert_weight 0 the labels are ignored."""
+    from training.dqn import Learner
+
+    ns = NStep(2, 0.9)
+    ns.push("s0", 3, 1.0, "s1", False, False, label=11)
+    (o, a, _, _, _, label), = ns.push("s1", 4, 1.0, "s2", False, False, label=12)
+    assert (o, a, label) == ("s0", 3, 11)
+    rng = np.random.default_rng(0)
+    greedy = {}
+    for w in (0.0, 1.0):
+        cfg = DqnConfig.from_dict({"hidden": [16], "lr": 0.01, "expert_weight": w, "seed": 1})
+        buf = Replay(256, (4,), np.random.default_rng(0))
+        for _ in range(256):
+            buf.add(rng.normal(size=4).astype(np.float32), int(rng.integers(6)), 0.0, np.zeros(4, np.float32), 0.0, label=5)
+        learner = Learner(cfg, (4,), 6)
+        for _ in range(200):
+            learner.update(buf, 64, 0.0, 0.4)
+        greedy[w] = learner.act(buf.obs[:64])
+    assert np.all(greedy[1.0] == 5)
+    assert not np.all(greedy[0.0] == 5)
 
 
 def test_seed_report_config_reproduces_the_seeds_setup():
@@ -233,7 +285,8 @@ def exported(tmp_path_factory):
     from training.export import export
 
     d = tmp_path_factory.mktemp("exp")
-    tr = Trainer(DqnConfig.from_dict(SMALL), d / "run", progress=False)
+    cfg = {**SMALL, "env": {**SMALL["env"], "speed_envelope": 0.35}}  # trained under the car's speed envelope
+    tr = Trainer(DqnConfig.from_dict(cfg), d / "run", progress=False)
     tr.run()
     res = export(d / "run" / "checkpoint.pt", d / "model.onnx")
     return d, res
@@ -271,9 +324,12 @@ def test_export_parity_and_metadata(exported, rc):
     d, res = exported
     assert res["parity_observations"] == 1000 and res["max_abs_diff"] <= 1e-5
     meta = res["metadata"]
-    assert meta["encoder"] == "boundary/2" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
+    assert meta["encoder"] == "boundary/3" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
+    assert json.loads(meta["speed_envelope"]) == {"id": "map-pursuit/1", "aggressiveness": 0.35}
     pol = OnnxPolicy(d / "model.onnx", rc)
     assert pol.metadata["trained_steps"] == "300" and pol.metadata["action_table"] == pol.table.to_json()
+    assert pol.envelope is not None and pol.envelope.spec.aggressiveness == 0.35  # the car applies it too
+    assert OnnxPolicy(d / "model.onnx", rc, envelope=None).envelope is None
 
 
 def test_the_car_refuses_an_exported_model_with_another_encoder(exported, rc):
@@ -291,7 +347,7 @@ def test_the_car_refuses_an_exported_model_with_another_encoder(exported, rc):
         if p.key == "encoder":
             p.value = "boundary/1"  # the old ordering: same shape, different meaning
     onnx.save(m, str(d / "wrong2.onnx"))
-    with pytest.raises(PolicyError, match="expects encoder boundary/1, this car gives boundary/2"):
+    with pytest.raises(PolicyError, match="expects encoder boundary/1, this car gives boundary/2, boundary/3"):
         OnnxPolicy(d / "wrong2.onnx", rc)
 
 

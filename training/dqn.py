@@ -11,7 +11,15 @@ What it does, each part a config switch (training/configs/*.toml):
 - demonstrations (`demo_steps` > 0, DQfD, Hester et al. 2018): transitions of the car's own pure
   pursuit are kept in the buffer for good, the learner pre-trains on them (`pretrain_updates`) and
   adds a large-margin loss on them (`demo_margin`, `demo_weight`) to the TD loss. Off by default
-  in `seed-report`; it is what makes training take minutes instead of hours.
+  in `seed-report`; it is what makes training take minutes instead of hours;
+- expert labels on the agent's own transitions (`expert_weight` > 0, in the manner of DAgger, Ross
+  et al. 2011, inside DQfD's loss): every state the learner visits is stored with the action the
+  car's pure pursuit would take there, and the same large-margin loss pulls the greedy action
+  towards it, weighted `expert_weight`. Demonstrations alone show only the states an expert
+  visits; a learner that drifts off that line (late into a corner, a wall of cones ahead) meets
+  states no demonstration covers, and those are where the labels teach the recovery. The TD loss
+  still ranks the actions by return, so where the expert's rounded action does worse the
+  network may learn otherwise.
 
 Seeded and deterministic on CPU (torch deterministic algorithms, one generator for everything).
 """
@@ -64,6 +72,7 @@ class DqnConfig:
     pretrain_updates: int = 0
     demo_margin: float = 0.8
     demo_weight: float = 1.0
+    expert_weight: float = 0.0  # large-margin loss towards the expert's action on the agent's own transitions
     checkpoint_every_steps: int = 25_000
     torch_threads: int = 1
     env: dict = field(default_factory=dict)  # training.env.EnvConfig fields
@@ -153,6 +162,7 @@ class Replay:
         self.ret = np.zeros(self.cap, np.float32)
         self.disc = np.zeros(self.cap, np.float32)  # gamma^k, 0 when the episode ended inside the window
         self.demo = np.zeros(self.cap, bool)
+        self.label = np.full(self.cap, -1, np.int64)  # the expert's action in obs (-1: none)
         self.prio = np.zeros(self.cap, np.float64)
         self.rng, self.prioritized, self.alpha = rng, prioritized, alpha
         self.max_prio = 1.0
@@ -160,7 +170,7 @@ class Replay:
         self.pos = 0
         self.size = 0
 
-    def add(self, obs, action, ret, next_obs, disc, demo: bool = False) -> None:
+    def add(self, obs, action, ret, next_obs, disc, label: int = -1, demo: bool = False) -> None:
         if demo:
             if self.n_demo >= self.cap // 2:
                 return
@@ -173,6 +183,7 @@ class Replay:
             i = self.pos
             self.pos += 1
         self.obs[i], self.action[i], self.ret[i], self.next_obs[i], self.disc[i], self.demo[i] = obs, action, ret, next_obs, disc, demo
+        self.label[i] = label
         self.prio[i] = self.max_prio  # new transitions are replayed at least once soon
         self.size = max(self.size, i + 1)
 
@@ -207,13 +218,14 @@ class Replay:
     def state(self) -> dict:
         n = self.size
         return {"obs": self.obs[:n], "next_obs": self.next_obs[:n], "action": self.action[:n], "ret": self.ret[:n],
-                "disc": self.disc[:n], "demo": self.demo[:n], "prio": self.prio[:n],
+                "disc": self.disc[:n], "demo": self.demo[:n], "prio": self.prio[:n], "label": self.label[:n],
                 "meta": np.array([self.n_demo, self.pos, self.size])}
 
     def load_state(self, d) -> None:
         n = int(d["meta"][2])
         for k in ("obs", "next_obs", "action", "ret", "disc", "demo", "prio"):
             getattr(self, k)[:n] = d[k]
+        self.label[:n] = d["label"] if "label" in d else -1  # a buffer saved before labels existed
         self.n_demo, self.pos, self.size = (int(v) for v in d["meta"])
         self.max_prio = float(self.prio[:self.size].max()) if self.size else 1.0
 
@@ -225,15 +237,16 @@ class NStep:
         self.n, self.gamma = n, gamma
         self.q: list = []
 
-    def push(self, obs, action, reward, next_obs, terminated: bool, ended: bool):
-        """Returns the n-step transitions that are complete now (all pending ones when `ended`)."""
-        self.q.append((obs, action, reward))
+    def push(self, obs, action, reward, next_obs, terminated: bool, ended: bool, label: int = -1):
+        """Returns the n-step transitions (obs, action, return, bootstrap obs, discount, label) that
+        are complete now (all pending ones when `ended`); `label` travels with `obs`."""
+        self.q.append((obs, action, reward, label))
         out = []
         while self.q and (len(self.q) >= self.n or ended):
-            ret = sum(r * self.gamma**k for k, (_, _, r) in enumerate(self.q))
+            ret = sum(r * self.gamma**k for k, (_, _, r, _) in enumerate(self.q))
             disc = 0.0 if terminated else self.gamma ** len(self.q)
-            o, a, _ = self.q[0]
-            out.append((o, a, ret, next_obs, disc))
+            o, a, _, lab = self.q[0]
+            out.append((o, a, ret, next_obs, disc, lab))
             self.q.pop(0)
             if not ended:
                 break
@@ -275,6 +288,7 @@ class Learner:
         ret = torch.as_tensor(buf.ret[idx], device=dev)
         disc = torch.as_tensor(buf.disc[idx], device=dev)
         demo = torch.as_tensor(buf.demo[idx], device=dev)
+        label = torch.as_tensor(buf.label[idx], device=dev)
         weights = torch.as_tensor(w, device=dev)
         q_all = self.q(obs)
         q = q_all.gather(1, act[:, None]).squeeze(1)
@@ -295,6 +309,14 @@ class Learner:
             m.scatter_(1, act[demo][:, None], 0.0)
             margin_loss = ((qd + m).max(dim=1).values - q[demo]).mean()
             loss = loss + c.demo_weight * margin_loss
+        lab = (label >= 0) & ~demo
+        if c.expert_weight > 0 and lab.any():
+            ql = q_all[lab]
+            m = torch.full_like(ql, c.demo_margin)
+            m.scatter_(1, label[lab][:, None], 0.0)
+            expert_loss = ((ql + m).max(dim=1).values - ql.gather(1, label[lab][:, None]).squeeze(1)).mean()
+            loss = loss + c.expert_weight * expert_loss
+            margin_loss = margin_loss + expert_loss.detach()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if c.grad_clip > 0:

@@ -32,6 +32,7 @@ import numpy as np
 from edge.actions import ActionTable
 from edge.detections import COLOUR_CODE
 from edge.encoder import make_encoder
+from edge.envelope import EnvelopeSpec, SpeedEnvelope
 from edge.errors import ConeracerError
 from edge.policy import PolicyView, PurePursuitPolicy
 from edge.polyline import to_car_frame
@@ -69,6 +70,9 @@ class EnvConfig:
     stall_s: float = 4.0
     start_speed_frac: float = 0.0  # start rolling at up to this fraction of the speed cap
     random_start: bool = True  # start anywhere on the lap (not only the start line)
+    # the car's speed envelope (edge/envelope.py), applied to every action as the car will: the
+    # lateral budget's share of mu g (0.35: the car's pure pursuit), 0 for none
+    speed_envelope: float = 0.0
     # SLAM-like map errors (all off by default; full-scale metres): a pose error that drifts
     # (an Ornstein-Uhlenbeck process with this stationary std and time constant; each cone enters
     # the map through the pose of its first sighting, so the map is consistent with the pose
@@ -130,6 +134,9 @@ class ConeRacerEnv(gym.Env):
         self.speed_cap = 0.8 * self.profile.max_speed_mps  # the supervisor's cap
         self.world: World | None = None
         self.expert = PurePursuitPolicy(self.profile)
+        if not (0.0 <= cfg.speed_envelope <= 1.0):
+            raise ConeracerError(f"env speed_envelope {cfg.speed_envelope!r}: use 0 (none) or a share of mu g in (0, 1]")
+        self.envelope = SpeedEnvelope(self.profile, EnvelopeSpec(cfg.speed_envelope)) if cfg.speed_envelope > 0 else None
         # the drifting pose error: stationary std, per-step decay and innovation std (None: no drift)
         self._drift_a = float(np.exp(-self.period / cfg.drift_tau_s))
         self._drift_std = self._drift_sd = None
@@ -189,6 +196,8 @@ class ConeRacerEnv(gym.Env):
         self.last_seen = np.full(len(self.cones), -1e9)
         self.seen = np.zeros(len(self.cones), np.int32)
         self.expert.reset()
+        if self.envelope is not None:
+            self.envelope.reset()
         self.steer_cmd = 0.0
         self.t = 0.0
         self.n_checkpoints = self.world.race.claimed.shape[1]
@@ -279,6 +288,8 @@ class ConeRacerEnv(gym.Env):
         p0 = float(r.progress[0])
         reward = 0.0
         speed = float(w.state.vx[0])
+        if self.envelope is not None:  # as the car's runner does: on the view the action was chosen from
+            accel = self.envelope.cap(accel, speed, self.envelope.limit(self._last_view))
         torque, brake = w.vehicle.accel_to_command(np.array([accel]), np.array([speed]))
         if speed > self.speed_cap:
             torque = torque * 0.0

@@ -67,12 +67,12 @@ def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str], list[str
 
 
 def _drive(job) -> dict:
-    track, profile_name, kind, model, laps, seed = job
+    track, profile_name, kind, model, laps, seed, envelope = job
     from edge.policy import load_policy
     from hil.edge_loop import run_edge_direct
 
     profile = load_profile(profile_name)
-    policy = load_policy(kind, profile, model)
+    policy = load_policy(kind, profile, model, envelope)
     t0 = time.perf_counter()
     r = run_edge_direct(track, profile, policy, laps=laps, seed=seed).result
     return {"track": track.name, "policy": kind, "laps_completed": r["laps_completed"], "lap_times_s": r["lap_times_s"],
@@ -89,16 +89,29 @@ def summarise(rows: list[dict], laps: int) -> dict:
             "failed": [f"{r['track']}: {r['dnf_reason'] or r['edge_fault'] or r['final_state']}" for r in rows if r not in done]}
 
 
+def parse_envelope(text: str):
+    """`model` (the model's own), `off`, or an aggressiveness (a number in (0, 1])."""
+    from edge.envelope import EnvelopeSpec
+
+    if text in ("model", "off"):
+        return None if text == "off" else "model"
+    try:
+        a = float(text)
+    except ValueError:
+        raise ConeracerError(f"--envelope {text!r}: use model, off or an aggressiveness such as 0.35") from None
+    return EnvelopeSpec.from_json(EnvelopeSpec(a).to_json())  # validated
+
+
 def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, seed: int = 0, jobs: int = 1,
-             baseline: bool = True, progress=None) -> dict:
+             baseline: bool = True, progress=None, envelope="model") -> dict:
     from edge.policy import OnnxPolicy
 
     profile = load_profile(profile_name)
-    pol = OnnxPolicy(model, profile)  # refuses a model that does not fit the car before any drive
+    pol = OnnxPolicy(model, profile, envelope)  # refuses a model that does not fit the car before any drive
     tracks, groups, skipped = resolve_tracks(specs, profile)
-    todo = [(t, profile_name, "onnx", model, laps, seed) for t in tracks]
+    todo = [(t, profile_name, "onnx", model, laps, seed, envelope) for t in tracks]
     if baseline:
-        todo += [(t, profile_name, "pure-pursuit", None, laps, seed) for t in tracks]
+        todo += [(t, profile_name, "pure-pursuit", None, laps, seed, None) for t in tracks]
     group_of = groups + (groups if baseline else [])
     t0 = time.perf_counter()
     if jobs > 1:
@@ -118,6 +131,7 @@ def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, 
         r["group"] = g  # the --tracks spec the track came from
     mine = [r for r in rows if r["policy"] == "onnx"]
     res = {"model": str(model), "model_sha256": pol.model_sha256, "encoder": pol.encoder.name, "profile": profile_name,
+           "speed_envelope": pol.envelope.spec.to_json() if pol.envelope else None,
            "laps": laps, "seed": seed, **summarise(mine, laps), "skipped": skipped,
            "wall_s": round(time.perf_counter() - t0, 1)}
     if baseline:
@@ -147,6 +161,9 @@ def register_eval(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="the simulation's noise seed")
     p.add_argument("--jobs", type=int, default=max(1, min(os.cpu_count() or 1, 4)), help="parallel drives")
     p.add_argument("--no-baseline", action="store_true", help="skip the pure-pursuit drives")
+    p.add_argument("--envelope", default="model", type=parse_envelope,
+                   help="speed envelope: model (the one the model was trained with, default), off, or an "
+                        "aggressiveness such as 0.35 (an A/B under an envelope it was not trained with)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--out", default=None, help="also write the JSON to this file")
     p.set_defaults(func=cmd_eval)
@@ -157,7 +174,7 @@ def cmd_eval(args) -> int:
         print(f"  {r['policy']:>12} {r['track']:<28} laps {r['laps_completed']} {r['lap_times_s']} off {r['off_track']} "
               f"cones {r['cones_hit']} {r['dnf_reason'] or ''}", file=sys.stderr, flush=True)
     res = evaluate(args.model, args.tracks, args.profile, laps=args.laps, seed=args.seed, jobs=args.jobs,
-                   baseline=not args.no_baseline, progress=tick)
+                   baseline=not args.no_baseline, progress=tick, envelope=args.envelope)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(res, indent=1) + "\n")

@@ -4,7 +4,8 @@ The graph has one float input `obs` [batch, *encoder shape] and one output `q` [
 Metadata (what the car checks before it drives, edge/policy.py): `encoder` (id/version),
 `action_table` (JSON), `profile`; and for the record `config_digest`, `config_name`,
 `decision_period_s`, `trained_steps`, `commit` (git HEAD of the tree that exported it), and
-`init_from` (JSON) for a run started from another run's network.
+`init_from` (JSON) for a run started from another run's network; `speed_envelope` (JSON, edge/envelope.py)
+for a run trained under the car's speed envelope, which the car then applies too.
 
 Parity: the exported model and the torch network are run on 1000 observations the training
 environment produces (its own encoder on generated tracks, under random actions); the largest
@@ -82,6 +83,7 @@ def export(checkpoint: str | Path, out: str | Path, *, parity_n: int = 1000) -> 
              "config_digest": meta["config_digest"], "config_name": meta.get("config_name", ""),
              "decision_period_s": str(meta["decision_period_s"]), "trained_steps": str(ck["step"]),
              **({"init_from": json.dumps(meta["init_from"])} if meta.get("init_from") else {}),
+             **({"speed_envelope": meta["speed_envelope"]} if meta.get("speed_envelope") else {}),
              "commit": _commit(), "producer": "coneracer export"}
     del model.metadata_props[:]
     for k, v in props.items():

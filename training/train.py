@@ -73,6 +73,8 @@ class Trainer:
         e = self.envs[0]
         m = {"encoder": e.encoder.name, "profile": e.profile.name, "action_table": e.table.to_json(),
              "config_digest": self.cfg.digest(), "decision_period_s": e.period, "config_name": self.cfg.name}
+        if e.envelope is not None:
+            m["speed_envelope"] = e.envelope.spec.to_json()
         if self.init is not None:
             m["init_from"] = self.init
         return m
@@ -212,10 +214,11 @@ class Trainer:
                 greedy = self.learner.act(np.stack(obs))
                 for i, env in enumerate(self.envs):
                     a = int(self.rng.integers(self.n_actions)) if self.rng.random() < eps else int(greedy[i])
+                    label = env.expert_action() if c.expert_weight > 0 else -1  # in the state the action was chosen in
                     nobs, r, term, trunc, info = env.step(a)
                     ret[i] += r
                     length[i] += 1
-                    for tr in self.nsteps[i].push(obs[i], a, r, nobs, term, term or trunc):
+                    for tr in self.nsteps[i].push(obs[i], a, r, nobs, term, term or trunc, label):
                         self.buf.add(*tr)
                     if term or trunc:
                         self._episode_done(i, info, ret[i], length[i], ep_w)

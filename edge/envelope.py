@@ -1,0 +1,77 @@
+"""The speed envelope: the most throttle a learned policy gets, from the mapped path ahead.
+
+A Q-network picks steering and acceleration from its table. The envelope leaves the steering alone
+and caps the acceleration so that the car does not go faster than the car's own planner would on
+the same map: the speed `v_ref` that pure pursuit on the SLAM map (edge/map_pursuit.py) asks for,
+the least of the curvature limit of the centreline ahead (lateral budget `aggressiveness` x mu g),
+the braking distance to each corner, the stop before the end of what is mapped, and the cap.
+The cap on the acceleration is `speed_gain * (v_ref - speed)`, no lower than the braking limit:
+below `v_ref` it only softens the approach to it, above it the car brakes.
+
+The network is trained with the same envelope in its environment (training/env.py,
+`env.speed_envelope`): it learns Q-values of actions as they are carried out. The exported model
+names it in its metadata (`speed_envelope`: JSON `{"id": "map-pursuit/1", "aggressiveness": a}`)
+and the car's runner (edge/policy.py) applies exactly that one; a model without the key drives
+without an envelope, as it was trained.
+
+Why it exists (measured, README "Training"): the boundary/2 model without it left the track in the
+tight generator's hairpins, arriving too fast (1 of 10 laps); with the envelope at run time only,
+the same network lapped 9 of 10 and 20 of 20 hard tracks (15 without).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+from edge.errors import ConeracerError
+from edge.map_pursuit import MapPursuit, MapPursuitParams
+
+ENVELOPE_ID = "map-pursuit/1"
+
+
+@dataclass(frozen=True)
+class EnvelopeSpec:
+    aggressiveness: float = 0.35  # the lateral budget as a share of mu g (the car's pure pursuit: 0.35)
+    id: str = ENVELOPE_ID
+
+    def to_json(self) -> str:
+        return json.dumps({"id": self.id, "aggressiveness": self.aggressiveness}, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "EnvelopeSpec":
+        try:
+            d = json.loads(text)
+            spec = cls(aggressiveness=float(d["aggressiveness"]), id=str(d["id"]))
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConeracerError(f"speed_envelope {text[:80]!r} is not valid ({e}); expected "
+                                 f'{{"id": "{ENVELOPE_ID}", "aggressiveness": 0.35}}') from None
+        if spec.id != ENVELOPE_ID:
+            raise ConeracerError(f"speed_envelope {spec.id!r}: this build has {ENVELOPE_ID} only")
+        if not (0.0 < spec.aggressiveness <= 1.0):
+            raise ConeracerError(f"speed_envelope aggressiveness {spec.aggressiveness}: must be in (0, 1]")
+        return spec
+
+
+class SpeedEnvelope:
+    """`limit(view)` -> v_ref (m/s); `cap(accel, speed, v_ref)` -> the acceleration carried out."""
+
+    def __init__(self, profile, spec: EnvelopeSpec = EnvelopeSpec()):
+        self.spec = spec
+        self.planner = MapPursuit(MapPursuitParams.for_profile(profile, spec.aggressiveness))
+        pp = self.planner.p.pursuit
+        self.gain = pp.speed_gain
+        self.a_min = -1.5 * pp.a_brake_mps2
+
+    def reset(self) -> None:
+        self.planner = MapPursuit(self.planner.p)
+
+    def limit(self, view) -> float:
+        _, _, info = self.planner.command(view.pose, view.speed_mps, view.map_xy, view.map_colour,
+                                          view.map_seen, view.map_version)
+        return float(info["v_ref"])
+
+    def cap(self, accel: float, speed: float, v_ref: float) -> float:
+        top = max(self.gain * (v_ref - speed), self.a_min)
+        return accel if accel <= top or not math.isfinite(top) else top
