@@ -278,6 +278,13 @@ def test_training_is_deterministic_and_resumes(tmp_path):
 
     with pytest.raises(ConeracerError, match="another config"):
         Trainer(other, tmp_path / "a", progress=False).resume()
+    # a checkpoint written before a config key existed resumes under that key's default
+    ck = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    del ck["config"]["expert_weight"]
+    torch.save(ck, tmp_path / "a" / "checkpoint.pt")
+    Trainer(more, tmp_path / "a", progress=False).resume()
+    with pytest.raises(ConeracerError, match="another config"):
+        Trainer(DqnConfig.from_dict({**SMALL, "expert_weight": 0.5}), tmp_path / "a", progress=False).resume()
 
 
 @pytest.fixture(scope="module")

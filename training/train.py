@@ -121,7 +121,8 @@ class Trainer:
             raise ConeracerError(f"--resume: {p} does not exist (train into {self.out} first)")
         ck = torch.load(p, map_location=self.device, weights_only=False)
         same = lambda d: {k: v for k, v in d.items() if k != "total_steps"}  # noqa: E731 (more steps is fine)
-        if same(ck["config"]) != same(self.cfg.as_dict()):
+        # a run saved before a config key existed has that key's default (the behaviour it trained with)
+        if same(DqnConfig.from_dict(ck["config"], where=str(p)).as_dict()) != same(self.cfg.as_dict()):
             raise ConeracerError(f"--resume: {p} was trained with another config (digest {ck['meta']['config_digest']}, "
                                  f"this one {self.cfg.digest()})")
         self.learner.load_state(ck["learner"])
