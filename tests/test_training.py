@@ -394,6 +394,9 @@ def test_cli_errors_are_one_line(tmp_path):
     out = subprocess.run([sys.executable, "-m", "training", "train", "--config", "circle", "--out", str(tmp_path / "r"),
                           "--resume", "--init", str(tmp_path / "other")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "use one" in out.stderr and "Traceback" not in out.stderr
+    out = subprocess.run([sys.executable, "-m", "training", "eval", "--model", str(tmp_path / "m.onnx"), "--envelope", "fast"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "use model, off or an aggressiveness" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_the_shipped_model_fits_the_car_and_says_how_it_was_made(rc):

@@ -91,15 +91,17 @@ def summarise(rows: list[dict], laps: int) -> dict:
 
 def parse_envelope(text: str):
     """`model` (the model's own), `off`, or an aggressiveness (a number in (0, 1])."""
+    import argparse
+
     from edge.envelope import EnvelopeSpec
 
     if text in ("model", "off"):
         return None if text == "off" else "model"
     try:
-        a = float(text)
-    except ValueError:
-        raise ConeracerError(f"--envelope {text!r}: use model, off or an aggressiveness such as 0.35") from None
-    return EnvelopeSpec.from_json(EnvelopeSpec(a).to_json())  # validated
+        return EnvelopeSpec.from_json(EnvelopeSpec(float(text)).to_json())  # validated
+    except (ValueError, ConeracerError) as e:
+        msg = str(e) if isinstance(e, ConeracerError) else "not a number"
+        raise argparse.ArgumentTypeError(f"{text!r}: use model, off or an aggressiveness in (0, 1] such as 0.35 ({msg})") from None
 
 
 def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, seed: int = 0, jobs: int = 1,
