@@ -4,6 +4,8 @@ Three figures on one core, each the median of `--repeats` timed blocks after a w
 - env steps/s: the training env (training/env.py) under random actions, resets included;
 - env+learner steps/s: the full training loop (training/train.py) with the `default` config's
   network and update rate, demonstrations off, past `learning_starts`;
+- env steps/s under the speed envelope (the `default` config's: each step also runs the car's
+  planner on the map), beside the same env without it;
 - the baseline: the same environment stepping the HIL world the way the closed-loop simulator
   does (one world step per 10 ms with wheel sensors), to show what the one-call vehicle step buys.
 
@@ -22,11 +24,11 @@ import time
 import numpy as np
 
 
-def env_rate(steps: int, world_steps: bool = False) -> float:
+def env_rate(steps: int, world_steps: bool = False, envelope: float = 0.0) -> float:
     from hil.vehicle import Command
     from training.env import ConeRacerEnv
 
-    env = ConeRacerEnv({"tracks": "hard", "track_pool": 20})
+    env = ConeRacerEnv({"tracks": "hard", "track_pool": 20, "speed_envelope": envelope})
     rng = np.random.default_rng(0)
     env.reset(seed=0)
     if world_steps:  # the baseline: one World.step per 10 ms, as the HIL's closed loop runs
@@ -80,15 +82,18 @@ def main() -> None:
     torch.set_num_threads(1)
     env_rate(200)  # warm-up (numba compiles, track pool)
     env = statistics.median(env_rate(args.steps) for _ in range(args.repeats))
+    env_env = statistics.median(env_rate(args.steps, envelope=0.35) for _ in range(args.repeats))
     base = statistics.median(env_rate(args.steps // 4, world_steps=True) for _ in range(args.repeats))
     both = statistics.median(learner_rate(args.steps) for _ in range(args.repeats))
-    res = {"env_steps_per_s": round(env, 1), "env_learner_steps_per_s": round(both, 1),
+    res = {"env_steps_per_s": round(env, 1), "env_envelope_steps_per_s": round(env_env, 1),
+           "env_learner_steps_per_s": round(both, 1),
            "baseline_world_steps_env_steps_per_s": round(base, 1), "env_speedup_vs_baseline": round(env / base, 2),
            "decision_period_s": 0.05}
     if args.json:
         print(json.dumps(res))
         return
     print(f"env alone:          {env:8.0f} steps/s  (one step = one 50 ms decision)")
+    print(f"env + envelope:     {env_env:8.0f} steps/s  (the speed envelope at 0.35: {env / env_env:.2f}x the cost)")
     print(f"env + learner:      {both:8.0f} steps/s  (default config: update every 2 steps, batch 128)")
     print(f"baseline env:       {base:8.0f} steps/s  (World.step every 10 ms)  -> env is {env / base:.1f}x")
 
