@@ -16,8 +16,8 @@ steering angle, and the profile (for scale and limits).
 - `boundary/3` (the default): as version 2, but orange cones may continue either side's chain.
   Real layouts line the start/finish line with orange cones in place of blue and yellow ones
   (QUT's have a 3.3 m gap on the right there), and version 2 ended both boundaries a metre ahead
-  of a car coming round to the line: the shipped boundary/2 model left the track there on 4 of
-  15 real layouts. The chain still starts from a cone of the side's own colour, and its turning
+  of a car coming round to the line (followed on QUT's B-shape layout, where the boundary/2 model
+  left the track there at the end of its lap). The chain still starts from a cone of the side's own colour, and its turning
   limit keeps it from stepping across the track to the other side's orange cones.
 - `bitmap/1` (the seed's input, at a size a small network can use): an egocentric raster, the car
   at the bottom centre facing up, 0.5 m cells at full scale; blue cones 1, yellow 2, car 3.

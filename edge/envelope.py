@@ -14,9 +14,9 @@ names it in its metadata (`speed_envelope`: JSON `{"id": "map-pursuit/1", "aggre
 and the car's runner (edge/policy.py) applies exactly that one; a model without the key drives
 without an envelope, as it was trained.
 
-Why it exists (measured, README "Training"): the boundary/2 model without it left the track in the
-tight generator's hairpins, arriving too fast (1 of 10 laps); with the envelope at run time only,
-the same network lapped 9 of 10 and 20 of 20 hard tracks (15 without).
+Why it exists (measured, README "Training"): the boundary/2 model, trained without it, arrived at the
+tight generator's hairpins too fast and left the track (0 of 10 tight tracks, 16 of 20 hard); with
+the envelope at run time only, the same network lapped 7 of 10 and 19 of 20.
 """
 
 from __future__ import annotations
@@ -36,6 +36,12 @@ class EnvelopeSpec:
     aggressiveness: float = 0.35  # the lateral budget as a share of mu g (the car's pure pursuit: 0.35)
     id: str = ENVELOPE_ID
 
+    def __post_init__(self):  # every way in (metadata, env config, --envelope) is checked here
+        if self.id != ENVELOPE_ID:
+            raise ConeracerError(f"speed_envelope {self.id!r}: this build has {ENVELOPE_ID} only")
+        if not (0.0 < self.aggressiveness <= 1.0):
+            raise ConeracerError(f"speed_envelope aggressiveness {self.aggressiveness}: must be in (0, 1]")
+
     def to_json(self) -> str:
         return json.dumps({"id": self.id, "aggressiveness": self.aggressiveness}, sort_keys=True)
 
@@ -43,15 +49,11 @@ class EnvelopeSpec:
     def from_json(cls, text: str) -> "EnvelopeSpec":
         try:
             d = json.loads(text)
-            spec = cls(aggressiveness=float(d["aggressiveness"]), id=str(d["id"]))
+            a, ident = float(d["aggressiveness"]), str(d["id"])
         except (ValueError, KeyError, TypeError) as e:
             raise ConeracerError(f"speed_envelope {text[:80]!r} is not valid ({e}); expected "
                                  f'{{"id": "{ENVELOPE_ID}", "aggressiveness": 0.35}}') from None
-        if spec.id != ENVELOPE_ID:
-            raise ConeracerError(f"speed_envelope {spec.id!r}: this build has {ENVELOPE_ID} only")
-        if not (0.0 < spec.aggressiveness <= 1.0):
-            raise ConeracerError(f"speed_envelope aggressiveness {spec.aggressiveness}: must be in (0, 1]")
-        return spec
+        return cls(aggressiveness=a, id=ident)
 
 
 class SpeedEnvelope:

@@ -134,9 +134,7 @@ class ConeRacerEnv(gym.Env):
         self.speed_cap = 0.8 * self.profile.max_speed_mps  # the supervisor's cap
         self.world: World | None = None
         self.expert = PurePursuitPolicy(self.profile)
-        if not (0.0 <= cfg.speed_envelope <= 1.0):
-            raise ConeracerError(f"env speed_envelope {cfg.speed_envelope!r}: use 0 (none) or a share of mu g in (0, 1]")
-        self.envelope = SpeedEnvelope(self.profile, EnvelopeSpec(cfg.speed_envelope)) if cfg.speed_envelope > 0 else None
+        self.envelope = SpeedEnvelope(self.profile, EnvelopeSpec(cfg.speed_envelope)) if cfg.speed_envelope != 0 else None
         # the drifting pose error: stationary std, per-step decay and innovation std (None: no drift)
         self._drift_a = float(np.exp(-self.period / cfg.drift_tau_s))
         self._drift_std = self._drift_sd = None

@@ -98,7 +98,7 @@ def parse_envelope(text: str):
     if text in ("model", "off"):
         return None if text == "off" else "model"
     try:
-        return EnvelopeSpec.from_json(EnvelopeSpec(float(text)).to_json())  # validated
+        return EnvelopeSpec(float(text))
     except (ValueError, ConeracerError) as e:
         msg = str(e) if isinstance(e, ConeracerError) else "not a number"
         raise argparse.ArgumentTypeError(f"{text!r}: use model, off or an aggressiveness in (0, 1] such as 0.35 ({msg})") from None
