@@ -384,6 +384,64 @@ def test_eval_cli_prints_the_documented_json(exported, tmp_path):
         assert sorted(r["policy"] for r in res["per_track"] if r["group"] == spec) == ["onnx", "pure-pursuit"]
 
 
+def test_select_ranks_completion_then_off_track_then_lap_time():
+    from training.select import rank_key
+
+    rows = [{"step": 1, "completed": 3, "off_track": 0, "mean_lap_time_s": 20.0},
+            {"step": 2, "completed": 4, "off_track": 2, "mean_lap_time_s": 25.0},
+            {"step": 3, "completed": 4, "off_track": 1, "mean_lap_time_s": 26.0},
+            {"step": 4, "completed": 4, "off_track": 1, "mean_lap_time_s": 24.0},
+            {"step": 5, "completed": 0, "off_track": 0, "mean_lap_time_s": None}]
+    assert [r["step"] for r in sorted(rows, key=rank_key)] == [4, 3, 2, 1, 5]
+
+
+def test_generated_track_specs_take_a_seed_range_below_trainings(rc):
+    from edge.errors import ConeracerError
+    from training.evaluate import TRAIN_SEED_BASE, resolve_tracks
+    from training.select import DEFAULT_TRACKS, VALIDATION_SEED_BASE
+
+    tracks, groups, _ = resolve_tracks(["generated:tight:2@50000", "generated:tight:1"], rc)
+    assert [t.name for t in tracks] == ["tight-50000@0.3", "tight-50001@0.3", "tight-0@0.3"]
+    assert groups == ["generated:tight:2@50000"] * 2 + ["generated:tight:1"]
+    with pytest.raises(ConeracerError, match="training's"):
+        resolve_tracks([f"generated:hard:2@{TRAIN_SEED_BASE - 1}"], rc)
+    for bad in ("generated:hard:2@", "generated:hard:x", "generated:hard"):
+        with pytest.raises(ConeracerError, match="generated:KIND:N@FIRST"):
+            resolve_tracks([bad], rc)
+    # validation seeds: clear of eval's 0..N-1 for any N an eval asks, and of training's
+    assert 1000 < VALIDATION_SEED_BASE and all(f"@{VALIDATION_SEED_BASE}" in t for t in DEFAULT_TRACKS)
+
+
+@pytest.mark.slow
+def test_training_keeps_snapshots_and_select_exports_the_best_one(tmp_path, rc):
+    """Every checkpoint leaves the policy in snapshots/; `coneracer select` drives each on the
+    validation tracks and exports the chosen one (not simply the last)."""
+    from hil.trackio import write_eufs_csv
+    from training.select import rank_key, snapshots
+
+    cfg = DqnConfig.from_dict({**SMALL, "checkpoint_every_steps": 100})
+    Trainer(cfg, tmp_path / "run", progress=False).run()
+    steps = [s for s, _ in snapshots(tmp_path / "run")]
+    assert steps == [100, 200, 300]
+    assert [s for s, _ in snapshots(tmp_path / "run", every=2)] == [100, 300], "counted back from the last"
+    assert [s for s, _ in snapshots(tmp_path / "run", from_step=200)] == [200, 300]
+    snap = torch.load(tmp_path / "run" / "snapshots" / "step-000000200.pt", weights_only=False)
+    assert set(snap) >= {"learner", "meta", "config", "step"} and "opt" not in snap["learner"], "the policy alone"
+    track = tmp_path / "circle.csv"
+    write_eufs_csv(circle_track(), track)
+    out = subprocess.run([sys.executable, "-m", "training", "select", str(tmp_path / "run"), "--out", str(tmp_path / "best.onnx"),
+                          "--tracks", str(track), "--jobs", "1", "--json"], capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout)
+    assert [r["step"] for r in res["snapshots"]] == steps and all(r["tracks"] == 1 for r in res["snapshots"])
+    assert res["chosen"] == min(res["snapshots"], key=rank_key)["step"]
+    assert OnnxPolicy(tmp_path / "best.onnx", rc).metadata["trained_steps"] == str(res["chosen"])
+    assert json.loads((tmp_path / "run" / "select.json").read_text())["chosen"] == res["chosen"]
+    bad = subprocess.run([sys.executable, "-m", "training", "select", str(tmp_path), "--out", str(tmp_path / "x.onnx")],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no snapshots/" in bad.stderr and "Traceback" not in bad.stderr
+
+
 def test_cli_errors_are_one_line(tmp_path):
     out = subprocess.run([sys.executable, "-m", "training", "export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "m.onnx")],
                          capture_output=True, text=True, timeout=120)

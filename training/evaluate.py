@@ -7,7 +7,8 @@ here imports torch: a team can evaluate a model on the car's own install plus th
 
 Tracks: files or folders of them (EUFS .csv, fssim .yaml; open layouts are skipped and listed),
 or `generated:KIND:N`, the generator's seeds 0..N-1, which training never draws (training seeds
-start at training.env.TRAIN_SEED_BASE). Every track is scaled to the profile.
+start at training.env.TRAIN_SEED_BASE); `generated:KIND:N@FIRST` takes seeds FIRST..FIRST+N-1
+(`coneracer select` validates on seeds from training.select.VALIDATION_SEED_BASE). Every track is scaled to the profile.
 """
 
 from __future__ import annotations
@@ -38,12 +39,14 @@ def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str], list[str
     for spec in specs:
         if spec.startswith("generated:"):
             parts = spec.split(":")
-            if len(parts) != 3 or not parts[2].isdigit():
-                raise ConeracerError(f"track spec {spec!r}: use generated:KIND:N, e.g. generated:hard:50")
-            kind, n = parts[1], int(parts[2])
-            if n >= TRAIN_SEED_BASE:
-                raise ConeracerError(f"{spec}: seeds from {TRAIN_SEED_BASE} up are training's; ask for fewer")
-            for s in range(n):
+            count, at, first = parts[-1].partition("@") if len(parts) == 3 else ("", "", "")
+            if not count.isdigit() or (at and not first.isdigit()):
+                raise ConeracerError(f"track spec {spec!r}: use generated:KIND:N (seeds 0..N-1) or generated:KIND:N@FIRST "
+                                     "(seeds FIRST..FIRST+N-1), e.g. generated:hard:50")
+            kind, n, first = parts[1], int(count), int(first or 0)
+            if first + n > TRAIN_SEED_BASE:
+                raise ConeracerError(f"{spec}: seeds from {TRAIN_SEED_BASE} up are training's; ask for fewer or start lower")
+            for s in range(first, first + n):
                 out.append(generate(kind, s).scaled(profile.track.scale))
                 groups.append(spec)
             continue

@@ -7,7 +7,9 @@ A run directory (`--out runs/NAME`) holds:
 - `metrics.csv`: every `log_every` steps (loss, mean Q, epsilon, steps/s, recent returns);
 - `checkpoint.pt` and `replay.npz`: the learner (networks, optimiser, counters, generator states)
   and the buffer, written every `checkpoint_every_steps`, at the end and on Ctrl-C; `--resume`
-  continues from them (the environments start fresh episodes).
+  continues from them (the environments start fresh episodes);
+- `snapshots/step-NNNNNNNNN.pt`: the policy network alone at each checkpoint (about 150 KB each),
+  which `coneracer export` takes like a checkpoint and `coneracer select` ranks on validation tracks.
 """
 
 from __future__ import annotations
@@ -111,6 +113,14 @@ class Trainer:
         tmp = self.out / "checkpoint.pt.tmp"
         torch.save(ck, tmp)
         tmp.replace(self.out / "checkpoint.pt")
+        # the policy alone at this step (the network and what export needs), kept: `coneracer select`
+        # picks the best of them on validation tracks
+        snap_dir = self.out / "snapshots"
+        snap_dir.mkdir(exist_ok=True)
+        snap = {"learner": {"spec": ck["learner"]["spec"], "q": ck["learner"]["q"]}, "step": self.step,
+                "episodes": self.episodes, "config": ck["config"], "meta": ck["meta"], "snapshot": True}
+        torch.save(snap, snap_dir / "tmp.pt")
+        (snap_dir / "tmp.pt").replace(snap_dir / f"step-{self.step:09d}.pt")
         np.savez(self.out / "replay.tmp.npz", **self.buf.state())
         (self.out / "replay.tmp.npz").replace(self.out / "replay.npz")
         return self.out / "checkpoint.pt"

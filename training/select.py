@@ -1,0 +1,124 @@
+"""`coneracer select`: pick the run's best policy snapshot on validation tracks, and export it.
+
+DQN's greedy policy changes a lot from one checkpoint to the next (the shipped config's run lapped
+9 of 10 tight tracks at 500,000 steps and 6 of 10 after 300,000 more), so the last network of a run
+is a draw, not its best. Training keeps the policy at every checkpoint (`snapshots/` in the run
+folder); this command exports each to ONNX (with export's parity check), drives it through the
+car's own runner with SLAM in the loop (as `coneracer eval` does) on validation tracks, and keeps
+the one that completes most, ties broken by fewer off-track excursions and then by the shorter mean lap.
+
+Validation tracks are generated ones from their own seed range (`generated:KIND:N@FIRST`, seeds
+FIRST..FIRST+N-1; by default from VALIDATION_SEED_BASE): training never draws them and `coneracer
+eval`'s `generated:KIND:N` (seeds 0..N-1) never reaches them, so the figures reported for the
+chosen model are on tracks the selection did not see. Real layouts are deliberately not a default
+here: they are what the model is judged on.
+
+Writes `select.json` in the run folder (every snapshot's figures and the choice) and the chosen
+model to `--out`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import sys
+import tempfile
+from pathlib import Path
+
+from edge.errors import ConeracerError
+
+VALIDATION_SEED_BASE = 50_000
+DEFAULT_TRACKS = [f"generated:hard:20@{VALIDATION_SEED_BASE}", f"generated:tight:10@{VALIDATION_SEED_BASE}"]
+_SNAP = re.compile(r"step-(\d+)\.pt$")
+
+
+def snapshots(run: str | Path, from_step: int = 0, every: int = 1) -> list[tuple[int, Path]]:
+    """(step, path) of the run's policy snapshots from `from_step` on, every `every`-th of them
+    (the last one always included), in step order."""
+    d = Path(run) / "snapshots"
+    if not d.is_dir():
+        raise ConeracerError(f"run {run}: no snapshots/ folder (runs trained before snapshots existed have only "
+                             "checkpoint.pt: export that, or train again)")
+    found = sorted((int(m.group(1)), p) for p in d.iterdir() if (m := _SNAP.search(p.name)))
+    found = [(s, p) for s, p in found if s >= from_step]
+    if not found:
+        raise ConeracerError(f"run {run}: no snapshot at or after step {from_step} in {d}")
+    if every < 1:
+        raise ConeracerError(f"--every {every}: use 1 or more")
+    picked = found[::-1][::every][::-1]  # counted back from the last, which is always in
+    return picked
+
+
+def rank_key(row: dict) -> tuple:
+    """Sort key, best first: most tracks completed, fewest off-track excursions, shortest mean lap."""
+    lap = row["mean_lap_time_s"]
+    return (-row["completed"], row["off_track"], lap if lap is not None else float("inf"), -row["step"])
+
+
+def select(run: str | Path, out: str | Path, specs: list[str] | None = None, *, profile: str | None = None,
+           from_step: int = 0, every: int = 1, jobs: int = 1, seed: int = 0, progress=None) -> dict:
+    from training.evaluate import evaluate
+    from training.export import export
+
+    run = Path(run)
+    specs = specs or DEFAULT_TRACKS
+    snaps = snapshots(run, from_step, every)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="coneracer-select-") as tmp:
+        for step, path in snaps:
+            model = Path(tmp) / f"step-{step}.onnx"
+            exp = export(path, model, parity_n=200)
+            prof = profile or exp["metadata"]["profile"]
+            res = evaluate(str(model), specs, prof, seed=seed, jobs=jobs, baseline=False)
+            row = {"step": step, "snapshot": str(path), "completed": res["completed"], "tracks": res["tracks"],
+                   "completion_rate": res["completion_rate"], "mean_lap_time_s": res["mean_lap_time_s"],
+                   "off_track": res["off_track"], "cones_hit": res["cones_hit"],
+                   "groups": {g: v["model"]["completed"] for g, v in res["groups"].items()}, "failed": res["failed"]}
+            rows.append(row)
+            if progress:
+                progress(row)
+    best = min(rows, key=rank_key)
+    final = export(best["snapshot"], out)  # the full parity check on the one that ships
+    result = {"run": str(run), "tracks": specs, "seed": seed, "chosen": best["step"], "model": final["model"],
+              "max_abs_diff": final["max_abs_diff"], "snapshots": rows}
+    (run / "select.json").write_text(json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def register_select(sub) -> None:
+    p = sub.add_parser("select", help="export a run's best policy snapshot, ranked on validation tracks",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("run", help="the run folder (runs/NAME, with its snapshots/)")
+    p.add_argument("--out", required=True, help="the .onnx file to write for the chosen snapshot")
+    p.add_argument("--tracks", nargs="+", default=None,
+                   help=f"validation tracks (default {' '.join(DEFAULT_TRACKS)}); generated:KIND:N@FIRST takes "
+                        "seeds FIRST..FIRST+N-1, below training's")
+    p.add_argument("--from-step", type=int, default=0, help="only snapshots at or after this step")
+    p.add_argument("--every", type=int, default=1, help="every K-th snapshot, counted back from the last")
+    p.add_argument("--profile", default=None, help="the profile to drive (default: the model's own)")
+    p.add_argument("--seed", type=int, default=0, help="the simulation's noise seed")
+    p.add_argument("--jobs", type=int, default=max(1, min(os.cpu_count() or 1, 4)), help="parallel drives")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=cmd_select)
+
+
+def cmd_select(args) -> int:
+    from training.cli import need_torch
+
+    need_torch("select")
+
+    def tick(r):
+        print(f"  step {r['step']:>9}: {r['completed']} / {r['tracks']} completed, off-track {r['off_track']}, "
+              f"mean lap {r['mean_lap_time_s']} s {r['groups']}", file=sys.stderr, flush=True)
+
+    res = select(args.run, args.out, args.tracks, profile=args.profile, from_step=args.from_step, every=args.every,
+                 jobs=args.jobs, seed=args.seed, progress=tick)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        best = next(r for r in res["snapshots"] if r["step"] == res["chosen"])
+        print(f"chose step {res['chosen']} of {len(res['snapshots'])} snapshots: {best['completed']} / {best['tracks']} "
+              f"validation tracks, mean lap {best['mean_lap_time_s']} s; wrote {res['model']} "
+              f"(parity {res['max_abs_diff']:.2e}); table in {Path(args.run) / 'select.json'}")
+    return 0
