@@ -416,11 +416,14 @@ def test_generated_track_specs_take_a_seed_range_below_trainings(rc):
 def test_training_keeps_snapshots_and_select_exports_the_best_one(tmp_path, rc):
     """Every checkpoint leaves the policy in snapshots/; `coneracer select` drives each on the
     validation tracks and exports the chosen one (not simply the last)."""
+    from pathlib import Path
+
     from hil.trackio import write_eufs_csv
     from training.select import rank_key, snapshots
 
     cfg = DqnConfig.from_dict({**SMALL, "checkpoint_every_steps": 100})
     Trainer(cfg, tmp_path / "run", progress=False).run()
+    Trainer(DqnConfig.from_dict({**SMALL, "checkpoint_every_steps": 150, "seed": 1}), tmp_path / "run2", progress=False).run()
     steps = [s for s, _ in snapshots(tmp_path / "run")]
     assert steps == [100, 200, 300]
     assert [s for s, _ in snapshots(tmp_path / "run", every=2)] == [100, 300], "counted back from the last"
@@ -429,14 +432,18 @@ def test_training_keeps_snapshots_and_select_exports_the_best_one(tmp_path, rc):
     assert set(snap) >= {"learner", "meta", "config", "step"} and "opt" not in snap["learner"], "the policy alone"
     track = tmp_path / "circle.csv"
     write_eufs_csv(circle_track(), track)
-    out = subprocess.run([sys.executable, "-m", "training", "select", str(tmp_path / "run"), "--out", str(tmp_path / "best.onnx"),
-                          "--tracks", str(track), "--jobs", "1", "--json"], capture_output=True, text=True, timeout=900)
+    out = subprocess.run([sys.executable, "-m", "training", "select", str(tmp_path / "run"), str(tmp_path / "run2"),
+                          "--out", str(tmp_path / "best.onnx"), "--tracks", str(track), "--jobs", "1", "--json"],
+                         capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads(out.stdout)
-    assert [r["step"] for r in res["snapshots"]] == steps and all(r["tracks"] == 1 for r in res["snapshots"])
-    assert res["chosen"] == min(res["snapshots"], key=rank_key)["step"]
-    assert OnnxPolicy(tmp_path / "best.onnx", rc).metadata["trained_steps"] == str(res["chosen"])
-    assert json.loads((tmp_path / "run" / "select.json").read_text())["chosen"] == res["chosen"]
+    assert [(Path(r["run"]).name, r["step"]) for r in res["snapshots"]] == [("run", s) for s in steps] + [("run2", 150), ("run2", 300)]
+    assert all(r["tracks"] == 1 for r in res["snapshots"])
+    assert res["chosen_step"] == min(res["snapshots"], key=rank_key)["step"]
+    meta = OnnxPolicy(tmp_path / "best.onnx", rc).metadata
+    assert meta["trained_steps"] == str(res["chosen_step"])
+    assert json.loads(meta["selection"])["snapshots"] == 5 and json.loads(meta["selection"])["tracks"] == [str(track)]
+    assert json.loads((tmp_path / "best.select.json").read_text())["chosen"] == res["chosen"]
     bad = subprocess.run([sys.executable, "-m", "training", "select", str(tmp_path), "--out", str(tmp_path / "x.onnx")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no snapshots/" in bad.stderr and "Traceback" not in bad.stderr

@@ -5,7 +5,8 @@ Metadata (what the car checks before it drives, edge/policy.py): `encoder` (id/v
 `action_table` (JSON), `profile`; and for the record `config_digest`, `config_name`,
 `decision_period_s`, `trained_steps`, `commit` (git HEAD of the tree that exported it), and
 `init_from` (JSON) for a run started from another run's network; `speed_envelope` (JSON, edge/envelope.py)
-for a run trained under the car's speed envelope, which the car then applies too.
+for a run trained under the car's speed envelope, which the car then applies too; `selection` (JSON)
+for a snapshot chosen by `coneracer select` (the validation tracks, how many snapshots, its figures).
 
 Parity: the exported model and the torch network are run on 1000 observations the training
 environment produces (its own encoder on generated tracks, under random actions); the largest
@@ -54,7 +55,8 @@ def parity_observations(env_cfg: dict, n: int = 1000, seed: int = 12345) -> np.n
     return np.stack(out).astype(np.float32)
 
 
-def export(checkpoint: str | Path, out: str | Path, *, parity_n: int = 1000) -> dict:
+def export(checkpoint: str | Path, out: str | Path, *, parity_n: int = 1000, extra: dict | None = None) -> dict:
+    """`extra`: more metadata entries (strings), e.g. `selection` from `coneracer select`."""
     import onnx
     import onnxruntime as ort
     import torch
@@ -84,7 +86,7 @@ def export(checkpoint: str | Path, out: str | Path, *, parity_n: int = 1000) -> 
              "decision_period_s": str(meta["decision_period_s"]), "trained_steps": str(ck["step"]),
              **({"init_from": json.dumps(meta["init_from"])} if meta.get("init_from") else {}),
              **({"speed_envelope": meta["speed_envelope"]} if meta.get("speed_envelope") else {}),
-             "commit": _commit(), "producer": "coneracer export"}
+             "commit": _commit(), "producer": "coneracer export", **(extra or {})}
     del model.metadata_props[:]
     for k, v in props.items():
         e = model.metadata_props.add()

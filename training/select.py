@@ -13,8 +13,8 @@ eval`'s `generated:KIND:N` (seeds 0..N-1) never reaches them, so the figures rep
 chosen model are on tracks the selection did not see. Real layouts are deliberately not a default
 here: they are what the model is judged on.
 
-Writes `select.json` in the run folder (every snapshot's figures and the choice) and the chosen
-model to `--out`.
+Several runs (seeds, settings) can be given: their snapshots are ranked together. Writes the chosen
+model to `--out` and, beside it, `NAME.select.json`: every snapshot's figures and the choice.
 """
 
 from __future__ import annotations
@@ -56,22 +56,27 @@ def rank_key(row: dict) -> tuple:
     return (-row["completed"], row["off_track"], lap if lap is not None else float("inf"), -row["step"])
 
 
-def select(run: str | Path, out: str | Path, specs: list[str] | None = None, *, profile: str | None = None,
+def report_path(out: str | Path) -> Path:
+    out = Path(out)
+    return out.with_name(out.name.removesuffix(".onnx") + ".select.json")
+
+
+def select(runs, out: str | Path, specs: list[str] | None = None, *, profile: str | None = None,
            from_step: int = 0, every: int = 1, jobs: int = 1, seed: int = 0, progress=None) -> dict:
     from training.evaluate import evaluate
     from training.export import export
 
-    run = Path(run)
+    runs = [Path(r) for r in ([runs] if isinstance(runs, (str, Path)) else runs)]
     specs = specs or DEFAULT_TRACKS
-    snaps = snapshots(run, from_step, every)
+    snaps = [(run, step, path) for run in runs for step, path in snapshots(run, from_step, every)]
     rows = []
     with tempfile.TemporaryDirectory(prefix="coneracer-select-") as tmp:
-        for step, path in snaps:
-            model = Path(tmp) / f"step-{step}.onnx"
+        for i, (run, step, path) in enumerate(snaps):
+            model = Path(tmp) / f"{i}-step-{step}.onnx"
             exp = export(path, model, parity_n=200)
             prof = profile or exp["metadata"]["profile"]
             res = evaluate(str(model), specs, prof, seed=seed, jobs=jobs, baseline=False)
-            row = {"step": step, "snapshot": str(path), "completed": res["completed"], "tracks": res["tracks"],
+            row = {"run": str(run), "step": step, "snapshot": str(path), "completed": res["completed"], "tracks": res["tracks"],
                    "completion_rate": res["completion_rate"], "mean_lap_time_s": res["mean_lap_time_s"],
                    "off_track": res["off_track"], "cones_hit": res["cones_hit"],
                    "groups": {g: v["model"]["completed"] for g, v in res["groups"].items()}, "failed": res["failed"]}
@@ -79,17 +84,19 @@ def select(run: str | Path, out: str | Path, specs: list[str] | None = None, *, 
             if progress:
                 progress(row)
     best = min(rows, key=rank_key)
-    final = export(best["snapshot"], out)  # the full parity check on the one that ships
-    result = {"run": str(run), "tracks": specs, "seed": seed, "chosen": best["step"], "model": final["model"],
-              "max_abs_diff": final["max_abs_diff"], "snapshots": rows}
-    (run / "select.json").write_text(json.dumps(result, indent=1) + "\n")
+    selection = {"tracks": specs, "seed": seed, "snapshots": len(rows), "runs": [str(r) for r in runs], "step": best["step"],
+                 "completed": best["completed"], "of": best["tracks"], "mean_lap_time_s": best["mean_lap_time_s"]}
+    final = export(best["snapshot"], out, extra={"selection": json.dumps(selection)})  # the full parity check on the one that ships
+    result = {"runs": [str(r) for r in runs], "tracks": specs, "seed": seed, "chosen": best["snapshot"],
+              "chosen_step": best["step"], "model": final["model"], "max_abs_diff": final["max_abs_diff"], "snapshots": rows}
+    report_path(out).write_text(json.dumps(result, indent=1) + "\n")
     return result
 
 
 def register_select(sub) -> None:
     p = sub.add_parser("select", help="export a run's best policy snapshot, ranked on validation tracks",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("run", help="the run folder (runs/NAME, with its snapshots/)")
+    p.add_argument("run", nargs="+", help="run folders (runs/NAME, with their snapshots/), ranked together")
     p.add_argument("--out", required=True, help="the .onnx file to write for the chosen snapshot")
     p.add_argument("--tracks", nargs="+", default=None,
                    help=f"validation tracks (default {' '.join(DEFAULT_TRACKS)}); generated:KIND:N@FIRST takes "
@@ -109,7 +116,7 @@ def cmd_select(args) -> int:
     need_torch("select")
 
     def tick(r):
-        print(f"  step {r['step']:>9}: {r['completed']} / {r['tracks']} completed, off-track {r['off_track']}, "
+        print(f"  {r['run']} step {r['step']:>9}: {r['completed']} / {r['tracks']} completed, off-track {r['off_track']}, "
               f"mean lap {r['mean_lap_time_s']} s {r['groups']}", file=sys.stderr, flush=True)
 
     res = select(args.run, args.out, args.tracks, profile=args.profile, from_step=args.from_step, every=args.every,
@@ -117,8 +124,8 @@ def cmd_select(args) -> int:
     if args.json:
         print(json.dumps(res))
     else:
-        best = next(r for r in res["snapshots"] if r["step"] == res["chosen"])
-        print(f"chose step {res['chosen']} of {len(res['snapshots'])} snapshots: {best['completed']} / {best['tracks']} "
+        best = next(r for r in res["snapshots"] if r["snapshot"] == res["chosen"])
+        print(f"chose {res['chosen']} of {len(res['snapshots'])} snapshots: {best['completed']} / {best['tracks']} "
               f"validation tracks, mean lap {best['mean_lap_time_s']} s; wrote {res['model']} "
-              f"(parity {res['max_abs_diff']:.2e}); table in {Path(args.run) / 'select.json'}")
+              f"(parity {res['max_abs_diff']:.2e}); table in {report_path(args.out)}")
     return 0
