@@ -13,6 +13,7 @@
     [policy]
     kind = "pure-pursuit"                    # or "onnx"
     model = ""                               # the ONNX file for kind = "onnx"
+    envelope = "model"                       # the model's speed envelope, "off", or an aggressiveness (0, 1]
     [mission]
     laps = 2
     [slam]
@@ -33,6 +34,7 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+from edge.envelope import parse_setting
 from edge.errors import ConeracerError
 
 
@@ -57,6 +59,7 @@ class EdgeConfig:
     profile: str = "ads-dv"
     policy: str = "pure-pursuit"
     model: str | None = None
+    envelope: str = "model"  # edge/envelope.py parse_setting: model | off | an aggressiveness such as "0.3"
     laps: int = 2
     particles: int = 100
     seed: int = 0
@@ -66,10 +69,10 @@ class EdgeConfig:
 
     def as_dict(self) -> dict:
         return {"can": dict(self.can.__dict__), "zenoh": {k: list(v) if isinstance(v, tuple) else v for k, v in self.zenoh.__dict__.items()},
-                **{k: getattr(self, k) for k in ("profile", "policy", "model", "laps", "particles", "seed", "log_dir", "segment_s", "clock")}}
+                **{k: getattr(self, k) for k in ("profile", "policy", "model", "envelope", "laps", "particles", "seed", "log_dir", "segment_s", "clock")}}
 
 
-_FLAT = {("vehicle", "profile"): "profile", ("policy", "kind"): "policy", ("policy", "model"): "model",
+_FLAT = {("vehicle", "profile"): "profile", ("policy", "kind"): "policy", ("policy", "model"): "model", ("policy", "envelope"): "envelope",
          ("mission", "laps"): "laps", ("slam", "particles"): "particles", ("slam", "seed"): "seed",
          ("log", "dir"): "log_dir", ("log", "segment_s"): "segment_s", ("loop", "clock"): "clock"}
 
@@ -110,6 +113,11 @@ def load_config(path: str | Path | None) -> EdgeConfig:
     cfg = replace(EdgeConfig(), **over)
     if cfg.clock not in ("wall", "vcu"):
         raise ConeracerError(f"edge config {p}: [loop] clock must be wall or vcu, not {cfg.clock!r}")
+    try:
+        parse_setting(cfg.envelope)
+    except ConeracerError as e:
+        raise ConeracerError(f"edge config {p}: [policy] envelope: {e}") from None
+    cfg = replace(cfg, envelope=str(cfg.envelope))
     if cfg.log_dir == "":
         cfg = replace(cfg, log_dir=None)
     if cfg.model == "":

@@ -37,6 +37,7 @@ from edge.canbus import open_bus
 from edge.config import EdgeConfig
 from edge.core import CoreConfig, EdgeCore
 from edge.drivelog import PAYLOAD_INPUTS, DriveLog, can_doc
+from edge.envelope import parse_setting
 from edge.policy import load_policy, model_info
 from edge.profile import load_profile
 from edge.sdnotify import Notifier
@@ -59,7 +60,8 @@ class EdgeDaemon:
                  notifier: Notifier | None = None, log_name: str | None = None):
         self.cfg = config
         self.profile = load_profile(config.profile)
-        self.policy = load_policy(config.policy, self.profile, config.model)  # refuses a mismatch, warms up
+        # refuses a mismatch, warms up; the envelope setting is in the log's config, so replay applies it too
+        self.policy = load_policy(config.policy, self.profile, config.model, parse_setting(config.envelope))
         self.core = EdgeCore(self.profile, self.policy, CoreConfig(laps=config.laps, particles=config.particles,
                                                                    seed=config.seed))
         c = config.can

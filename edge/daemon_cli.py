@@ -7,6 +7,7 @@ import signal
 from dataclasses import replace
 
 from edge.config import CanConfig, ZenohConfig, load_config
+from edge.envelope import parse_setting
 
 
 def register_edge(sub) -> None:
@@ -22,6 +23,8 @@ def register_edge(sub) -> None:
     run.add_argument("--profile", help="vehicle profile name or TOML path")
     run.add_argument("--policy", choices=("pure-pursuit", "onnx"))
     run.add_argument("--model", metavar="ONNX")
+    run.add_argument("--envelope", metavar="SETTING",
+                     help="speed envelope: model (the model's own, default), off, or an aggressiveness in (0, 1]")
     run.add_argument("--laps", type=int)
     run.add_argument("--particles", type=int)
     run.add_argument("--seed", type=int)
@@ -34,7 +37,7 @@ def register_edge(sub) -> None:
 
 def config_from_args(args):
     cfg = load_config(args.config)
-    over = {k: v for k, v in (("profile", args.profile), ("policy", args.policy), ("model", args.model),
+    over = {k: v for k, v in (("profile", args.profile), ("policy", args.policy), ("model", args.model), ("envelope", args.envelope),
                               ("laps", args.laps), ("particles", args.particles), ("seed", args.seed),
                               ("clock", args.clock)) if v is not None}
     if args.log_dir is not None:
@@ -46,6 +49,7 @@ def config_from_args(args):
     if over.get("model") and "policy" not in over:
         over["policy"] = "onnx"
     cfg = replace(cfg, **over)
+    parse_setting(cfg.envelope)  # a bad --envelope is one line naming what is accepted
     if args.can:
         cfg = replace(cfg, can=CanConfig(interface=None, channel=None, bitrate=cfg.can.bitrate))
     return cfg

@@ -56,6 +56,25 @@ class EnvelopeSpec:
         return cls(aggressiveness=a, id=ident)
 
 
+def parse_setting(value) -> "str | EnvelopeSpec | None":
+    """The car's and the tools' envelope setting: `model` (the one the model's metadata names: the
+    default), `off` (none), or an aggressiveness in (0, 1] (this envelope instead of the model's:
+    a team at the track driving a model more carefully, or an A/B). Returns what `OnnxPolicy`
+    takes: "model", None, or an `EnvelopeSpec`."""
+    if value in ("model", "off"):
+        return None if value == "off" else "model"
+    try:
+        a = float(value)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or isinstance(value, bool):
+        raise ConeracerError(f"speed envelope {value!r}: use model, off or an aggressiveness in (0, 1] such as 0.35")
+    try:
+        return EnvelopeSpec(a)
+    except ConeracerError as e:
+        raise ConeracerError(f"speed envelope {value!r}: use model, off or an aggressiveness in (0, 1] such as 0.35 ({e})") from None
+
+
 class SpeedEnvelope:
     """`limit(view)` -> v_ref (m/s); `cap(accel, speed, v_ref)` -> the acceleration carried out."""
 

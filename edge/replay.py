@@ -28,6 +28,7 @@ from pathlib import Path
 
 from edge.core import CoreConfig, EdgeCore
 from edge.drivelog import INPUT_CHANNELS, PAYLOAD_INPUTS, can_doc, doc_message
+from edge.envelope import parse_setting
 from edge.errors import ConeracerError
 from edge.policy import load_policy
 from edge.profile import load_profile
@@ -113,7 +114,7 @@ def _core_from_meta(meta: dict, overrides: dict | None):
     over = overrides or {}
     model = over.get("model", meta.get("model"))
     kind = "onnx" if over.get("model") else meta.get("policy", "pure-pursuit")
-    policy = load_policy(kind, profile, model)
+    policy = load_policy(kind, profile, model, parse_setting(over.get("envelope", cfg.get("envelope", "model"))))
     if over.get("model") is None and meta.get("model_sha256") and getattr(policy, "model_sha256", None) != meta["model_sha256"]:
         raise ConeracerError(f"the log was driven by model {meta.get('model')} with SHA-256 {meta['model_sha256'][:12]}..., "
                              f"the file there now differs: give it with --model to replay against it anyway")

@@ -14,6 +14,8 @@ def register_replay(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--tolerance", type=float, default=1e-9, help="absolute tolerance for floats (default 1e-9)")
     p.add_argument("--model", help="replay through this ONNX model instead (A/B: summarise the differences)")
+    p.add_argument("--envelope", metavar="SETTING",
+                   help="replay under this speed envelope instead: model, off, or an aggressiveness in (0, 1] (A/B)")
     p.add_argument("--config", metavar="TOML", help="core parameters to change, e.g. recent_s = 2.0 (A/B)")
     p.add_argument("--export-can", metavar="FILE", help="write every CAN frame instead: .log (candump), .asc (Vector), .blf, .csv")
     p.add_argument("--export-csv", metavar="DIR", help="write detections.csv and pose.csv instead")
@@ -56,8 +58,13 @@ def cmd_replay(args) -> int:
         print(json.dumps(done) if args.json else ", ".join(f"{k} {v}" for k, v in done.items()))
         return 0
     overrides = None
-    if args.model or args.config:
+    if args.model or args.config or args.envelope:
         overrides = {"model": args.model}
+        if args.envelope:
+            from edge.envelope import parse_setting
+
+            parse_setting(args.envelope)  # one line naming what is accepted
+            overrides["envelope"] = args.envelope
         if args.config:
             try:
                 with open(args.config, "rb") as f:

@@ -56,7 +56,7 @@ def default_policy(profile_name: str, policy: str | None = None) -> tuple[str, s
 
 def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | None = None, model: str | None = None,
              log_dir: str | None = "out/logs", seed: int = 0, faults=None, max_time_s: float | None = None,
-             particles: int = 100, res_at_s: float | None = None) -> dict:
+             particles: int = 100, res_at_s: float | None = None, envelope: str = "model") -> dict:
     from edge.daemon import EdgeDaemon
     from hil.lockstep import run_lockstep
 
@@ -66,7 +66,7 @@ def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | N
         policy = "onnx"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     channel = f"coneracer-demo-{os.getpid()}-{threading.get_ident()}"
-    cfg = replace(EdgeConfig(), profile=profile_arg, policy=policy, model=model, laps=laps, particles=particles,
+    cfg = replace(EdgeConfig(), profile=profile_arg, policy=policy, model=model, envelope=envelope, laps=laps, particles=particles,
                   seed=seed, log_dir=log_dir, clock="vcu", zenoh=ZenohConfig(car="sim", connect=(endpoint,)))
     daemon = EdgeDaemon(cfg, can_spec=f"virtual:{channel}")  # loads and checks the policy before the HIL starts
     errors: list[BaseException] = []
@@ -149,6 +149,8 @@ def register_demo(sub) -> None:
     p.add_argument("--policy", choices=("onnx", "pure-pursuit"), default=None,
                    help="default pure-pursuit; onnx without --model: the shipped model (models/<profile>.onnx)")
     p.add_argument("--model", default=None, help="an ONNX model (implies --policy onnx)")
+    p.add_argument("--envelope", default="model", metavar="SETTING",
+                   help="the model's speed envelope: model (its own, default), off, or an aggressiveness in (0, 1]")
     p.add_argument("--log-dir", default="out/logs", help="drive log folder ('' for none)")
     p.add_argument("--plot", default="out/demo.png", help="PNG of the drive ('' for none)")
     p.add_argument("--json", action="store_true")
@@ -165,7 +167,7 @@ def cmd_demo(args) -> int:
     if args.log_dir:
         Path(args.log_dir).mkdir(parents=True, exist_ok=True)
     res = run_demo(track, profile, args.profile, laps=args.laps, policy=policy, model=args.model,
-                   log_dir=args.log_dir or None, seed=args.seed)
+                   log_dir=args.log_dir or None, seed=args.seed, envelope=args.envelope)
     if args.plot:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         plot_demo(track, res, args.plot)

@@ -34,6 +34,21 @@ def test_config_errors_name_the_key_and_the_file(tmp_path):
     assert cfg.laps == 3 and cfg.log_dir is None
 
 
+def test_the_speed_envelope_setting_is_model_off_or_an_aggressiveness(tmp_path):
+    from edge.envelope import EnvelopeSpec, parse_setting
+
+    assert load_config(None).envelope == "model"
+    p = tmp_path / "e.toml"
+    for text, want in (("'off'", None), ("0.3", EnvelopeSpec(0.3)), ("'0.25'", EnvelopeSpec(0.25)), ("'model'", "model")):
+        p.write_text(f"[policy]\nkind = 'onnx'\nenvelope = {text}\n")
+        cfg = load_config(p)
+        assert parse_setting(cfg.envelope) == want and cfg.as_dict()["envelope"] == cfg.envelope  # logged in /meta/drive
+    for text in ("1.5", "'fast'", "0", "true"):
+        p.write_text(f"[policy]\nenvelope = {text}\n")
+        with pytest.raises(ConeracerError, match=r"\[policy\] envelope: speed envelope .*use model, off or an aggressiveness"):
+            load_config(p)
+
+
 def test_laps_count_forward_crossings_after_a_lap_of_travel():
     lc = LapCounter(np.zeros(3), 1.0)
     lc.place_line(np.array([[5.0, 2.0], [5.0, -2.0]]))  # the line 5 m ahead: the car starts behind it

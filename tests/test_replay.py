@@ -31,6 +31,24 @@ def test_a_logged_drive_replays_exactly(drive):
     assert rep.truncated is None
 
 
+def test_a_model_drive_under_the_cars_own_envelope_setting_replays_exactly(tmp_path):
+    """[policy] envelope overrides the model's envelope on the car; the log's config carries it, so
+    replay drives the same; replaying under the model's own envelope shows the decisions differ."""
+    from hil.demo import shipped_model
+
+    prof = load_profile("rc-1-10")
+    track = load_track(DEFAULT_TRACK).scaled(prof.track.scale)
+    res = run_demo(track, prof, "rc-1-10", laps=1, model=shipped_model("rc-1-10"), envelope="0.2",
+                   log_dir=str(tmp_path), max_time_s=12.0)
+    assert res["reached_driving"]
+    log = read_log(res["log"])
+    assert log.records[0].doc["config"]["envelope"] == "0.2"
+    rep = replay(res["log"])
+    assert rep.mismatches == 0, rep.first_mismatch
+    ab = replay(res["log"], overrides={"envelope": "model"})
+    assert ab.mismatches > 0 and any(k.startswith("/can/tx") or "accel" in k for k in ab.differences), ab.differences
+
+
 def test_a_change_in_the_core_is_caught_with_the_first_divergence(drive):
     rep = replay(drive, overrides={"model": None, "core": {"recent_s": 0.5}})  # the planner sees less of the map
     assert rep.mismatches > 0

@@ -93,18 +93,15 @@ def summarise(rows: list[dict], laps: int) -> dict:
 
 
 def parse_envelope(text: str):
-    """`model` (the model's own), `off`, or an aggressiveness (a number in (0, 1])."""
+    """`model` (the model's own), `off`, or an aggressiveness (a number in (0, 1]); argparse's type."""
     import argparse
 
-    from edge.envelope import EnvelopeSpec
+    from edge.envelope import parse_setting
 
-    if text in ("model", "off"):
-        return None if text == "off" else "model"
     try:
-        return EnvelopeSpec(float(text))
-    except (ValueError, ConeracerError) as e:
-        msg = str(e) if isinstance(e, ConeracerError) else "not a number"
-        raise argparse.ArgumentTypeError(f"{text!r}: use model, off or an aggressiveness in (0, 1] such as 0.35 ({msg})") from None
+        return parse_setting(text)
+    except ConeracerError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, seed: int = 0, jobs: int = 1,
