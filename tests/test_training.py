@@ -339,6 +339,40 @@ def test_export_parity_and_metadata(exported, rc):
     assert OnnxPolicy(d / "model.onnx", rc, envelope=None).envelope is None
 
 
+def test_an_ensemble_exports_the_mean_q_of_its_members_as_one_model(exported, tmp_path, rc):
+    import onnxruntime as ort
+
+    from edge.errors import ConeracerError
+    from training.dqn import QNet
+    from training.export import export
+
+    d, _ = exported
+    other = Trainer(DqnConfig.from_dict({**SMALL, "seed": 3, "env": {**SMALL["env"], "speed_envelope": 0.35}}), tmp_path / "b",
+                    progress=False)
+    other.run()
+    res = export([d / "run" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt"], tmp_path / "ens.onnx")
+    assert res["max_abs_diff"] <= 1e-5
+    members = json.loads(res["metadata"]["ensemble"])
+    assert [m["step"] for m in members] == [300, 300] and len(members) == 2
+    nets = []
+    for p in (d / "run" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt"):
+        ck = torch.load(p, weights_only=False)
+        n = QNet.from_spec(ck["learner"]["spec"])
+        n.load_state_dict(ck["learner"]["q"])
+        nets.append(n.eval())
+    obs = np.random.default_rng(0).normal(size=(64, *nets[0].obs_shape)).astype(np.float32)
+    with torch.no_grad():
+        want = (nets[0](torch.as_tensor(obs)) + nets[1](torch.as_tensor(obs))).numpy() / 2
+    got = ort.InferenceSession(str(tmp_path / "ens.onnx"), providers=["CPUExecutionProvider"]).run(None, {"obs": obs})[0]
+    assert np.abs(got - want).max() < 1e-5, "the model is the members' mean Q"
+    assert OnnxPolicy(tmp_path / "ens.onnx", rc).envelope is not None  # the members' shared envelope
+    plain = Trainer(DqnConfig.from_dict(SMALL), tmp_path / "c", progress=False)  # no envelope
+    plain.run()
+    with pytest.raises(ConeracerError, match="speed_envelope"):
+        export([d / "run" / "checkpoint.pt", tmp_path / "c" / "checkpoint.pt"], tmp_path / "bad.onnx")
+    assert not (tmp_path / "bad.onnx").exists()
+
+
 def test_the_car_refuses_an_exported_model_with_another_encoder(exported, rc):
     import onnx
 
@@ -441,9 +475,22 @@ def test_training_keeps_snapshots_and_select_exports_the_best_one(tmp_path, rc):
     assert all(r["tracks"] == 1 for r in res["snapshots"])
     assert res["chosen_step"] == min(res["snapshots"], key=rank_key)["step"]
     meta = OnnxPolicy(tmp_path / "best.onnx", rc).metadata
-    assert meta["trained_steps"] == str(res["chosen_step"])
+    assert meta["trained_steps"] == str(res["chosen_step"]) and "ensemble" not in meta
     assert json.loads(meta["selection"])["snapshots"] == 5 and json.loads(meta["selection"])["tracks"] == [str(track)]
     assert json.loads((tmp_path / "best.select.json").read_text())["chosen"] == res["chosen"]
+    # --ensemble 2 at the same --out: the five snapshots come from the report (not driven again),
+    # the mean of the two best is driven and exported
+    out = subprocess.run([sys.executable, "-m", "training", "select", str(tmp_path / "run"), str(tmp_path / "run2"),
+                          "--out", str(tmp_path / "best.onnx"), "--tracks", str(track), "--jobs", "1", "--ensemble", "2",
+                          "--json"], capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    ens = json.loads(out.stdout)
+    assert all(r.get("reused") for r in ens["snapshots"]) and [r["completed"] for r in ens["snapshots"]] == [
+        r["completed"] for r in res["snapshots"]]
+    two = [r["snapshot"] for r in sorted(res["snapshots"], key=rank_key)[:2]]
+    assert ens["ensemble"]["members"] == two and ens["ensemble"]["tracks"] == 1
+    members = json.loads(OnnxPolicy(tmp_path / "best.onnx", rc).metadata["ensemble"])
+    assert [m["file"] for m in members] == [Path(p).name for p in two]
     bad = subprocess.run([sys.executable, "-m", "training", "select", str(tmp_path), "--out", str(tmp_path / "x.onnx")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no snapshots/" in bad.stderr and "Traceback" not in bad.stderr

@@ -148,6 +148,22 @@ class QNet(nn.Module):
         return cls(tuple(spec["obs_shape"]), spec["n_actions"], spec["hidden"], spec["dueling"])
 
 
+class QEnsemble(nn.Module):
+    """The mean Q-value of several networks over the same observation: one model for the car
+    (`coneracer export A B C`, `coneracer select --ensemble K`). Snapshots of one run fail on
+    different tracks; the shipped model, the mean of one run's 5 best snapshots on validation
+    tracks, lapped 77 of 85 eval tracks where single snapshots of the run lapped 70 to 72
+    (README, "The shipped model, measured")."""
+
+    def __init__(self, nets):
+        super().__init__()
+        self.nets = nn.ModuleList(nets)
+        self.obs_shape, self.n_actions = nets[0].obs_shape, nets[0].n_actions
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.stack([n(obs) for n in self.nets]).mean(dim=0)
+
+
 # -- the replay buffer ---------------------------------------------------------------------------
 class Replay:
     """A ring of n-step transitions (obs, action, discounted return, bootstrap obs, discount),

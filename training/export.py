@@ -4,7 +4,8 @@ The graph has one float input `obs` [batch, *encoder shape] and one output `q` [
 Metadata (what the car checks before it drives, edge/policy.py): `encoder` (id/version),
 `action_table` (JSON), `profile`; and for the record `config_digest`, `config_name`,
 `decision_period_s`, `trained_steps`, `commit` (git HEAD of the tree that exported it), and
-`init_from` (JSON) for a run started from another run's network; `speed_envelope` (JSON, edge/envelope.py)
+`init_from` (JSON) for a run started from another run's network; `ensemble` (JSON: each member's
+run, step and config digest) for a model that is the mean of several networks' Q-values; `speed_envelope` (JSON, edge/envelope.py)
 for a run trained under the car's speed envelope, which the car then applies too; `selection` (JSON)
 for a snapshot chosen by `coneracer select` (the validation tracks, how many snapshots, its figures).
 
@@ -55,22 +56,57 @@ def parity_observations(env_cfg: dict, n: int = 1000, seed: int = 12345) -> np.n
     return np.stack(out).astype(np.float32)
 
 
-def export(checkpoint: str | Path, out: str | Path, *, parity_n: int = 1000, extra: dict | None = None) -> dict:
-    """`extra`: more metadata entries (strings), e.g. `selection` from `coneracer select`."""
+# what every member of an ensemble must share: the car reads them once for the whole model
+SHARED = ("encoder", "profile", "action_table", "decision_period_s", "speed_envelope")
+
+
+def load_networks(checkpoints):
+    """(network, metadata, step) for one checkpoint, or for several: their mean-Q ensemble
+    (`training.dqn.QEnsemble`), each member checked to share `SHARED` with the first."""
+    from training.dqn import QEnsemble, QNet
+    from training.train import load_checkpoint
+
+    paths = [checkpoints] if isinstance(checkpoints, (str, Path)) else list(checkpoints)
+    if not paths:
+        raise ConeracerError("export: no checkpoint given")
+    nets, cks = [], []
+    for p in paths:
+        ck = load_checkpoint(p)
+        if cks:
+            for k in SHARED:
+                if ck["meta"].get(k) != cks[0]["meta"].get(k):
+                    raise ConeracerError(f"ensemble: {p} has {k} {str(ck['meta'].get(k))[:60]!r}, {paths[0]} has "
+                                         f"{str(cks[0]['meta'].get(k))[:60]!r}: members must share {', '.join(SHARED)}")
+            if ck["learner"]["spec"]["obs_shape"] != cks[0]["learner"]["spec"]["obs_shape"]:
+                raise ConeracerError(f"ensemble: {p} takes observations {ck['learner']['spec']['obs_shape']}, "
+                                     f"{paths[0]} {cks[0]['learner']['spec']['obs_shape']}")
+        net = QNet.from_spec(ck["learner"]["spec"])
+        net.load_state_dict(ck["learner"]["q"])
+        net.eval()
+        nets.append(net)
+        cks.append(ck)
+    meta = dict(cks[0]["meta"])
+    if len(nets) == 1:
+        return nets[0], meta, int(cks[0]["step"]), cks[0]["config"]
+    members = [{"file": Path(p).name, "run": Path(p).resolve().parent.parent.name, "step": int(ck["step"]),
+                "config_digest": ck["meta"].get("config_digest")} for p, ck in zip(paths, cks)]
+    meta["ensemble"] = members
+    return QEnsemble(nets).eval(), meta, max(m["step"] for m in members), cks[0]["config"]
+
+
+def export(checkpoint, out: str | Path, *, parity_n: int = 1000, extra: dict | None = None) -> dict:
+    """`checkpoint`: one checkpoint or snapshot, or a list of them (exported as their mean-Q
+    ensemble: metadata `ensemble` names the members). `extra`: more metadata entries (strings),
+    e.g. `selection` from `coneracer select`."""
     import onnx
     import onnxruntime as ort
     import torch
 
     from edge.profile import load_profile
     from edge.policy import OnnxPolicy
-    from training.dqn import QNet
-    from training.train import load_checkpoint
 
-    ck = load_checkpoint(checkpoint)
-    meta = ck["meta"]
-    net = QNet.from_spec(ck["learner"]["spec"])
-    net.load_state_dict(ck["learner"]["q"])
-    net.eval()
+    net, meta, step, config = load_networks(checkpoint)
+    ck = {"step": step, "config": config}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     dummy = torch.zeros(1, *net.obs_shape)
@@ -86,12 +122,14 @@ def export(checkpoint: str | Path, out: str | Path, *, parity_n: int = 1000, ext
              "decision_period_s": str(meta["decision_period_s"]), "trained_steps": str(ck["step"]),
              **({"init_from": json.dumps(meta["init_from"])} if meta.get("init_from") else {}),
              **({"speed_envelope": meta["speed_envelope"]} if meta.get("speed_envelope") else {}),
+             **({"ensemble": json.dumps(meta["ensemble"])} if meta.get("ensemble") else {}),
              "commit": _commit(), "producer": "coneracer export", **(extra or {})}
     del model.metadata_props[:]
     for k, v in props.items():
         e = model.metadata_props.add()
         e.key, e.value = k, v
-    model.doc_string = f"coneracer Q-network ({meta['encoder']}, {meta['profile']}, {ck['step']} steps)"
+    kind = f"mean of {len(meta['ensemble'])} Q-networks" if meta.get("ensemble") else "Q-network"
+    model.doc_string = f"coneracer {kind} ({meta['encoder']}, {meta['profile']}, {ck['step']} steps)"
     onnx.checker.check_model(model)
     onnx.save(model, str(tmp))
     obs = parity_observations(ck["config"]["env"], parity_n)
@@ -114,7 +152,8 @@ def export(checkpoint: str | Path, out: str | Path, *, parity_n: int = 1000, ext
 def register_export(sub) -> None:
     p = sub.add_parser("export", help="a training checkpoint to the ONNX model the car runs (with a parity check)",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("checkpoint", help="checkpoint.pt (or the run folder that holds it)")
+    p.add_argument("checkpoint", nargs="+", help="checkpoint.pt (or the run folder that holds it) or a snapshot; "
+                                                 "several: their mean-Q ensemble, one model")
     p.add_argument("--out", required=True, help="the .onnx file to write")
     p.add_argument("--parity", type=int, default=1000, help="observations for the parity check (default 1000)")
     p.add_argument("--json", action="store_true")
@@ -125,10 +164,8 @@ def cmd_export(args) -> int:
     from training.cli import need_torch
 
     need_torch("export")
-    ck = Path(args.checkpoint)
-    if ck.is_dir():
-        ck = ck / "checkpoint.pt"
-    res = export(ck, args.out, parity_n=args.parity)
+    cks = [Path(c) / "checkpoint.pt" if Path(c).is_dir() else Path(c) for c in args.checkpoint]
+    res = export(cks if len(cks) > 1 else cks[0], args.out, parity_n=args.parity)
     if args.json:
         print(json.dumps(res))
     else:

@@ -13,12 +13,17 @@ eval`'s `generated:KIND:N` (seeds 0..N-1) never reaches them, so the figures rep
 chosen model are on tracks the selection did not see. Real layouts are deliberately not a default
 here: they are what the model is judged on.
 
-Several runs (seeds, settings) can be given: their snapshots are ranked together. Writes the chosen
+Several runs (seeds, settings) can be given: their snapshots are ranked together. `--ensemble K`
+exports the mean-Q ensemble of the K best instead (training.dqn.QEnsemble), after driving it on the
+same validation tracks too. A snapshot already driven on the same tracks and seed (its file's
+SHA-256 in an earlier report at the same `--out`) is not driven again, so re-ranking or another K
+costs only the new drives. Writes the chosen
 model to `--out` and, beside it, `NAME.select.json`: every snapshot's figures and the choice.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -61,35 +66,73 @@ def report_path(out: str | Path) -> Path:
     return out.with_name(out.name.removesuffix(".onnx") + ".select.json")
 
 
-def select(runs, out: str | Path, specs: list[str] | None = None, *, profile: str | None = None,
-           from_step: int = 0, every: int = 1, jobs: int = 1, seed: int = 0, progress=None) -> dict:
+def _sha(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _drive(model: Path, specs, profile, seed, jobs) -> dict:
     from training.evaluate import evaluate
+
+    res = evaluate(str(model), specs, profile, seed=seed, jobs=jobs, baseline=False)
+    return {"completed": res["completed"], "tracks": res["tracks"], "completion_rate": res["completion_rate"],
+            "mean_lap_time_s": res["mean_lap_time_s"], "off_track": res["off_track"], "cones_hit": res["cones_hit"],
+            "groups": {g: v["model"]["completed"] for g, v in res["groups"].items()}, "failed": res["failed"]}
+
+
+def select(runs, out: str | Path, specs: list[str] | None = None, *, profile: str | None = None,
+           from_step: int = 0, every: int = 1, jobs: int = 1, seed: int = 0, ensemble: int = 1, progress=None) -> dict:
     from training.export import export
 
     runs = [Path(r) for r in ([runs] if isinstance(runs, (str, Path)) else runs)]
     specs = specs or DEFAULT_TRACKS
+    if ensemble < 1:
+        raise ConeracerError(f"--ensemble {ensemble}: use 1 (the best snapshot alone) or more")
     snaps = [(run, step, path) for run in runs for step, path in snapshots(run, from_step, every)]
+    if ensemble > len(snaps):
+        raise ConeracerError(f"--ensemble {ensemble}: only {len(snaps)} snapshots to choose from")
+    known = {}
+    rp = report_path(out)
+    if rp.is_file():
+        try:
+            old = json.loads(rp.read_text())
+            if old.get("tracks") == specs and old.get("seed") == seed:
+                known = {r["sha256"]: r for r in old.get("snapshots", []) if "sha256" in r}
+        except (ValueError, KeyError, TypeError):
+            known = {}  # an unreadable earlier report: drive everything again
     rows = []
     with tempfile.TemporaryDirectory(prefix="coneracer-select-") as tmp:
         for i, (run, step, path) in enumerate(snaps):
-            model = Path(tmp) / f"{i}-step-{step}.onnx"
-            exp = export(path, model, parity_n=200)
-            prof = profile or exp["metadata"]["profile"]
-            res = evaluate(str(model), specs, prof, seed=seed, jobs=jobs, baseline=False)
-            row = {"run": str(run), "step": step, "snapshot": str(path), "completed": res["completed"], "tracks": res["tracks"],
-                   "completion_rate": res["completion_rate"], "mean_lap_time_s": res["mean_lap_time_s"],
-                   "off_track": res["off_track"], "cones_hit": res["cones_hit"],
-                   "groups": {g: v["model"]["completed"] for g, v in res["groups"].items()}, "failed": res["failed"]}
+            sha = _sha(path)
+            if sha in known:
+                row = {**known[sha], "run": str(run), "step": step, "snapshot": str(path), "reused": True}
+            else:
+                model = Path(tmp) / f"{i}-step-{step}.onnx"
+                exp = export(path, model, parity_n=200)
+                row = {"run": str(run), "step": step, "snapshot": str(path), "sha256": sha,
+                       **_drive(model, specs, profile or exp["metadata"]["profile"], seed, jobs)}
             rows.append(row)
             if progress:
                 progress(row)
-    best = min(rows, key=rank_key)
-    selection = {"tracks": specs, "seed": seed, "snapshots": len(rows), "runs": [str(r) for r in runs], "step": best["step"],
-                 "completed": best["completed"], "of": best["tracks"], "mean_lap_time_s": best["mean_lap_time_s"]}
-    final = export(best["snapshot"], out, extra={"selection": json.dumps(selection)})  # the full parity check on the one that ships
+        ranked = sorted(rows, key=rank_key)
+        best = ranked[0]
+        chosen = [r["snapshot"] for r in ranked[:ensemble]]
+        ens_row = None
+        if ensemble > 1:
+            model = Path(tmp) / "ensemble.onnx"
+            exp = export(chosen, model, parity_n=200)
+            ens_row = {"members": chosen, **_drive(model, specs, profile or exp["metadata"]["profile"], seed, jobs)}
+            if progress:
+                progress({**ens_row, "run": "ensemble", "step": len(chosen)})
+    fig = ens_row or best
+    selection = {"tracks": specs, "seed": seed, "snapshots": len(rows), "runs": [str(r) for r in runs],
+                 "steps": [r["step"] for r in ranked[:ensemble]], "completed": fig["completed"], "of": fig["tracks"],
+                 "mean_lap_time_s": fig["mean_lap_time_s"]}
+    # the full parity check on the one that ships
+    final = export(chosen if ensemble > 1 else best["snapshot"], out, extra={"selection": json.dumps(selection)})
     result = {"runs": [str(r) for r in runs], "tracks": specs, "seed": seed, "chosen": best["snapshot"],
-              "chosen_step": best["step"], "model": final["model"], "max_abs_diff": final["max_abs_diff"], "snapshots": rows}
-    report_path(out).write_text(json.dumps(result, indent=1) + "\n")
+              "chosen_step": best["step"], "ensemble": ens_row, "model": final["model"],
+              "max_abs_diff": final["max_abs_diff"], "snapshots": rows}
+    rp.write_text(json.dumps(result, indent=1) + "\n")
     return result
 
 
@@ -102,6 +145,8 @@ def register_select(sub) -> None:
                    help=f"validation tracks (default {' '.join(DEFAULT_TRACKS)}); generated:KIND:N@FIRST takes "
                         "seeds FIRST..FIRST+N-1, below training's")
     p.add_argument("--from-step", type=int, default=0, help="only snapshots at or after this step")
+    p.add_argument("--ensemble", type=int, default=1, metavar="K",
+                   help="export the mean-Q ensemble of the K best snapshots (default 1: the best alone)")
     p.add_argument("--every", type=int, default=1, help="every K-th snapshot, counted back from the last")
     p.add_argument("--profile", default=None, help="the profile to drive (default: the model's own)")
     p.add_argument("--seed", type=int, default=0, help="the simulation's noise seed")
@@ -116,16 +161,20 @@ def cmd_select(args) -> int:
     need_torch("select")
 
     def tick(r):
-        print(f"  {r['run']} step {r['step']:>9}: {r['completed']} / {r['tracks']} completed, off-track {r['off_track']}, "
+        print(f"  {r['run']} step {r['step']:>9}{' (earlier report)' if r.get('reused') else ''}: {r['completed']} / {r['tracks']} completed, off-track {r['off_track']}, "
               f"mean lap {r['mean_lap_time_s']} s {r['groups']}", file=sys.stderr, flush=True)
 
     res = select(args.run, args.out, args.tracks, profile=args.profile, from_step=args.from_step, every=args.every,
-                 jobs=args.jobs, seed=args.seed, progress=tick)
+                 jobs=args.jobs, seed=args.seed, ensemble=args.ensemble, progress=tick)
     if args.json:
         print(json.dumps(res))
     else:
         best = next(r for r in res["snapshots"] if r["snapshot"] == res["chosen"])
-        print(f"chose {res['chosen']} of {len(res['snapshots'])} snapshots: {best['completed']} / {best['tracks']} "
+        if res["ensemble"]:
+            e = res["ensemble"]
+            print(f"ensemble of the {len(e['members'])} best: {e['completed']} / {e['tracks']} validation tracks, "
+                  f"mean lap {e['mean_lap_time_s']} s")
+        print(f"best alone {res['chosen']} of {len(res['snapshots'])} snapshots: {best['completed']} / {best['tracks']} "
               f"validation tracks, mean lap {best['mean_lap_time_s']} s; wrote {res['model']} "
               f"(parity {res['max_abs_diff']:.2e}); table in {report_path(args.out)}")
     return 0
