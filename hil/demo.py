@@ -30,10 +30,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-# The demo's default driver. The shipped Q-network (models/rc-1-10.onnx) does not yet finish the
-# demo's two laps reliably (README, "Training": its eval), so the main job drives pure pursuit on
-# the SLAM map until a model does; `--policy onnx` drives the shipped model.
-DEFAULT_POLICY = "pure-pursuit"
+# The demo's default driver: the shipped Q-network for the profile (models/<profile>.onnx, under
+# the speed envelope its metadata names), or pure pursuit on the SLAM map for a profile that has
+# no shipped model (ads-dv). README, "Training": what the shipped model laps.
 
 
 def shipped_model(profile_name: str) -> str | None:
@@ -42,8 +41,10 @@ def shipped_model(profile_name: str) -> str | None:
 
 
 def default_policy(profile_name: str, policy: str | None = None) -> tuple[str, str | None]:
-    """(policy, model) for the demo: `onnx` means the shipped model for this profile."""
-    policy = policy or DEFAULT_POLICY
+    """(policy, model) for the demo: `onnx` means the shipped model for this profile; no policy
+    given: the shipped model where there is one, else pure pursuit."""
+    if policy is None:
+        policy = "onnx" if shipped_model(profile_name) else "pure-pursuit"
     if policy == "onnx":
         model = shipped_model(profile_name)
         if model is None:
@@ -147,7 +148,7 @@ def register_demo(sub) -> None:
     p.add_argument("--profile", default=None, help="vehicle profile (default: rc-1-10)")
     p.add_argument("--laps", type=int, default=2)
     p.add_argument("--policy", choices=("onnx", "pure-pursuit"), default=None,
-                   help="default pure-pursuit; onnx without --model: the shipped model (models/<profile>.onnx)")
+                   help="default: the shipped model (models/<profile>.onnx) where the profile has one, else pure-pursuit")
     p.add_argument("--model", default=None, help="an ONNX model (implies --policy onnx)")
     p.add_argument("--envelope", default="model", metavar="SETTING",
                    help="the model's speed envelope: model (its own, default), off, or an aggressiveness in (0, 1]")

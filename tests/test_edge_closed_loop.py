@@ -165,14 +165,17 @@ def test_kill_9_loses_at_most_about_a_second_and_closed_segments_stay_whole(tmp_
 
 @pytest.mark.slow
 def test_demo_command_prints_the_documented_json_and_writes_log_and_plot(tmp_path):
+    """The main job on its defaults: the shipped model drives, through the bus, and finishes."""
+    from hil.demo import shipped_model
+
     p = subprocess.run([sys.executable, "-m", "edge", "demo", "--laps", "1", "--json", "--log-dir", str(tmp_path / "logs"),
                         "--plot", str(tmp_path / "demo.png")], capture_output=True, text=True, timeout=600)
     assert p.returncode in (0, 1), p.stderr[-2000:]  # 1: the mission did not finish (the JSON says why)
     out = json.loads(p.stdout.strip().splitlines()[-1])
     for key in ("laps_completed", "lap_times_s", "off_track", "cones_hit", "final_state", "policy", "log"):
         assert key in out, key
-    assert out["policy"] == "pure-pursuit" and out["profile"] == "rc-1-10"
-    assert (p.returncode == 0) == (out["final_state"] == "AS_FINISHED")
+    assert out["policy"] == "onnx" and out["model"] == shipped_model("rc-1-10") and out["profile"] == "rc-1-10"
+    assert p.returncode == 0 and out["final_state"] == "AS_FINISHED" and out["laps_completed"] == 1, out
     assert Path(out["log"]).is_dir() and list(Path(out["log"]).glob("seg-*.mcap"))
     assert (tmp_path / "demo.png").stat().st_size > 10_000
 

@@ -524,7 +524,11 @@ def test_the_shipped_model_fits_the_car_and_says_how_it_was_made(rc):
     from pathlib import Path
 
     assert Path(path).stat().st_size < 5_000_000
-    assert default_policy("rc-1-10", "onnx") == ("onnx", path)
+    assert default_policy("rc-1-10", "onnx") == ("onnx", path) == default_policy("rc-1-10")
+    assert default_policy("ads-dv") == ("pure-pursuit", None), "no shipped ads-dv model: the demo drives pure pursuit"
+    members = json.loads(pol.metadata["ensemble"])  # the mean of the run's best snapshots on validation tracks
+    sel = json.loads(pol.metadata["selection"])
+    assert len(members) == 5 and [m["step"] for m in members] == sel["steps"] and all("@50000" in t for t in sel["tracks"])
 
 
 def test_the_expert_check_drives_the_demonstrations_round_a_wide_circle():
