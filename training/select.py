@@ -1,8 +1,8 @@
 """`coneracer select`: pick the run's best policy snapshot on validation tracks, and export it.
 
-DQN's greedy policy changes a lot from one checkpoint to the next (the shipped config's run lapped
-9 of 10 tight tracks at 500,000 steps and 6 of 10 after 300,000 more), so the last network of a run
-is a draw, not its best. Training keeps the policy at every checkpoint (`snapshots/` in the run
+DQN's greedy policy changes a lot from one checkpoint to the next (the `default` run's snapshots
+from 300,000 steps on completed 23 to 28 of the 30 validation tracks, in no order of step, and its
+last one 23), so the last network of a run is a draw, not its best. Training keeps the policy at every checkpoint (`snapshots/` in the run
 folder); this command exports each to ONNX (with export's parity check), drives it through the
 car's own runner with SLAM in the loop (as `coneracer eval` does) on validation tracks, and keeps
 the one that completes most, ties broken by fewer off-track excursions and then by the shorter mean lap.
@@ -17,8 +17,8 @@ Several runs (seeds, settings) can be given: their snapshots are ranked together
 exports the mean-Q ensemble of the K best instead (training.dqn.QEnsemble), after driving it on the
 same validation tracks too. A snapshot already driven on the same tracks and seed (its file's
 SHA-256 in an earlier report at the same `--out`) is not driven again, so re-ranking or another K
-costs only the new drives. Writes the chosen
-model to `--out` and, beside it, `NAME.select.json`: every snapshot's figures and the choice.
+costs only the new drives. Writes the chosen model to `--out` and, beside it, `NAME.select.json`:
+every snapshot's figures and the choice.
 """
 
 from __future__ import annotations
