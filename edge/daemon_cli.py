@@ -7,7 +7,6 @@ import signal
 from dataclasses import replace
 
 from edge.config import CanConfig, ZenohConfig, load_config
-from edge.envelope import parse_setting
 
 
 def register_edge(sub) -> None:
@@ -49,7 +48,6 @@ def config_from_args(args):
     if over.get("model") and "policy" not in over:
         over["policy"] = "onnx"
     cfg = replace(cfg, **over)
-    parse_setting(cfg.envelope)  # a bad --envelope is one line naming what is accepted
     if args.can:
         cfg = replace(cfg, can=CanConfig(interface=None, channel=None, bitrate=cfg.can.bitrate))
     return cfg

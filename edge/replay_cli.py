@@ -61,10 +61,7 @@ def cmd_replay(args) -> int:
     if args.model or args.config or args.envelope:
         overrides = {"model": args.model}
         if args.envelope:
-            from edge.envelope import parse_setting
-
-            parse_setting(args.envelope)  # one line naming what is accepted
-            overrides["envelope"] = args.envelope
+            overrides["envelope"] = args.envelope  # checked where the policy is built (edge/replay.py)
         if args.config:
             try:
                 with open(args.config, "rb") as f:

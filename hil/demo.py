@@ -43,10 +43,10 @@ def shipped_model(profile_name: str) -> str | None:
 def default_policy(profile_name: str, policy: str | None = None) -> tuple[str, str | None]:
     """(policy, model) for the demo: `onnx` means the shipped model for this profile; no policy
     given: the shipped model where there is one, else pure pursuit."""
+    model = shipped_model(profile_name)
     if policy is None:
-        policy = "onnx" if shipped_model(profile_name) else "pure-pursuit"
+        policy = "onnx" if model else "pure-pursuit"
     if policy == "onnx":
-        model = shipped_model(profile_name)
         if model is None:
             from edge.errors import ConeracerError
 

@@ -353,7 +353,7 @@ def test_an_ensemble_exports_the_mean_q_of_its_members_as_one_model(exported, tm
     res = export([d / "run" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt"], tmp_path / "ens.onnx")
     assert res["max_abs_diff"] <= 1e-5
     members = json.loads(res["metadata"]["ensemble"])
-    assert [m["step"] for m in members] == [300, 300] and len(members) == 2
+    assert [m["step"] for m in members] == [300, 300] and [m["run"] for m in members] == ["run", "b"]
     nets = []
     for p in (d / "run" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt"):
         ck = torch.load(p, weights_only=False)

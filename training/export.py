@@ -61,8 +61,9 @@ SHARED = ("encoder", "profile", "action_table", "decision_period_s", "speed_enve
 
 
 def load_networks(checkpoints):
-    """(network, metadata, step) for one checkpoint, or for several: their mean-Q ensemble
-    (`training.dqn.QEnsemble`), each member checked to share `SHARED` with the first."""
+    """(network, metadata, step, training config) for one checkpoint, or for several: their mean-Q
+    ensemble (`training.dqn.QEnsemble`), each member checked to share `SHARED` with the first (the
+    same encoder and action table fix the network's input and output shapes)."""
     from training.dqn import QEnsemble, QNet
     from training.train import load_checkpoint
 
@@ -77,9 +78,6 @@ def load_networks(checkpoints):
                 if ck["meta"].get(k) != cks[0]["meta"].get(k):
                     raise ConeracerError(f"ensemble: {p} has {k} {str(ck['meta'].get(k))[:60]!r}, {paths[0]} has "
                                          f"{str(cks[0]['meta'].get(k))[:60]!r}: members must share {', '.join(SHARED)}")
-            if ck["learner"]["spec"]["obs_shape"] != cks[0]["learner"]["spec"]["obs_shape"]:
-                raise ConeracerError(f"ensemble: {p} takes observations {ck['learner']['spec']['obs_shape']}, "
-                                     f"{paths[0]} {cks[0]['learner']['spec']['obs_shape']}")
         net = QNet.from_spec(ck["learner"]["spec"])
         net.load_state_dict(ck["learner"]["q"])
         net.eval()
@@ -88,7 +86,11 @@ def load_networks(checkpoints):
     meta = dict(cks[0]["meta"])
     if len(nets) == 1:
         return nets[0], meta, int(cks[0]["step"]), cks[0]["config"]
-    members = [{"file": Path(p).name, "run": Path(p).resolve().parent.parent.name, "step": int(ck["step"]),
+    def run_of(p) -> str:  # runs/NAME/checkpoint.pt or runs/NAME/snapshots/step-N.pt
+        d = Path(p).resolve().parent
+        return d.parent.name if d.name == "snapshots" else d.name
+
+    members = [{"file": Path(p).name, "run": run_of(p), "step": int(ck["step"]),
                 "config_digest": ck["meta"].get("config_digest")} for p, ck in zip(paths, cks)]
     meta["ensemble"] = members
     return QEnsemble(nets).eval(), meta, max(m["step"] for m in members), cks[0]["config"]
@@ -106,7 +108,6 @@ def export(checkpoint, out: str | Path, *, parity_n: int = 1000, extra: dict | N
     from edge.policy import OnnxPolicy
 
     net, meta, step, config = load_networks(checkpoint)
-    ck = {"step": step, "config": config}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     dummy = torch.zeros(1, *net.obs_shape)
@@ -119,7 +120,7 @@ def export(checkpoint, out: str | Path, *, parity_n: int = 1000, extra: dict | N
     model = onnx.load(str(tmp))
     props = {"encoder": meta["encoder"], "action_table": meta["action_table"], "profile": meta["profile"],
              "config_digest": meta["config_digest"], "config_name": meta.get("config_name", ""),
-             "decision_period_s": str(meta["decision_period_s"]), "trained_steps": str(ck["step"]),
+             "decision_period_s": str(meta["decision_period_s"]), "trained_steps": str(step),
              **({"init_from": json.dumps(meta["init_from"])} if meta.get("init_from") else {}),
              **({"speed_envelope": meta["speed_envelope"]} if meta.get("speed_envelope") else {}),
              **({"ensemble": json.dumps(meta["ensemble"])} if meta.get("ensemble") else {}),
@@ -129,10 +130,10 @@ def export(checkpoint, out: str | Path, *, parity_n: int = 1000, extra: dict | N
         e = model.metadata_props.add()
         e.key, e.value = k, v
     kind = f"mean of {len(meta['ensemble'])} Q-networks" if meta.get("ensemble") else "Q-network"
-    model.doc_string = f"coneracer {kind} ({meta['encoder']}, {meta['profile']}, {ck['step']} steps)"
+    model.doc_string = f"coneracer {kind} ({meta['encoder']}, {meta['profile']}, {step} steps)"
     onnx.checker.check_model(model)
     onnx.save(model, str(tmp))
-    obs = parity_observations(ck["config"]["env"], parity_n)
+    obs = parity_observations(config["env"], parity_n)
     sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
     got = sess.run([OUTPUT_NAME], {INPUT_NAME: obs})[0]
     with torch.no_grad():
