@@ -9,7 +9,7 @@ from pathlib import Path
 
 from edge.errors import ConeracerError
 
-GENERATORS = ("seed", "seed-simple", "hard", "tight")
+GENERATORS = ("seed", "seed-simple", "hard", "tight", "twisty")
 DEFAULT_TRACK = Path(__file__).parent / "tracks" / "FSG.yaml"
 
 

@@ -14,6 +14,12 @@
 - `tight`: the same construction on a compact lap (120-200 m) with 6-10 corners and hairpins down
   to the rules' minimum (outer radius 4.5 m): what real autocross layouts look like (FSG, the EUFS
   and QUT test tracks have a quarter to a half of their lap under 10 m radius; `hard` has a tenth).
+- `twisty`: the same construction off FS rules, like the EUFS and QUT test layouts are: hairpins
+  to a 3 m outer radius (full scale; about the tightest either car turns), lanes from 2.6 m to over
+  6 m wide, cone gaps drawn per track from 1.6 to 6 m, and sometimes a slalom that folds the lane
+  back on itself once to three times. Those layouts have 1.8-2.5 m centreline radii, 10-30 % of
+  the lap under 5 m, 2.6-7.6 m widths and 1.6-3.6 m median gaps; `tight` stops at 3.4 m, 6 % and
+  4.3 m gaps.
 
 Every candidate is checked (`hil.validate`); a failed draw is redrawn from the same generator, so a
 seed always gives the same track. All lengths are full scale: profiles scale them (`Track.scaled`).
@@ -202,9 +208,17 @@ def _straight_runs(straight: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5, size_m: tuple = (60.0, 80.0),
-                    corners: tuple = (5, 9), inner_clear_m: float = 2.0, spread: float = 2.2):
-    w_min = rules.min_width_m + 0.3
-    w_max = w_min + rng.uniform(0.5, 2.0)
+                    corners: tuple = (5, 9), inner_clear_m: float = 2.0, spread: float = 2.2,
+                    width_m: tuple | None = None, width_extra_m: tuple = (0.5, 2.0),
+                    spacing_m: tuple | None = None, serpentine: float = 0.0):
+    """`width_m`: the narrowest width is drawn from this range (default: just over the rules'
+    minimum); the widest is that plus a draw from `width_extra_m`. `spacing_m`: the largest cone
+    spacing is drawn per track from this range (default: 0.85 of the rules' maximum).
+    `serpentine`: the chance that the chicane is instead 1-3 swings wide enough to fold the lane
+    back on itself (hairpin after hairpin, as in test-track slaloms)."""
+    w_min = rules.min_width_m + 0.3 if width_m is None else rng.uniform(*width_m)
+    w_max = w_min + rng.uniform(*width_extra_m)
+    max_spacing = rules.max_cone_spacing_m * 0.85 if spacing_m is None else rng.uniform(*spacing_m)
     r_min = max(rules.min_outer_radius_m - w_min / 2.0, w_max / 2.0 + inner_clear_m) + 0.5
     nv = int(rng.integers(*corners))
     R = rng.uniform(*size_m)
@@ -245,13 +259,18 @@ def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5, s
     host = next(((a, n) for a, n in rest if n * ds > 45.0), None)
     if host is None and best * ds > 60.0:
         host = (start_best, best)
+    if serpentine and host is None and best * ds > 18.0:
+        host = (start_best, best)
     chicane = host is not None and rng.uniform() < 0.9
     if chicane:
-        Lc = rng.uniform(28.0, 40.0)
-        A = rng.uniform(2.0, 3.5)
+        Lc, A, swings = rng.uniform(28.0, 40.0), rng.uniform(2.0, 3.5), 1
+        if rng.uniform() < serpentine:
+            swings = int(rng.integers(1, 4))
+            Lc = min(swings * rng.uniform(12.0, 18.0), host[1] * ds - 6.0)
+            A = rng.uniform(2.5, 4.5)
         a0 = host[0] + int(5.0 / ds)
         u = ((s_idx - a0) % len(centre)) * ds / Lc
-        offset = np.where(u < 1.0, A * np.sin(2 * np.pi * u) * np.sin(np.pi * u) ** 2, 0.0)
+        offset = np.where(u < 1.0, A * np.sin(2 * np.pi * swings * u) * np.sin(np.pi * u) ** 2, 0.0)
     if chicane and host[0] == start_best:
         start_k = (a0 + int((Lc + 0.6 * (best * ds - Lc - 5.0)) / ds)) % len(centre)
     else:
@@ -278,8 +297,8 @@ def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5, s
     # roll so the start line sits on the chosen straight
     left, right = np.roll(left, -start_k, axis=0), np.roll(right, -start_k, axis=0)
     c0, t0 = np.roll(centre, -start_k, axis=0), np.roll(tangent, -start_k, axis=0)
-    blue = _place_cones(left, rules.max_cone_spacing_m * 0.85, 1.2)
-    yellow = _place_cones(right, rules.max_cone_spacing_m * 0.85, 1.2)
+    blue = _place_cones(left, max_spacing, min(1.2, max_spacing))
+    yellow = _place_cones(right, max_spacing, min(1.2, max_spacing))
     n0 = normal[start_k]
     w0 = width[start_k] / 2
     orange = np.array([c0[0] + n0 * (w0 + 0.3) + t0[0] * k for k in (-0.3, 0.3)] +
@@ -318,8 +337,27 @@ def tight_track(seed: int, rules: FsRules = TIGHT_RULES) -> Track:
     raise GenerationError(f"tight generator found no valid track for seed {seed} in {MAX_ATTEMPTS} draws")
 
 
+# test-track layouts go below FS rules: hairpins of 3 m outer radius (the 1:10 car's and the
+# ADS-DV's tightest turn is about 2.5 m at the rear axle, full scale), 2.6 m lanes, 6 m gaps
+TWISTY_RULES = FsRules(min_width_m=2.5, max_cone_spacing_m=6.5, min_outer_radius_m=3.0)
+
+
+def twisty_track(seed: int, rules: FsRules = TWISTY_RULES) -> Track:
+    """A compact lap of many very tight corners, off FS rules (see module docstring), inside `rules`."""
+    rng = np.random.default_rng([seed, 0x5457])
+    for _ in range(MAX_ATTEMPTS):
+        t = _hard_candidate(rng, rules, size_m=(22.0, 40.0), corners=(7, 13), inner_clear_m=0.5, spread=2.2,
+                            width_m=(2.6, 3.6), width_extra_m=(0.3, 3.0), spacing_m=(1.6, 6.0),
+                            serpentine=0.7)
+        if t is None:
+            continue
+        if not check_fs_rules(t, rules):
+            return _with_name(t, f"twisty-{seed}")
+    raise GenerationError(f"twisty generator found no valid track for seed {seed} in {MAX_ATTEMPTS} draws")
+
+
 def generate(kind: str, seed: int) -> Track:
-    """`seed`, `seed-simple`, `hard` or `tight`."""
+    """`seed`, `seed-simple`, `hard`, `tight` or `twisty`."""
     if kind == "seed":
         return seed_track(seed)
     if kind in ("seed-simple", "simple"):
@@ -328,4 +366,6 @@ def generate(kind: str, seed: int) -> Track:
         return hard_track(seed)
     if kind == "tight":
         return tight_track(seed)
-    raise ValueError(f"unknown generator {kind!r}: use seed, seed-simple, hard or tight")
+    if kind == "twisty":
+        return twisty_track(seed)
+    raise ValueError(f"unknown generator {kind!r}: use seed, seed-simple, hard, tight or twisty")

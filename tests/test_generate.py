@@ -5,25 +5,27 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.generate import TIGHT_RULES, generate, hard_track, seed_track, tight_track
+from hil.generate import TIGHT_RULES, TWISTY_RULES, generate, hard_track, seed_track, tight_track
 from hil.validate import FsRules, check_fs_rules, validate_track
 
 SEEDS = range(100)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard", "tight"])
+@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard", "tight", "twisty"])
 def test_hundred_seeded_tracks_validate(kind):
     for seed in SEEDS:
         t = generate(kind, seed)
-        assert validate_track(t, FsRules().min_width_m) == [], (kind, seed)
+        assert validate_track(t, TWISTY_RULES.min_width_m if kind == "twisty" else FsRules().min_width_m) == [], (kind, seed)
         if kind == "hard":
             assert check_fs_rules(t) == [], seed
         if kind == "tight":
             assert check_fs_rules(t, TIGHT_RULES) == [], seed
+        if kind == "twisty":
+            assert check_fs_rules(t, TWISTY_RULES) == [], seed
 
 
-@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard", "tight"])
+@pytest.mark.parametrize("kind", ["seed", "seed-simple", "hard", "tight", "twisty"])
 def test_same_seed_same_track_other_seed_other_track(kind):
     a, b, c = generate(kind, 11), generate(kind, 11), generate(kind, 12)
     np.testing.assert_array_equal(a.blue, b.blue)
