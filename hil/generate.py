@@ -16,8 +16,8 @@
   and QUT test tracks have a quarter to a half of their lap under 10 m radius; `hard` has a tenth).
 - `twisty`: the same construction off FS rules, like the EUFS and QUT test layouts are: hairpins
   to a 3 m outer radius (full scale; about the tightest either car turns), lanes from 2.6 m to over
-  6 m wide, cone gaps drawn per track from 1.6 to 6 m, and sometimes a slalom that folds the lane
-  back on itself once to three times. Those layouts have 1.8-2.5 m centreline radii, 10-30 % of
+  6 m wide, cone gaps drawn per track from 1.6 to 6 m, and often a meander: the lane folded into
+  parallel lanes joined by hairpins, once or twice. Those layouts have 1.8-2.5 m centreline radii, 10-30 % of
   the lap under 5 m, 2.6-7.6 m widths and 1.6-3.6 m median gaps; `tight` stops at 3.4 m, 6 % and
   4.3 m gaps.
 
@@ -207,21 +207,58 @@ def _straight_runs(straight: np.ndarray) -> list[tuple[int, int]]:
     return sorted(runs, key=lambda r: -r[1])
 
 
+def _meander(rng: np.random.Generator, verts: np.ndarray, radii: np.ndarray, r_min: float, w_max: float):
+    """The polygon's longest edge folded into one or two teeth of a comb: the lane leaves the edge
+    at a right angle, runs 10-24 m, turns back through a U of two quarter turns at its tightest
+    radius, runs back beside itself one lane pitch over, and so on: hairpin after hairpin with the
+    lanes side by side (the EUFS test layouts' slaloms). None where the edge is too short."""
+    nxt = np.roll(verts, -1, axis=0)
+    length = np.linalg.norm(nxt - verts, axis=1)
+    i = int(np.argmax(length))
+    u = (nxt[i] - verts[i]) / length[i]
+    v = np.array([-u[1], u[0]])
+    if v @ (verts[i] + nxt[i]) < 0.0:  # outwards, mostly
+        v = -v
+    if rng.uniform() < 0.3:
+        v = -v
+    r = r_min * rng.uniform(1.0, 1.25)
+    pitch = max(w_max + rng.uniform(1.8, 3.5), 2.35 * r)  # lane centre to lane centre
+    teeth = int(rng.integers(1, 3))
+    depth = rng.uniform(10.0, 24.0)
+    span = teeth * 2.0 * pitch - pitch
+    turn, _ = _turns(verts)
+    t_in = radii[i] * math.tan(abs(turn[i]) / 2.0) + r  # both corners' tangents on each end piece
+    t_out = radii[(i + 1) % len(verts)] * math.tan(abs(turn[(i + 1) % len(verts)]) / 2.0) + r
+    room = length[i] - span - (t_in + t_out) / 0.85
+    if room <= 0.0:
+        return None
+    a0 = t_in / 0.85 + rng.uniform(0.0, room)
+    pts = []
+    for k in range(teeth):
+        base = verts[i] + u * (a0 + 2.0 * pitch * k)
+        pts += [base, base + v * depth, base + v * depth + u * pitch, base + u * pitch]
+    verts = np.vstack([verts[: i + 1], pts, verts[i + 1:]])
+    radii = np.concatenate([radii[: i + 1], np.full(len(pts), r), radii[i + 1:]])
+    return verts, radii
+
+
 def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5, size_m: tuple = (60.0, 80.0),
                     corners: tuple = (5, 9), inner_clear_m: float = 2.0, spread: float = 2.2,
                     width_m: tuple | None = None, width_extra_m: tuple = (0.5, 2.0),
-                    spacing_m: tuple | None = None, serpentine: float = 0.0):
+                    spacing_m: tuple | None = None, meander: float = 0.0):
     """`width_m`: the narrowest width is drawn from this range (default: just over the rules'
     minimum); the widest is that plus a draw from `width_extra_m`. `spacing_m`: the largest cone
     spacing is drawn per track from this range (default: 0.85 of the rules' maximum).
-    `serpentine`: the chance that the chicane is instead 1-3 swings wide enough to fold the lane
-    back on itself (hairpin after hairpin, as in test-track slaloms)."""
+    `meander`: the chance of a meander on the longest edge (`_meander`)."""
     w_min = rules.min_width_m + 0.3 if width_m is None else rng.uniform(*width_m)
     w_max = w_min + rng.uniform(*width_extra_m)
     max_spacing = rules.max_cone_spacing_m * 0.85 if spacing_m is None else rng.uniform(*spacing_m)
     r_min = max(rules.min_outer_radius_m - w_min / 2.0, w_max / 2.0 + inner_clear_m) + 0.5
     nv = int(rng.integers(*corners))
     R = rng.uniform(*size_m)
+    folded = meander > 0.0 and rng.uniform() < meander
+    if folded:  # a lap with a meander is drawn larger, with fewer corners, so an edge has room for it
+        nv, R = corners[0], 1.4 * R
     ang = (np.arange(nv) + rng.uniform(-0.3, 0.3, nv)) * 2 * np.pi / nv + rng.uniform(0, 2 * np.pi)
     rad = R * rng.uniform(0.45, 1.0, nv)
     # one forced hairpin: a far vertex with its neighbours pulled in and close by in angle
@@ -236,6 +273,11 @@ def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5, s
     verts = np.column_stack([rad * np.cos(ang), rad * np.sin(ang)])
     radii = r_min * rng.uniform(1.0, spread, nv)
     radii[h] = r_min
+    if folded:
+        got = _meander(rng, verts, radii, r_min, w_max)
+        if got is None:
+            return None
+        verts, radii = got
     radii = _fit_radii(verts, radii)
     if radii is None or np.any(radii < r_min):
         return None
@@ -259,18 +301,13 @@ def _hard_candidate(rng: np.random.Generator, rules: FsRules, ds: float = 0.5, s
     host = next(((a, n) for a, n in rest if n * ds > 45.0), None)
     if host is None and best * ds > 60.0:
         host = (start_best, best)
-    if serpentine and host is None and best * ds > 18.0:
-        host = (start_best, best)
     chicane = host is not None and rng.uniform() < 0.9
     if chicane:
-        Lc, A, swings = rng.uniform(28.0, 40.0), rng.uniform(2.0, 3.5), 1
-        if rng.uniform() < serpentine:
-            swings = int(rng.integers(1, 4))
-            Lc = min(swings * rng.uniform(12.0, 18.0), host[1] * ds - 6.0)
-            A = rng.uniform(2.5, 4.5)
+        Lc = rng.uniform(28.0, 40.0)
+        A = rng.uniform(2.0, 3.5)
         a0 = host[0] + int(5.0 / ds)
         u = ((s_idx - a0) % len(centre)) * ds / Lc
-        offset = np.where(u < 1.0, A * np.sin(2 * np.pi * swings * u) * np.sin(np.pi * u) ** 2, 0.0)
+        offset = np.where(u < 1.0, A * np.sin(2 * np.pi * u) * np.sin(np.pi * u) ** 2, 0.0)
     if chicane and host[0] == start_best:
         start_k = (a0 + int((Lc + 0.6 * (best * ds - Lc - 5.0)) / ds)) % len(centre)
     else:
@@ -348,7 +385,7 @@ def twisty_track(seed: int, rules: FsRules = TWISTY_RULES) -> Track:
     for _ in range(MAX_ATTEMPTS):
         t = _hard_candidate(rng, rules, size_m=(22.0, 40.0), corners=(7, 13), inner_clear_m=0.5, spread=2.2,
                             width_m=(2.6, 3.6), width_extra_m=(0.3, 3.0), spacing_m=(1.6, 6.0),
-                            serpentine=0.7)
+                            meander=0.6)
         if t is None:
             continue
         if not check_fs_rules(t, rules):

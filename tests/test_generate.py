@@ -108,3 +108,38 @@ def test_tight_tracks_are_compact_with_hairpins_down_to_the_fs_minimum():
     assert np.median(tight_frac) > 0.15
     assert np.median(r_min) < 0.6 * np.median(r_min_hard)
     assert min(r_min) > TIGHT_RULES.min_outer_radius_m - 0.5 * 5.0  # inner edge never folds
+
+
+def test_twisty_tracks_cover_the_test_layouts_that_fs_rules_rule_out():
+    """`twisty` goes where the EUFS / QUT test layouts go and `tight` does not: more of the lap in
+    hairpins, and tighter ones, lanes under 3 m and over 5.5 m wide, cone gaps from under 2.5 m to over 4 m, and
+    meanders that fold the lane back on itself (U-turns both ways: the heading swings by more
+    than 150 degrees within 20 m one way, and somewhere the other way)."""
+    from hil.generate import twisty_track
+
+    r_min, r_min_tight, under5, under5_tight, w_min, w_max, gaps, slaloms = [], [], [], [], [], [], [], 0
+    for seed in range(30):
+        t = twisty_track(seed)
+        assert check_fs_rules(t, TWISTY_RULES) == [], seed
+        g = t.geometry()
+        r_min.append(1.0 / np.abs(g.curvature).max())
+        gt = tight_track(seed).geometry()
+        r_min_tight.append(1.0 / np.abs(gt.curvature).max())
+        under5.append(np.mean(np.abs(g.curvature) > 0.2))  # radius under 5 m
+        under5_tight.append(np.mean(np.abs(gt.curvature) > 0.2))
+        w_min.append(g.width.min())
+        w_max.append(g.width.max())
+        b = t.blue[g.blue_order]
+        gaps.append(np.median(np.linalg.norm(np.diff(b, axis=0), axis=1)))
+        ds = np.median(np.diff(g.s))
+        h = np.unwrap(g.heading)
+        k = int(20.0 / ds)
+        swing = h[k:] - h[:-k]  # heading change over 20 m
+        if (swing > np.radians(150)).any() and (swing < -np.radians(150)).any():
+            slaloms += 1
+    assert np.median(r_min) < 0.95 * np.median(r_min_tight) and min(r_min) < 0.8 * min(r_min_tight)
+    assert np.median(under5) > 1.5 * np.median(under5_tight)
+    assert min(r_min) > 2.0  # never tighter than the cars turn (about 2.5 m at the rear axle)
+    assert min(w_min) < 3.0 and max(w_max) > 5.5
+    assert min(gaps) < 2.5 and max(gaps) > 4.0
+    assert slaloms >= 4
