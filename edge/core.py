@@ -35,6 +35,7 @@ from edge.detections import decode as decode_detections
 from edge.fastslam import FastSlam, SlamConfig
 from edge.imu import GyroBias
 from edge.imu import decode as decode_imu
+from edge.odometry import side_slip
 from edge.laps import LapCounter
 from edge.longitudinal import accel_to_request
 from edge.policy import PolicyFault, PolicyView
@@ -146,7 +147,7 @@ class EdgeCore:
             w = self.gyro.correct(self.imu[1])
         else:
             w = speed * math.tan(self.steer_meas) / veh.wheelbase_m
-        beta = math.atan(veh.cg_to_rear_m / veh.wheelbase_m * math.tan(self.steer_meas))
+        beta = side_slip(self.profile, speed, w, self.steer_meas)
         self.speed, self.yaw_rate = speed, w
         self.odo.append((t, speed, w, beta))
         if self.last_odo_t is None:

@@ -18,6 +18,7 @@ import numpy as np
 
 from edge.fastslam import FastSlam, SlamConfig
 from edge.imu import GyroBias
+from edge.odometry import side_slip
 from edge.profile import Profile
 from edge.stereo import StereoTriangulator
 from hil.sim import TruthDriver
@@ -39,7 +40,7 @@ def odometry(profile: Profile, wheels: dict, gyro: GyroBias | None = None,
             w = gyro.correct(w)
     else:
         w = v * math.tan(steer) / veh.wheelbase_m
-    beta = math.atan(veh.cg_to_rear_m / veh.wheelbase_m * math.tan(steer))
+    beta = side_slip(profile, v, w, steer)
     return v, w, beta
 
 

@@ -229,3 +229,36 @@ def test_compiled_pure_pursuit_matches_its_numpy_reference(profile):
             speed = float(rng.uniform(0, 1.2 * params.v_max_mps))
             assert a.command(pose, speed) == b.command_reference(pose, speed)
             assert a.idx == b.idx
+
+
+@pytest.mark.parametrize("name", ["rc-1-10", "ads-dv"])
+def test_odometry_side_slip_follows_the_car_when_cornering_hard(name):
+    """The car's odometry (edge.odometry.side_slip, from speed, gyro yaw rate and steering) against
+    the slip the HIL's dynamic model really has on steady circles from 0.3 to 0.9 of mu g: within
+    0.005 rad (the same single-track model, so under 1 mrad here), where the kinematic bicycle's
+    angle is off by 0.04-0.14 rad."""
+    from edge.odometry import side_slip
+    from edge.profile import load_profile
+
+    p = load_profile(name)
+    m = VehicleModel(p, "dynamic")
+    mu_g = p.tyre.mu * G
+    kin_err, dyn_err = [], []
+    for share in (0.3, 0.6, 0.9):
+        delta = 0.5 * p.steering.max_rad
+        radius = p.vehicle.wheelbase_m / math.tan(delta)  # about: the car understeers onto a wider one
+        v = math.sqrt(share * mu_g * radius)
+        s = CarState.at([[0.0, 0.0, 0.0]], v)
+        for _ in range(int(6.0 / p.sim.dt_s)):
+            tq, br = m.accel_to_command(np.array([3.0 * (v - s.vx[0])]), s.vx)
+            m.step(s, Command(steer_rad=delta, torque_nm=tq, brake=br))
+        true_beta = math.atan2(s.vy[0], s.vx[0])
+        a_lat = s.vx[0] * s.r[0]
+        assert 0.2 * mu_g < abs(a_lat) < 1.0 * mu_g
+        kin = math.atan(p.vehicle.cg_to_rear_m / p.vehicle.wheelbase_m * math.tan(s.steer[0]))
+        kin_err.append(abs(kin - true_beta))
+        dyn_err.append(abs(side_slip(p, float(s.vx[0]), float(s.r[0]), float(s.steer[0])) - true_beta))
+    assert max(dyn_err) < 0.005, dyn_err
+    assert max(kin_err) > 3.0 * max(dyn_err), (kin_err, dyn_err)
+    # at walking pace it is the kinematic angle
+    assert side_slip(p, 0.3, 0.5, 0.2) == pytest.approx(math.atan(p.vehicle.cg_to_rear_m / p.vehicle.wheelbase_m * math.tan(0.2)))
