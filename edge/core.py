@@ -35,7 +35,7 @@ from edge.detections import decode as decode_detections
 from edge.fastslam import FastSlam, SlamConfig
 from edge.imu import GyroBias
 from edge.imu import decode as decode_imu
-from edge.odometry import side_slip
+from edge.odometry import check_slip_model, side_slip
 from edge.laps import LapCounter
 from edge.longitudinal import accel_to_request
 from edge.policy import PolicyFault, PolicyView
@@ -60,6 +60,7 @@ class CoreConfig:
     runout_m: float = 4.0  # at full scale: keep driving past the line before braking
     finish_brake_pct: float = 50.0
     recent_s: float = 3.0  # the policy sees landmarks matched within this long
+    slip_model: str = "kinematic"  # odometry's side slip: kinematic | single-track (edge/odometry.py)
     supervisor: dict = field(default_factory=dict)  # overrides of SupervisorConfig
 
     def as_dict(self) -> dict:
@@ -94,6 +95,7 @@ class EdgeCore:
         self.profile = profile
         self.policy = policy
         self.cfg = cfg
+        check_slip_model(cfg.slip_model)
         self.codec = Codec()
         self.ai = AiHalf(self.codec)
         self.slam = FastSlam(SlamConfig.for_profile(profile, particles=cfg.particles, seed=cfg.seed))
@@ -147,7 +149,7 @@ class EdgeCore:
             w = self.gyro.correct(self.imu[1])
         else:
             w = speed * math.tan(self.steer_meas) / veh.wheelbase_m
-        beta = side_slip(self.profile, speed, w, self.steer_meas)
+        beta = side_slip(self.profile, speed, w, self.steer_meas, self.cfg.slip_model)
         self.speed, self.yaw_rate = speed, w
         self.odo.append((t, speed, w, beta))
         if self.last_odo_t is None:

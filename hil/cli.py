@@ -344,6 +344,8 @@ def register_slam(sub) -> None:
     ev.add_argument("--seeds", metavar="A:B", help="run seeds A..B-1 (each its own generated track with --generate) "
                     "and summarise them against the accuracy goals (scaled to the profile); replaces --seed")
     ev.add_argument("--jobs", type=int, default=1, help="parallel runs with --seeds (default 1)")
+    ev.add_argument("--slip-model", default="kinematic", choices=("kinematic", "single-track"),
+                    help="odometry's side slip (edge/odometry.py; default kinematic, as the car)")
     ev.set_defaults(func=cmd_slam_eval)
 
 
@@ -370,7 +372,8 @@ def cmd_slam_eval_seeds(args) -> int:
     else:  # one track file for every seed: checked here once
         path = args.track or getattr(args, "track_opt", None) or args.default_track
         profile, _ = _drivable(args)
-    runs = run_seeds(path, args.generate, args.profile, seeds, laps=args.laps, particles=args.particles, jobs=args.jobs)
+    runs = run_seeds(path, args.generate, args.profile, seeds, laps=args.laps, particles=args.particles, jobs=args.jobs,
+                     slip_model=args.slip_model)
     summ = summarise(runs, profile.track.scale)
     if args.json:
         _emit({"summary": summ, "runs": runs})
@@ -397,7 +400,8 @@ def cmd_slam_eval(args) -> int:
     if args.seeds:
         return cmd_slam_eval_seeds(args)
     profile, track = _drivable(args)
-    res = run_slam_eval(track, profile, laps=args.laps, seed=args.seed, particles=args.particles, record=bool(args.plot))
+    res = run_slam_eval(track, profile, laps=args.laps, seed=args.seed, particles=args.particles, record=bool(args.plot),
+                        slip_model=args.slip_model)
     paths = res.pop("_paths", None)
     if args.plot and paths is not None:
         from hil.plot import plot_slam

@@ -28,7 +28,7 @@ from hil.world import World
 
 
 def odometry(profile: Profile, wheels: dict, gyro: GyroBias | None = None,
-             standstill: bool = False) -> tuple[float, float, float]:
+             standstill: bool = False, slip_model: str = "kinematic") -> tuple[float, float, float]:
     """(speed, yaw rate, side slip) from the wheel sensors, the IMU and the measured steering."""
     veh = profile.vehicle
     v = float(np.mean(wheels["wheel_rpm"][0, 2:])) * 2 * math.pi / 60.0 * veh.wheel_radius_m
@@ -40,12 +40,12 @@ def odometry(profile: Profile, wheels: dict, gyro: GyroBias | None = None,
             w = gyro.correct(w)
     else:
         w = v * math.tan(steer) / veh.wheelbase_m
-    beta = side_slip(profile, v, w, steer)
+    beta = side_slip(profile, v, w, steer, slip_model)
     return v, w, beta
 
 
 def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, particles: int = 100,
-                  record: bool = True, standstill_s: float = 5.0) -> dict:
+                  record: bool = True, standstill_s: float = 5.0, slip_model: str = "kinematic") -> dict:
     world = World(track, profile, laps=laps, seed=seed, stereo=True)
     driver = TruthDriver(track, profile)
     start = world.state.pose()[0].copy()
@@ -77,7 +77,7 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
         out = world.step(Command(steer_rad=steer, torque_nm=torque, brake=brake))
         k = world.steps
         truth[k] = world.state.pose()[0].copy()
-        v, w, beta = odometry(profile, out.wheels, gyro, standstill=still)
+        v, w, beta = odometry(profile, out.wheels, gyro, standstill=still, slip_model=slip_model)
         odo.append((out.t, v, w, beta))
         # dead reckoning with the same odometry
         dr[0] += v * world.dt * math.cos(dr[2] + 0.5 * w * world.dt + beta)
@@ -193,22 +193,23 @@ def summarise(runs: list[dict], scale: float = 1.0) -> dict:
 
 
 def _one_seed(job: tuple) -> dict:
-    """One seeded run in a worker process: (track file or None, generator or None, profile, laps, particles, seed)."""
+    """One seeded run in a worker process: (track file or None, generator or None, profile, laps, particles, seed,
+    slip model)."""
     from edge.profile import load_profile
     from hil.generate import generate
     from hil.trackio import load_track
 
-    path, gen, profile_name, laps, particles, seed = job
+    path, gen, profile_name, laps, particles, seed, slip_model = job
     profile = load_profile(profile_name)
     track = (generate(gen, seed) if gen else load_track(path)).scaled(profile.track.scale)
-    return run_slam_eval(track, profile, laps=laps, seed=seed, particles=particles, record=False)
+    return run_slam_eval(track, profile, laps=laps, seed=seed, particles=particles, record=False, slip_model=slip_model)
 
 
 def run_seeds(path: str | None, generator: str | None, profile_name: str, seeds: range, laps: int = 2,
-              particles: int = 100, jobs: int = 1) -> list[dict]:
+              particles: int = 100, jobs: int = 1, slip_model: str = "kinematic") -> list[dict]:
     """`run_slam_eval` for each seed (the generator's seed too, with `generator`), in order; with
     jobs > 1 in that many worker processes."""
-    work = [(path, generator, profile_name, laps, particles, s) for s in seeds]
+    work = [(path, generator, profile_name, laps, particles, s, slip_model) for s in seeds]
     if jobs <= 1:
         return [_one_seed(w) for w in work]
     from concurrent.futures import ProcessPoolExecutor

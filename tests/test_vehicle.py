@@ -257,8 +257,34 @@ def test_odometry_side_slip_follows_the_car_when_cornering_hard(name):
         assert 0.2 * mu_g < abs(a_lat) < 1.0 * mu_g
         kin = math.atan(p.vehicle.cg_to_rear_m / p.vehicle.wheelbase_m * math.tan(s.steer[0]))
         kin_err.append(abs(kin - true_beta))
-        dyn_err.append(abs(side_slip(p, float(s.vx[0]), float(s.r[0]), float(s.steer[0])) - true_beta))
+        dyn_err.append(abs(side_slip(p, float(s.vx[0]), float(s.r[0]), float(s.steer[0]), "single-track") - true_beta))
     assert max(dyn_err) < 0.005, dyn_err
     assert max(kin_err) > 3.0 * max(dyn_err), (kin_err, dyn_err)
-    # at walking pace it is the kinematic angle
-    assert side_slip(p, 0.3, 0.5, 0.2) == pytest.approx(math.atan(p.vehicle.cg_to_rear_m / p.vehicle.wheelbase_m * math.tan(0.2)))
+    # at walking pace, and by default, it is the kinematic angle
+    kin02 = math.atan(p.vehicle.cg_to_rear_m / p.vehicle.wheelbase_m * math.tan(0.2))
+    assert side_slip(p, 0.3, 0.5, 0.2, "single-track") == pytest.approx(kin02)
+    assert side_slip(p, 5.0, 3.0, 0.2) == pytest.approx(kin02)
+
+
+def test_odometry_side_slip_stays_bounded_in_a_spin():
+    """Spinning (yaw rate far beyond what speed and full lock allow), the slip is held to what the
+    tyres can do instead of growing with r / v."""
+    from edge.odometry import side_slip
+    from edge.profile import load_profile
+
+    p = load_profile("rc-1-10")
+    bound = (p.vehicle.cg_to_rear_m * math.tan(p.steering.max_rad) / p.vehicle.wheelbase_m
+             + p.tyre.mu / p.tyre.cornering_stiffness_rear)
+    for v, r in ((0.8, 9.2), (2.0, -12.0), (3.0, 6.0)):
+        assert abs(side_slip(p, v, r, 0.4, "single-track")) <= bound + 1e-12
+
+
+def test_an_unknown_slip_model_is_refused_naming_the_choices():
+    from edge.core import CoreConfig, EdgeCore
+    from edge.errors import ConeracerError
+    from edge.policy import PurePursuitPolicy
+    from edge.profile import load_profile
+
+    p = load_profile("rc-1-10")
+    with pytest.raises(ConeracerError, match="kinematic, single-track"):
+        EdgeCore(p, PurePursuitPolicy(p), CoreConfig(slip_model="magic"))
