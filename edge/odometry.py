@@ -8,9 +8,9 @@ tracks, but the car drove worse with it: over 105 eval tracks the shipped model 
 
 The motion model moves the car along heading + slip. The kinematic bicycle's slip,
 atan(l_r / L tan(steer)), is right only at walking pace: cornering, the rear tyres run at a slip
-angle that carries the car outwards, and the wheel odometry alone cannot see it. Measured on the
-HIL's generated hard tracks (`bench`-style script in the README, SLAM section): at 0.6-1.0 of mu g
-of lateral acceleration the kinematic slip was off by 0.07-0.14 rad on average (0.12 rad sd) at
+angle that carries the car outwards, and the wheel odometry alone cannot see it. Measured on 6 of
+the HIL's generated hard tracks, driven on the truth (README, SLAM): at 0.6-1.0 of mu g of lateral
+acceleration the kinematic slip was off by 0.07-0.14 rad on average (0.12 rad sd) at
 rc-1-10 and 0.05-0.06 rad at the ADS-DV, enough to put the car 0.4 m off within a second of a
 hairpin at rc-1-10 scale, where too few cones were in view to pull it back.
 
@@ -24,28 +24,27 @@ where C_r is the rear axle's cornering stiffness normalised by its load (the pro
 g over C_r). It leaves 0.014-0.03 rad (sd) at rc-1-10 and 0.007-0.012 rad at the ADS-DV over the
 same range. The curvature r / v is held to full lock's and the lateral acceleration to mu g: past
 them the car is sliding or spinning and the formula means nothing (unbounded, it put a spinning
-car's slip at +1.3 rad where it was -1.2). Below `V_KINEMATIC` the kinematic angle is used (r / v is gyro noise there), blended
-into the dynamic one up to `V_DYNAMIC`. A real car needs its own identified C_r in its profile.
+car's slip at +1.3 rad where it was -1.2). Below `V_KINEMATIC` the kinematic angle is used (r / v
+is gyro noise there), blended into the dynamic one up to `V_DYNAMIC`. A real car needs its own
+identified C_r in its profile.
 """
 
 from __future__ import annotations
 
 import math
 
+from edge.errors import ConeracerError
+
 G = 9.81
 V_KINEMATIC = 0.5  # m/s
 V_DYNAMIC = 1.0
-
-
 SLIP_MODELS = ("kinematic", "single-track")
 
 
-def check_slip_model(model: str) -> str:
-    from edge.errors import ConeracerError
-
+def check_slip_model(model: str) -> None:
+    """Refuse a model `side_slip` does not know (it is not checked there, at 100 Hz)."""
     if model not in SLIP_MODELS:
         raise ConeracerError(f"slip model {model!r}: use one of {', '.join(SLIP_MODELS)}")
-    return model
 
 
 def side_slip(profile, speed_mps: float, yaw_rate_radps: float, steer_rad: float, model: str = "kinematic") -> float:

@@ -344,7 +344,9 @@ def register_slam(sub) -> None:
     ev.add_argument("--seeds", metavar="A:B", help="run seeds A..B-1 (each its own generated track with --generate) "
                     "and summarise them against the accuracy goals (scaled to the profile); replaces --seed")
     ev.add_argument("--jobs", type=int, default=1, help="parallel runs with --seeds (default 1)")
-    ev.add_argument("--slip-model", default="kinematic", choices=("kinematic", "single-track"),
+    from edge.odometry import SLIP_MODELS
+
+    ev.add_argument("--slip-model", default="kinematic", choices=SLIP_MODELS,
                     help="odometry's side slip (edge/odometry.py; default kinematic, as the car)")
     ev.set_defaults(func=cmd_slam_eval)
 

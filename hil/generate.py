@@ -17,9 +17,9 @@
 - `twisty`: the same construction off FS rules, like the EUFS and QUT test layouts are: hairpins
   to a 3 m outer radius (full scale; about the tightest either car turns), lanes from 2.6 m to over
   6 m wide, cone gaps drawn per track from 1.6 to 6 m, and often a meander: the lane folded into
-  parallel lanes joined by hairpins, once or twice. Those layouts have 1.8-2.5 m centreline radii, 10-30 % of
-  the lap under 5 m, 2.6-7.6 m widths and 1.6-3.6 m median gaps; `tight` stops at 3.4 m, 6 % and
-  4.3 m gaps.
+  parallel lanes joined by hairpins, once or twice. Those layouts have 1.8-2.5 m centreline radii,
+  10-30 % of the lap under 5 m, 2.6-7.6 m widths and 1.6-3.6 m median gaps; `tight` stops at
+  3.4 m, 6 % and 4.3 m gaps.
 
 Every candidate is checked (`hil.validate`); a failed draw is redrawn from the same generator, so a
 seed always gives the same track. All lengths are full scale: profiles scale them (`Track.scaled`).
@@ -383,7 +383,7 @@ def twisty_track(seed: int, rules: FsRules = TWISTY_RULES) -> Track:
     """A compact lap of many very tight corners, off FS rules (see module docstring), inside `rules`."""
     rng = np.random.default_rng([seed, 0x5457])
     for _ in range(MAX_ATTEMPTS):
-        t = _hard_candidate(rng, rules, size_m=(22.0, 40.0), corners=(7, 13), inner_clear_m=0.5, spread=2.2,
+        t = _hard_candidate(rng, rules, size_m=(22.0, 40.0), corners=(7, 13), inner_clear_m=0.5,
                             width_m=(2.6, 3.6), width_extra_m=(0.3, 3.0), spacing_m=(1.6, 6.0),
                             meander=0.6)
         if t is None:

@@ -18,7 +18,7 @@ import numpy as np
 
 from edge.fastslam import FastSlam, SlamConfig
 from edge.imu import GyroBias
-from edge.odometry import side_slip
+from edge.odometry import check_slip_model, side_slip
 from edge.profile import Profile
 from edge.stereo import StereoTriangulator
 from hil.sim import TruthDriver
@@ -46,6 +46,7 @@ def odometry(profile: Profile, wheels: dict, gyro: GyroBias | None = None,
 
 def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, particles: int = 100,
                   record: bool = True, standstill_s: float = 5.0, slip_model: str = "kinematic") -> dict:
+    check_slip_model(slip_model)
     world = World(track, profile, laps=laps, seed=seed, stereo=True)
     driver = TruthDriver(track, profile)
     start = world.state.pose()[0].copy()

@@ -112,8 +112,8 @@ def test_tight_tracks_are_compact_with_hairpins_down_to_the_fs_minimum():
 
 def test_twisty_tracks_cover_the_test_layouts_that_fs_rules_rule_out():
     """`twisty` goes where the EUFS / QUT test layouts go and `tight` does not: more of the lap in
-    hairpins, and tighter ones, lanes under 3 m and over 5.5 m wide, cone gaps from under 2.5 m to over 4 m, and
-    meanders that fold the lane back on itself (U-turns both ways: the heading swings by more
+    hairpins, and tighter ones, lanes under 3 m and over 5.5 m wide, cone gaps from under 2.5 m to
+    over 4 m, and meanders that fold the lane back on itself (U-turns both ways: the heading swings by more
     than 150 degrees within 20 m one way, and somewhere the other way)."""
     from hil.generate import twisty_track
 
