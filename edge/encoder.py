@@ -19,6 +19,13 @@ steering angle, and the profile (for scale and limits).
   of a car coming round to the line (followed on QUT's B-shape layout, where the boundary/2 model
   left the track there at the end of its lap). The chain still starts from a cone of the side's own colour, and its turning
   limit keeps it from stepping across the track to the other side's orange cones.
+- `boundary/4`: version 3 and the car's planner's suggestion: the steering angle and the speed
+  that pure pursuit on the same SLAM map (edge/map_pursuit.py, at the envelope's lateral budget
+  `HINT_AGGRESSIVENESS`) would ask for now, as steer / steer_max and v_ref / v_max. Shape (4K + 5,).
+  The runner computes the hint (`hint=(steer_rad, v_ref_mps)`, edge/envelope.py `SpeedEnvelope.plan`)
+  and passes it in; the encoder itself keeps no state. Why (measured, README "Training"): the
+  boundary/3 models lost real layouts in hairpins by steering too little at the apex, where the
+  planner, rounded to the action table and held as the network's actions are, lapped 14 of 15.
 - `bitmap/1` (the seed's input, at a size a small network can use): an egocentric raster, the car
   at the bottom centre facing up, 0.5 m cells at full scale; blue cones 1, yellow 2, car 3.
   Shape (1, H, W), float32.
@@ -106,9 +113,14 @@ class BoundaryEncoder:
 
     @property
     def shape(self) -> tuple[int, ...]:
-        return (4 * self.k + 3,)
+        return (4 * self.k + (5 if self.needs_hint else 3),)
 
-    def encode(self, pose, xy, colour, seen, speed_mps: float, yaw_rate_radps: float, steer_rad: float) -> np.ndarray:
+    @property
+    def needs_hint(self) -> bool:
+        return self.version >= 4
+
+    def encode(self, pose, xy, colour, seen, speed_mps: float, yaw_rate_radps: float, steer_rad: float,
+               hint: tuple[float, float] | None = None) -> np.ndarray:
         h = self.horizon_m * self.scale
         local = to_car_frame(pose, xy)
         colour = np.asarray(colour)
@@ -123,8 +135,15 @@ class BoundaryEncoder:
             side = order_boundary(np.vstack([pts, orange]), self.scale, n_own=len(pts)) if len(pts) \
                 else np.array([default], float)
             out.append(_resample(side, self.k, self.spacing_m * self.scale) / h)
-        v = np.concatenate([out[0].ravel(), out[1].ravel(),
-                            [speed_mps / self.v_max, yaw_rate_radps / 2.0, steer_rad / self.steer_max]])
+        parts = [out[0].ravel(), out[1].ravel(), [speed_mps / self.v_max, yaw_rate_radps / 2.0, steer_rad / self.steer_max]]
+        if self.needs_hint:
+            if hint is None:
+                raise ValueError(f"encoder {self.name} needs the planner's hint (steer_rad, v_ref_mps)")
+            steer_h, v_h = float(hint[0]), float(hint[1])
+            if not (math.isfinite(steer_h) and math.isfinite(v_h)):
+                steer_h, v_h = 0.0, 0.0  # no usable suggestion: say "straight, stop", the planner's own fallback
+            parts.append([min(max(steer_h / self.steer_max, -1.0), 1.0), min(max(v_h / self.v_max, 0.0), 1.0)])
+        v = np.concatenate(parts)
         return np.clip(v, -5.0, 5.0).astype(np.float32)
 
 
@@ -151,8 +170,10 @@ class BitmapEncoder:
     def shape(self) -> tuple[int, ...]:
         return (1, self.height, self.width)
 
+    needs_hint = False
+
     def encode(self, pose, xy, colour, seen, speed_mps: float = 0.0, yaw_rate_radps: float = 0.0,
-               steer_rad: float = 0.0) -> np.ndarray:
+               steer_rad: float = 0.0, hint=None) -> np.ndarray:
         img = np.zeros(self.shape, np.float32)
         local = to_car_frame(pose, xy)
         colour = np.asarray(colour)
@@ -168,11 +189,12 @@ class BitmapEncoder:
 
 
 ENCODERS = {"boundary": BoundaryEncoder, "bitmap": BitmapEncoder}
-VERSIONS = {"boundary": (2, 3), "bitmap": (1,)}  # the versions this build can encode; the last is the default
+VERSIONS = {"boundary": (2, 3, 4), "bitmap": (1,)}  # the versions this build can encode
+DEFAULT_VERSION = {"boundary": 3, "bitmap": 1}  # what a bare `boundary` or `bitmap` means
 
 
 def make_encoder(name: str, profile):
-    """`boundary` (its newest version), `boundary/2`, `boundary/3`, `bitmap` or `bitmap/1` for this
+    """`boundary` (its default version), `boundary/2`, `boundary/3`, `boundary/4`, `bitmap` or `bitmap/1` for this
     profile. An older version stays encodable so that a model trained on it still runs."""
     from edge.errors import ConeracerError
 
@@ -182,6 +204,6 @@ def make_encoder(name: str, profile):
     have = VERSIONS[ident]
     if ver and (not ver.isdigit() or int(ver) not in have):
         raise ConeracerError(f"encoder {name}: this build has {', '.join(f'{ident}/{v}' for v in have)}")
-    version = int(ver) if ver else have[-1]
+    version = int(ver) if ver else DEFAULT_VERSION[ident]
     enc = ENCODERS[ident].for_profile(profile)
     return enc if version == enc.version else dataclasses.replace(enc, version=version)

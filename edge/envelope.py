@@ -29,6 +29,7 @@ from edge.errors import ConeracerError
 from edge.map_pursuit import MapPursuit, MapPursuitParams
 
 ENVELOPE_ID = "map-pursuit/1"
+HINT_AGGRESSIVENESS = 0.35  # the planner whose suggestion the boundary/4 encoder carries (fixed by that encoding)
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,8 @@ def parse_setting(value) -> "str | EnvelopeSpec | None":
 
 
 class SpeedEnvelope:
-    """`limit(view)` -> v_ref (m/s); `cap(accel, speed, v_ref)` -> the acceleration carried out."""
+    """`limit(view)` -> v_ref (m/s); `cap(accel, speed, v_ref)` -> the acceleration carried out;
+    `plan(view)` -> (steer_rad, v_ref): the planner's whole suggestion (boundary/4's hint)."""
 
     def __init__(self, profile, spec: EnvelopeSpec = EnvelopeSpec()):
         self.spec = spec
@@ -88,11 +90,22 @@ class SpeedEnvelope:
     def reset(self) -> None:
         self.planner = MapPursuit(self.planner.p)
 
+    def plan(self, view) -> tuple[float, float]:
+        steer, _, info = self.planner.command(view.pose, view.speed_mps, view.map_xy, view.map_colour,
+                                              view.map_seen, view.map_version)
+        return float(steer), float(info["v_ref"])
+
     def limit(self, view) -> float:
-        _, _, info = self.planner.command(view.pose, view.speed_mps, view.map_xy, view.map_colour,
-                                          view.map_seen, view.map_version)
-        return float(info["v_ref"])
+        return self.plan(view)[1]
 
     def cap(self, accel: float, speed: float, v_ref: float) -> float:
         top = max(self.gain * (v_ref - speed), self.a_min)
         return accel if accel <= top or not math.isfinite(top) else top
+
+
+def hint_planner(profile, envelope: "SpeedEnvelope | None") -> SpeedEnvelope:
+    """The planner that gives boundary/4 its hint: the envelope's own where it runs at the hint's
+    budget (one planner call a decision serves both), otherwise one of its own."""
+    if envelope is not None and envelope.spec.aggressiveness == HINT_AGGRESSIVENESS:
+        return envelope
+    return SpeedEnvelope(profile, EnvelopeSpec(HINT_AGGRESSIVENESS))

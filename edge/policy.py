@@ -8,6 +8,8 @@
   `decision_period_s` (the trainer's: each action held that long) holds each action that long on
   the car too, so it drives at the rate it was trained at. A model whose metadata names a
   `speed_envelope` (edge/envelope.py) gets its acceleration capped by that envelope, as in training.
+  A model on the `boundary/4` encoder is fed the car's planner's suggestion (steering and speed of
+  map pursuit on the same map, edge/envelope.py `hint_planner`) with its observation.
 - `PurePursuitPolicy`: pure pursuit on the SLAM map (edge/map_pursuit.py), the fallback and baseline.
 
 Both answer `decide(view) -> Decision` where `view` is a `PolicyView` (pose, map, motion).
@@ -23,7 +25,7 @@ import numpy as np
 
 from edge.actions import ActionTable
 from edge.encoder import VERSIONS, make_encoder
-from edge.envelope import EnvelopeSpec, SpeedEnvelope
+from edge.envelope import EnvelopeSpec, SpeedEnvelope, hint_planner
 from edge.errors import ConeracerError
 from edge.map_pursuit import MapPursuit, MapPursuitParams
 
@@ -148,6 +150,8 @@ class OnnxPolicy:
             except ConeracerError as e:
                 raise PolicyError(f"model {path}: {e}") from None
         self.envelope = SpeedEnvelope(profile, envelope) if envelope is not None else None
+        # boundary/4 carries the planner's suggestion; with the envelope at the hint's budget they share one call
+        self.hinter = hint_planner(profile, self.envelope) if self.encoder.needs_hint else None
         self.q(np.zeros(self.encoder.shape, np.float32))  # warm-up before the car reports ready
         self.reset()
 
@@ -155,6 +159,8 @@ class OnnxPolicy:
         self._held: tuple[float, Decision] | None = None
         if self.envelope is not None:
             self.envelope.reset()
+        if self.hinter is not None and self.hinter is not self.envelope:
+            self.hinter.reset()
 
     def q(self, obs: np.ndarray) -> np.ndarray:
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: obs[None, ...]})[0][0]
@@ -164,7 +170,8 @@ class OnnxPolicy:
             t0, d = self._held
             if 0.0 <= v.t - t0 < self.period - 1e-6:
                 return d
-        obs = self.encoder.encode(v.pose, v.map_xy, v.map_colour, v.map_seen, v.speed_mps, v.yaw_rate_radps, v.steer_rad)
+        plan = self.hinter.plan(v) if self.hinter is not None else None
+        obs = self.encoder.encode(v.pose, v.map_xy, v.map_colour, v.map_seen, v.speed_mps, v.yaw_rate_radps, v.steer_rad, plan)
         q = self.q(obs)
         if not np.all(np.isfinite(q)):
             raise PolicyFault(f"model returned non-finite Q-values ({int((~np.isfinite(q)).sum())} of {len(q)})")
@@ -172,7 +179,7 @@ class OnnxPolicy:
         steer, accel = self.table[k]
         info = {"q_max": round(float(q[k]), 4)}
         if self.envelope is not None:
-            v_ref = self.envelope.limit(v)
+            v_ref = plan[1] if self.envelope is self.hinter else self.envelope.limit(v)
             accel = self.envelope.cap(accel, v.speed_mps, v_ref)
             info["v_ref"] = round(v_ref, 3)
         d = Decision(steer, accel, k, info)

@@ -126,8 +126,31 @@ def test_boundary_3_continues_a_side_through_orange_cones_and_2_stays_encodable(
         lb, rb = obs[:16].reshape(8, 2) * h, obs[16:32].reshape(8, 2) * h
         assert np.all(lb[:, 1] > 0.3) and np.all(rb[:, 1] < -0.3), "each side stays on its side"
         assert (lb[-1, 0] > 4.0) == reaches and (rb[-1, 0] > 4.0) == reaches, (enc.name, lb[-1], rb[-1])
-    with pytest.raises(ConeracerError, match="this build has boundary/2, boundary/3"):
+    with pytest.raises(ConeracerError, match="this build has boundary/2, boundary/3, boundary/4"):
         make_encoder("boundary/9", rc)
+
+
+def test_boundary_4_carries_the_planners_hint_after_version_3s_features():
+    """boundary/4 is boundary/3's vector and two more: the planner's steering / steer_max and its
+    speed / v_max, clipped to [-1, 1] and [0, 1]. Without a hint it refuses to encode (a runner that
+    forgot it would feed the network zeros); a non-finite hint reads as the planner's own fallback
+    (straight, stop). A bare `boundary` stays version 3, so older configs mean what they meant."""
+    rc = load_profile("rc-1-10")
+    v3, v4 = make_encoder("boundary", rc), make_encoder("boundary/4", rc)
+    assert v3.name == "boundary/3" and not v3.needs_hint and v4.needs_hint
+    assert v4.shape == (v3.shape[0] + 2,)
+    xs = np.arange(1, 10) * 0.6
+    xy = np.concatenate([np.column_stack([xs, np.full(9, 0.45)]), np.column_stack([xs, np.full(9, -0.45)])])
+    colour = np.array([0] * 9 + [1] * 9)
+    args = (np.zeros(3), xy, colour, np.full(18, 3), 1.0, 0.1, 0.05)
+    base = v3.encode(*args)
+    obs = v4.encode(*args, hint=(0.5 * rc.steering.max_rad, 0.25 * rc.max_speed_mps))
+    assert obs.shape == v4.shape and np.array_equal(obs[:-2], base)
+    assert obs[-2:] == pytest.approx([0.5, 0.25])
+    assert v4.encode(*args, hint=(-9.0, 99.0))[-2:] == pytest.approx([-1.0, 1.0])
+    assert list(v4.encode(*args, hint=(np.nan, 1.0))[-2:]) == [0.0, 0.0]
+    with pytest.raises(ValueError, match="needs the planner's hint"):
+        v4.encode(*args)
 
 
 def test_the_lock_step_sensor_wait_counts_waiting_not_the_cores_own_work():

@@ -38,7 +38,7 @@ def test_a_fitting_model_loads_and_picks_from_the_action_table(tmp_path, rc):
 
 @pytest.mark.parametrize("over, needle", [
     ({"profile": "ads-dv"}, "trained for profile ads-dv, the car runs rc-1-10"),
-    ({"encoder": "boundary/9"}, "model expects encoder boundary/9, this car gives boundary/2, boundary/3"),
+    ({"encoder": "boundary/9"}, "model expects encoder boundary/9, this car gives boundary/2, boundary/3, boundary/4"),
     ({"encoder": "bitmap/1"}, "model input shape"),
     ({"encoder": None}, "metadata has no 'encoder'"),
     ({"action_table": '{"profile": "rc-1-10", "steer_rad": [0.0], "accel_mps2": [1.0]}'}, "action table of 1 actions"),
@@ -183,3 +183,32 @@ def test_a_model_trained_under_the_speed_envelope_gets_it_on_the_car(tmp_path, r
                         ("{", "not valid"), (json.dumps({"id": "map-pursuit/1", "aggressiveness": 3}), "must be in")):
         with pytest.raises(PolicyError, match=needle):
             OnnxPolicy(linear_q_model(tmp_path / "bad.onnx", rc, b=b, meta_over={"speed_envelope": bad}), rc)
+
+
+def test_a_boundary_4_model_is_fed_the_planners_suggestion(tmp_path, rc):
+    """A boundary/4 model's last two inputs are what the car's map pursuit (at the hint's budget)
+    asks for on the same view: the runner computes it and passes it to the encoder. With the
+    model's envelope at that budget the two share one planner; under another envelope (a team's
+    --envelope 0.3) the hint stays the encoding's and only the cap changes."""
+    from edge.envelope import HINT_AGGRESSIVENESS, EnvelopeSpec, SpeedEnvelope
+
+    spec = EnvelopeSpec(HINT_AGGRESSIVENESS).to_json()
+    path = linear_q_model(tmp_path / "h.onnx", rc, encoder="boundary/4", meta_over={"speed_envelope": spec})
+    pol = OnnxPolicy(path, rc)
+    assert pol.encoder.name == "boundary/4" and pol.hinter is pol.envelope
+    fed = []
+    q = pol.q
+    pol.q = lambda obs: (fed.append(obs), q(obs))[1]
+    v = view(rc)
+    v.map_xy[:, 1] += 0.05 * v.map_xy[:, 0] ** 2  # bending left: a steer to see
+    d = pol.decide(v)
+    steer, v_ref = SpeedEnvelope(rc, EnvelopeSpec(HINT_AGGRESSIVENESS)).plan(v)
+    assert steer > 0.02 and v_ref > 0.0
+    assert fed[-1][-2:] == pytest.approx([steer / rc.steering.max_rad, min(v_ref / rc.max_speed_mps, 1.0)], abs=1e-6)
+    assert d.info["v_ref"] == pytest.approx(v_ref, abs=1e-3)
+    other = OnnxPolicy(path, rc, envelope=EnvelopeSpec(0.3))
+    assert other.hinter is not other.envelope and other.hinter.spec.aggressiveness == HINT_AGGRESSIVENESS
+    other.q = lambda obs: (fed.append(obs), q(obs))[1]
+    other.decide(v)
+    assert np.array_equal(fed[-1], fed[-2]), "the hint is the encoding's, whatever the envelope"
+    assert OnnxPolicy(path, rc, envelope=None).hinter is not None

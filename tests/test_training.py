@@ -21,7 +21,7 @@ SMALL = {"hidden": [32, 32], "total_steps": 300, "learning_starts": 100, "batch_
          "checkpoint_every_steps": 10_000, "env": {"tracks": "circle", "max_episode_s": 10.0}}
 
 
-@pytest.mark.parametrize("encoder", ["boundary", "bitmap"])
+@pytest.mark.parametrize("encoder", ["boundary", "boundary/4", "bitmap"])
 def test_env_passes_gymnasiums_checker(encoder):
     from gymnasium.utils.env_checker import check_env
 
@@ -129,6 +129,23 @@ def test_the_speed_envelope_caps_what_full_throttle_does_in_the_env():
     assert capped <= v_ref + 0.5, (capped, v_ref)
     with pytest.raises(ConeracerError, match="speed_envelope"):
         ConeRacerEnv({"speed_envelope": 2.0})
+
+
+def test_boundary_4_in_the_env_carries_the_expert_planners_suggestion():
+    """In training the hint is the car's: the same map pursuit on the same (noisy) view that the
+    demonstrations come from, so the last two inputs are the expert's steering and speed; with the
+    envelope at the hint's budget the env's cap uses that same plan (one planner call a step)."""
+    for envelope in (0.35, 0.0):
+        env = ConeRacerEnv({"tracks": "hard", "track_pool": 3, "encoder": "boundary/4", "speed_envelope": envelope})
+        obs, _ = env.reset(seed=2)
+        assert (env.hinter is env.envelope) == (envelope == 0.35)
+        for _ in range(30):
+            d = env.expert.decide(env._last_view)
+            assert obs[-2] == pytest.approx(d.steer_rad / env.profile.steering.max_rad, abs=1e-6)
+            assert obs[-1] == pytest.approx(min(d.info["v_ref"] / env.profile.max_speed_mps, 1.0), abs=1e-3)
+            obs, _, term, trunc, _ = env.step(env.nearest_action(d.steer_rad, d.accel_mps2))
+            if term or trunc:
+                break
 
 
 def test_progress_reward_pays_for_driving_and_punishes_leaving_the_track():

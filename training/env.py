@@ -32,7 +32,7 @@ import numpy as np
 from edge.actions import ActionTable
 from edge.detections import COLOUR_CODE
 from edge.encoder import make_encoder
-from edge.envelope import EnvelopeSpec, SpeedEnvelope
+from edge.envelope import EnvelopeSpec, SpeedEnvelope, hint_planner
 from edge.errors import ConeracerError
 from edge.policy import PolicyView, PurePursuitPolicy
 from edge.polyline import to_car_frame
@@ -135,6 +135,8 @@ class ConeRacerEnv(gym.Env):
         self.world: World | None = None
         self.expert = PurePursuitPolicy(self.profile)
         self.envelope = SpeedEnvelope(self.profile, EnvelopeSpec(cfg.speed_envelope)) if cfg.speed_envelope != 0 else None
+        self.hinter = hint_planner(self.profile, self.envelope) if self.encoder.needs_hint else None
+        self._last_plan = None
         # the drifting pose error: stationary std, per-step decay and innovation std (None: no drift)
         self._drift_a = float(np.exp(-self.period / cfg.drift_tau_s))
         self._drift_std = self._drift_sd = None
@@ -196,6 +198,8 @@ class ConeRacerEnv(gym.Env):
         self.expert.reset()
         if self.envelope is not None:
             self.envelope.reset()
+        if self.hinter is not None and self.hinter is not self.envelope:
+            self.hinter.reset()
         self.steer_cmd = 0.0
         self.t = 0.0
         self.n_checkpoints = self.world.race.claimed.shape[1]
@@ -264,7 +268,9 @@ class ConeRacerEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         v = self._view()
         self._last_view = v
-        return self.encoder.encode(v.pose, v.map_xy, v.map_colour, v.map_seen, v.speed_mps, v.yaw_rate_radps, v.steer_rad)
+        self._last_plan = self.hinter.plan(v) if self.hinter is not None else None
+        return self.encoder.encode(v.pose, v.map_xy, v.map_colour, v.map_seen, v.speed_mps, v.yaw_rate_radps, v.steer_rad,
+                                   self._last_plan)
 
     def expert_action(self) -> int:
         """The car's pure pursuit on the same (noisy) view, as the nearest action of the table."""
@@ -287,7 +293,8 @@ class ConeRacerEnv(gym.Env):
         reward = 0.0
         speed = float(w.state.vx[0])
         if self.envelope is not None:  # as the car's runner does: on the view the action was chosen from
-            accel = self.envelope.cap(accel, speed, self.envelope.limit(self._last_view))
+            v_ref = self._last_plan[1] if self.envelope is self.hinter else self.envelope.limit(self._last_view)
+            accel = self.envelope.cap(accel, speed, v_ref)
         torque, brake = w.vehicle.accel_to_command(np.array([accel]), np.array([speed]))
         if speed > self.speed_cap:
             torque = torque * 0.0
