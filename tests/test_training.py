@@ -537,7 +537,8 @@ def test_the_shipped_model_fits_the_car_and_says_how_it_was_made(rc):
     pol = OnnxPolicy(path, rc)
     assert pol.metadata["config_name"] == "default" and int(pol.metadata["trained_steps"]) > 0
     assert float(pol.metadata["decision_period_s"]) == pytest.approx(0.05)
-    assert pol.encoder.name == "boundary/3" and pol.envelope is not None, "trained under the speed envelope, which the car applies"
+    assert pol.encoder.name == "boundary/4" and pol.envelope is not None, "trained under the speed envelope, which the car applies"
+    assert pol.hinter is pol.envelope, "boundary/4's hint comes from the envelope's own planner call"
     from pathlib import Path
 
     assert Path(path).stat().st_size < 5_000_000
