@@ -13,7 +13,7 @@ steering angle, and the profile (for scale and limits).
   behind it allowed), then cone to cone along the boundary, each step at most ~1.2 rad off the last,
   so the inner boundary of a hairpin stays one boundary. (Version 1 chained from a fixed point
   beside the car within a cone of its heading and lost a side whenever the car was turning hard.)
-- `boundary/3` (the default): as version 2, but orange cones may continue either side's chain.
+- `boundary/3` (what a bare `boundary` means): as version 2, but orange cones may continue either side's chain.
   Real layouts line the start/finish line with orange cones in place of blue and yellow ones
   (QUT's have a 3.3 m gap on the right there), and version 2 ended both boundaries a metre ahead
   of a car coming round to the line (followed on QUT's B-shape layout, where the boundary/2 model
