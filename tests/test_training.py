@@ -557,3 +557,34 @@ def test_the_expert_check_drives_the_demonstrations_round_a_wide_circle():
     r = expert_laps(period=0.05, tracks="circle", episodes=1)
     assert r["laps"] == 1 and r["episodes"] == 1 and r["per_episode"][0]["lap"]
     assert r["actions"] == 15 * 7 and abs(r["period_s"] - 0.05) < 1e-9
+
+
+def test_follow_check_measures_a_boundary_4_model_against_its_planner(tmp_path, rc):
+    """training.follow_check: a boundary/4 model whose Q-values only read the planner's steering
+    input (its weights pick the column nearest it) chooses the planner's column on nearly every
+    moving decision; a boundary/3 model is refused, named; the rounded planner laps a hard track."""
+    from edge.actions import ActionTable
+    from edge.encoder import make_encoder
+    from edge.errors import ConeracerError
+    from hil.edge_loop import run_edge_direct
+    from hil.generate import generate
+    from tests.onnx_models import linear_q_model
+    from training.follow_check import RoundedPlanner, follow
+
+    table = ActionTable.for_profile(rc)
+    enc = make_encoder("boundary/4", rc)
+    d = enc.shape[0]
+    # q_k = -(x_hint - s_k)^2 up to terms in x_hint alone: 2 s_k x_hint - s_k^2, x_hint = planner steer / steer_max
+    s = table.steer_rad / rc.steering.max_rad
+    w = np.zeros((d, len(table)), np.float32)
+    w[d - 2] = 2.0 * s
+    b = (-(s ** 2) + 1e-3 * (table.accel_mps2 == table.accel_mps2.max())).astype(np.float32)  # ties: full throttle
+    spec = '{"aggressiveness": 0.35, "id": "map-pursuit/1"}'
+    model = linear_q_model(tmp_path / "follow.onnx", rc, encoder="boundary/4", w=w, b=b, meta_over={"speed_envelope": spec})
+    track = generate("hard", 0).scaled(rc.track.scale)
+    r = follow(str(model), track, rc)
+    assert r["decisions"] > 200 and r["same_column"] >= 0.95 * r["decisions"], r["same_column"] / r["decisions"]
+    plain = linear_q_model(tmp_path / "v3.onnx", rc, encoder="boundary")
+    with pytest.raises(ConeracerError, match="carries no planner suggestion"):
+        follow(str(plain), track, rc)
+    assert run_edge_direct(track, rc, RoundedPlanner(rc), laps=1, seed=0).result["laps_completed"] == 1
