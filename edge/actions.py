@@ -43,6 +43,14 @@ class ActionTable:
     def __getitem__(self, k: int) -> tuple[float, float]:
         return float(self.steer_rad[k]), float(self.accel_mps2[k])
 
+    def nearest(self, steer_rad: float, accel_mps2: float, steer_max_rad: float) -> int:
+        """The action closest to a continuous command: steering over `steer_max_rad` and acceleration
+        over the table's largest |value|, each as a share of its range (how the pure pursuit expert's
+        command becomes a demonstration, and the rounded planner's)."""
+        ds = (self.steer_rad - steer_rad) / steer_max_rad
+        da = (self.accel_mps2 - accel_mps2) / max(float(np.abs(self.accel_mps2).max()), 1e-6)
+        return int(np.argmin(ds * ds + da * da))
+
     def to_json(self) -> str:
         return json.dumps({"profile": self.profile, "steer_rad": self.steer_rad.tolist(),
                            "accel_mps2": self.accel_mps2.tolist()}, sort_keys=True)

@@ -278,9 +278,7 @@ class ConeRacerEnv(gym.Env):
         return self.nearest_action(d.steer_rad, d.accel_mps2)
 
     def nearest_action(self, steer_rad: float, accel_mps2: float) -> int:
-        ds = (self.table.steer_rad - steer_rad) / self.profile.steering.max_rad
-        da = (self.table.accel_mps2 - accel_mps2) / max(float(np.abs(self.table.accel_mps2).max()), 1e-6)
-        return int(np.argmin(ds * ds + da * da))
+        return self.table.nearest(steer_rad, accel_mps2, self.profile.steering.max_rad)
 
     # -- stepping ---------------------------------------------------------------------------
     def step(self, action):

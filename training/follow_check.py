@@ -27,7 +27,7 @@ from edge.profile import load_profile
 
 class RoundedPlanner(PurePursuitPolicy):
     """The car's pure pursuit, its command rounded to the nearest action of the table and held for
-    `period_s` (the env's `nearest_action` metric: steering and acceleration each over its range)."""
+    `period_s` (`ActionTable.nearest`, as the env's demonstrations are rounded)."""
 
     name = "rounded-planner"
 
@@ -38,7 +38,6 @@ class RoundedPlanner(PurePursuitPolicy):
         self.table = ActionTable.for_profile(profile)
         self.period = period_s
         self._steer_max = profile.steering.max_rad
-        self._accel_max = float(np.abs(self.table.accel_mps2).max())
         self._held = None
 
     def reset(self) -> None:
@@ -49,9 +48,7 @@ class RoundedPlanner(PurePursuitPolicy):
         if self._held is not None and v.t is not None and 0.0 <= v.t - self._held[0] < self.period - 1e-6:
             return self._held[1]
         d = super().decide(v)
-        ds = (self.table.steer_rad - d.steer_rad) / self._steer_max
-        da = (self.table.accel_mps2 - d.accel_mps2) / self._accel_max
-        k = int(np.argmin(ds * ds + da * da))
+        k = self.table.nearest(d.steer_rad, d.accel_mps2, self._steer_max)
         out = Decision(*self.table[k], k, d.info)
         if v.t is not None:
             self._held = (v.t, out)
