@@ -10,7 +10,7 @@ below `v_ref` it only softens the approach to it, above it the car brakes.
 
 The network is trained with the same envelope in its environment (training/env.py,
 `env.speed_envelope`): it learns Q-values of actions as they are carried out. The exported model
-names it in its metadata (`speed_envelope`: JSON `{"id": "map-pursuit/1", "aggressiveness": a}`)
+names it in its metadata (`speed_envelope`: JSON `{"id": "map-pursuit/2", "aggressiveness": a}`)
 and the car's runner (edge/policy.py) applies exactly that one; a model without the key drives
 without an envelope, as it was trained.
 
@@ -26,9 +26,13 @@ import math
 from dataclasses import dataclass
 
 from edge.errors import ConeracerError
-from edge.map_pursuit import MapPursuit, MapPursuitParams
+from edge.map_pursuit import STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
 
-ENVELOPE_ID = "map-pursuit/1"
+# Each envelope id is one planner: map-pursuit/1 without the limit on the speed for the curvature
+# being steered (edge/map_pursuit.py STEER_SPEED_SHARE), map-pursuit/2 with it. A model drives under
+# the id it was trained with (its metadata), and its boundary/4 hint comes from that planner too.
+ENVELOPES = {"map-pursuit/1": 0.0, "map-pursuit/2": STEER_SPEED_SHARE}
+ENVELOPE_ID = "map-pursuit/2"  # what training uses now
 HINT_AGGRESSIVENESS = 0.35  # the planner whose suggestion the boundary/4 encoder carries (fixed by that encoding)
 
 
@@ -38,8 +42,8 @@ class EnvelopeSpec:
     id: str = ENVELOPE_ID
 
     def __post_init__(self):  # every way in (metadata, env config, --envelope) is checked here
-        if self.id != ENVELOPE_ID:
-            raise ConeracerError(f"speed_envelope {self.id!r}: this build has {ENVELOPE_ID} only")
+        if self.id not in ENVELOPES:
+            raise ConeracerError(f"speed_envelope {self.id!r}: this build has {', '.join(ENVELOPES)} only")
         if not (0.0 < self.aggressiveness <= 1.0):
             raise ConeracerError(f"speed_envelope aggressiveness {self.aggressiveness}: must be in (0, 1]")
 
@@ -82,7 +86,8 @@ class SpeedEnvelope:
 
     def __init__(self, profile, spec: EnvelopeSpec = EnvelopeSpec()):
         self.spec = spec
-        self.planner = MapPursuit(MapPursuitParams.for_profile(profile, spec.aggressiveness))
+        self.planner = MapPursuit(MapPursuitParams.for_profile(profile, spec.aggressiveness,
+                                                               steer_speed_share=ENVELOPES[spec.id]))
         pp = self.planner.p.pursuit
         self.gain = pp.speed_gain
         self.a_min = -1.5 * pp.a_brake_mps2
@@ -103,9 +108,12 @@ class SpeedEnvelope:
         return accel if accel <= top or not math.isfinite(top) else top
 
 
-def hint_planner(profile, envelope: "SpeedEnvelope | None") -> SpeedEnvelope:
-    """The planner that gives boundary/4 its hint: the envelope's own where it runs at the hint's
-    budget (one planner call a decision serves both), otherwise one of its own."""
-    if envelope is not None and envelope.spec.aggressiveness == HINT_AGGRESSIVENESS:
+def hint_planner(profile, envelope: "SpeedEnvelope | None", planner_id: str | None = None) -> SpeedEnvelope:
+    """The planner that gives boundary/4 its hint: `planner_id`'s (an envelope id; default: the
+    envelope's, else the current one) at the hint's budget. It is the envelope's own where that is
+    the same planner (one planner call a decision serves both), otherwise one of its own."""
+    planner_id = planner_id or (envelope.spec.id if envelope is not None else ENVELOPE_ID)
+    spec = EnvelopeSpec(HINT_AGGRESSIVENESS, planner_id)
+    if envelope is not None and envelope.spec == spec:
         return envelope
-    return SpeedEnvelope(profile, EnvelopeSpec(HINT_AGGRESSIVENESS))
+    return SpeedEnvelope(profile, spec)

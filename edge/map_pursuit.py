@@ -10,7 +10,8 @@ SLAM pose) it builds a local centreline ahead of the car each decision:
    ahead within a step length and a turning angle; the chain stops where the map does.
 3. Pure pursuit on the chain at a speed-dependent lookahead; the speed asked for is the least of
    the curvature limit (lateral budget), the profile's cap, and the speed from which the car can
-   still stop before the chain (the part of the track not yet mapped) ends.
+   still stop before the chain (the part of the track not yet mapped) ends, and the curvature the
+   car is steering now (below).
 
 Nothing here knows the track: it drives what SLAM has mapped, on any layout.
 """
@@ -28,6 +29,13 @@ from edge.pure_pursuit import PursuitParams, path_curvature
 
 BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
 FULL_SIZE_WIDTH_M = 3.0  # nominal FS track width at scale 1
+# The speed for the curvature that the pursuit steering asks for now, tan(steer) / wheelbase, is at
+# most sqrt(STEER_SPEED_SHARE x a_lat / kappa). Without it, mid-corner, v_ref came from the corner's
+# exit (the corner's own vertices were behind the car's rear axle) and jumped from ~2.5 to ~5.6 m/s;
+# the rear-driven rc-1-10 then accelerated at +3.9 m/s^2 with 10 m/s^2 of lateral acceleration and
+# spun (generated hard seeds 12, 31 and 38 with the shipped model). 1.5 x the budget leaves the
+# planner's own corner speeds alone and stops that; speed envelope map-pursuit/2 (edge/envelope.py).
+STEER_SPEED_SHARE = 1.5
 
 
 @dataclass(frozen=True)
@@ -38,13 +46,18 @@ class MapPursuitParams:
     min_seen: int = 2  # landmarks seen fewer times are not trusted yet
     stop_margin_m: float = 1.0  # keep this much chain in hand when braking for its end
     first_step_m: float | None = None  # the chain's first step may reach this far (the cameras' range)
+    # the speed for the curvature the car is steering now: at most sqrt(share x a_lat / kappa_steer)
+    # (0: no such limit). See STEER_SPEED_SHARE.
+    steer_speed_share: float = 0.0
 
     @classmethod
-    def for_profile(cls, profile, aggressiveness: float = 0.45) -> "MapPursuitParams":
+    def for_profile(cls, profile, aggressiveness: float = 0.45,
+                    steer_speed_share: float = None) -> "MapPursuitParams":
         s = profile.track.scale
+        share = STEER_SPEED_SHARE if steer_speed_share is None else steer_speed_share
         return cls(pursuit=PursuitParams.for_profile(profile, aggressiveness), scale=s,
                    horizon_m=max(2.0 * profile.sensors.max_range_m, 25.0 * s), stop_margin_m=1.0 * s,
-                   first_step_m=profile.sensors.max_range_m)
+                   first_step_m=profile.sensors.max_range_m, steer_speed_share=share)
 
 
 def centre_points(xy: np.ndarray, colour: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -226,6 +239,12 @@ class MapPursuit:
             v_corner = np.sqrt(pp.a_lat_mps2 / np.maximum(kappa, 1e-6))
             v_now = np.sqrt(v_corner**2 + 2.0 * pp.a_brake_mps2 * np.maximum(dist_to - ld * 0.5, 0.0))
             v_ref = min(v_ref, float(v_now.min()))
+        # and the corner the car is in: the path's own curvature limits only its interior vertices,
+        # which the car leaves behind mid-corner (then the exit's straight set v_ref and the car
+        # accelerated at the limit of grip and spun: STEER_SPEED_SHARE)
+        kappa_steer = abs(math.tan(steer)) / pp.wheelbase_m
+        if self.p.steer_speed_share > 0.0 and kappa_steer > 1e-6:
+            v_ref = min(v_ref, math.sqrt(self.p.steer_speed_share * pp.a_lat_mps2 / kappa_steer))
         # and the car must be able to stop before the mapped path ends
         v_ref = min(v_ref, math.sqrt(2.0 * pp.a_brake_mps2 * max(length - self.p.stop_margin_m, 0.0)))
         accel = pp.speed_gain * (v_ref - speed)

@@ -144,14 +144,17 @@ class OnnxPolicy:
             raise PolicyError(f"model {path}: decision_period_s metadata {meta['decision_period_s']!r} is not a number") from None
         if not (0.0 <= self.period <= 0.5):
             raise PolicyError(f"model {path}: decision_period_s {self.period} is outside 0..0.5 s")
+        try:
+            trained = EnvelopeSpec.from_json(meta["speed_envelope"]) if meta.get("speed_envelope") else None
+        except ConeracerError as e:
+            raise PolicyError(f"model {path}: {e}") from None
         if envelope == "model":
-            try:
-                envelope = EnvelopeSpec.from_json(meta["speed_envelope"]) if meta.get("speed_envelope") else None
-            except ConeracerError as e:
-                raise PolicyError(f"model {path}: {e}") from None
+            envelope = trained
         self.envelope = SpeedEnvelope(profile, envelope) if envelope is not None else None
-        # boundary/4 carries the planner's suggestion; with the envelope at the hint's budget they share one call
-        self.hinter = hint_planner(profile, self.envelope) if self.encoder.needs_hint else None
+        # boundary/4 carries the suggestion of the planner it was trained with (whatever envelope the
+        # team drives it under); where the envelope is that planner they share one call a decision
+        self.hinter = hint_planner(profile, self.envelope, trained.id if trained else None) \
+            if self.encoder.needs_hint else None
         self.q(np.zeros(self.encoder.shape, np.float32))  # warm-up before the car reports ready
         self.reset()
 

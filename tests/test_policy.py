@@ -179,7 +179,7 @@ def test_a_model_trained_under_the_speed_envelope_gets_it_on_the_car(tmp_path, r
     assert plain.envelope is None and plain.decide(fast).accel_mps2 == table[k][1]
     assert OnnxPolicy(tmp_path / "env.onnx", rc, envelope=None).decide(fast).accel_mps2 == table[k][1]
     assert OnnxPolicy(tmp_path / "plain.onnx", rc, envelope=EnvelopeSpec(0.35)).decide(fast).accel_mps2 < 0.0
-    for bad, needle in ((json.dumps({"id": "other/1", "aggressiveness": 0.3}), "map-pursuit/1 only"),
+    for bad, needle in ((json.dumps({"id": "other/1", "aggressiveness": 0.3}), "map-pursuit/1, map-pursuit/2 only"),
                         ("{", "not valid"), (json.dumps({"id": "map-pursuit/1", "aggressiveness": 3}), "must be in")):
         with pytest.raises(PolicyError, match=needle):
             OnnxPolicy(linear_q_model(tmp_path / "bad.onnx", rc, b=b, meta_over={"speed_envelope": bad}), rc)
@@ -212,3 +212,50 @@ def test_a_boundary_4_model_is_fed_the_planners_suggestion(tmp_path, rc):
     other.decide(v)
     assert np.array_equal(fed[-1], fed[-2]), "the hint is the encoding's, whatever the envelope"
     assert OnnxPolicy(path, rc, envelope=None).hinter is not None
+
+
+def test_the_planner_slows_for_the_curvature_it_is_steering(rc):
+    """Mid-corner the path's own curvature limit can come from the exit (the corner's vertices are
+    behind the rear axle): the speed asked for is also held to sqrt(share x a_lat / kappa) of the
+    steering itself (map-pursuit/2). It spun the car before. map-pursuit/1 keeps the old planner."""
+    import dataclasses
+    import math
+
+    from edge.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner
+    from edge.map_pursuit import STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
+
+    s = rc.track.scale
+    v = view(rc)
+    a = math.radians(35.0)  # the mapped straight leaves to the left of the car's heading
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    v = dataclasses.replace(v, map_xy=(v.map_xy - [1.0 * s, 0.0]) @ rot.T, speed_mps=3.0)
+    p = MapPursuitParams.for_profile(rc, 0.35)
+    assert p.steer_speed_share == STEER_SPEED_SHARE > 0
+    steer, _, info = MapPursuit(p).command(v.pose, v.speed_mps, v.map_xy, v.map_colour, v.map_seen, v.map_version)
+    _, _, off = MapPursuit(dataclasses.replace(p, steer_speed_share=0.0)).command(
+        v.pose, v.speed_mps, v.map_xy, v.map_colour, v.map_seen, v.map_version)
+    kappa = math.tan(abs(steer)) / p.pursuit.wheelbase_m
+    bound = math.sqrt(STEER_SPEED_SHARE * p.pursuit.a_lat_mps2 / kappa)
+    assert steer > 0.1, "turning in towards the straight"
+    assert info["v_ref"] == pytest.approx(bound, abs=1e-3) and off["v_ref"] > 1.3 * bound
+    assert PurePursuitPolicy(rc).decide(v).info["v_ref"] == pytest.approx(bound, abs=1e-3)
+    assert ENVELOPE_ID == "map-pursuit/2" and EnvelopeSpec().id == ENVELOPE_ID
+    assert SpeedEnvelope(rc, EnvelopeSpec(0.35)).limit(v) == pytest.approx(bound, abs=1e-3)
+    old = SpeedEnvelope(rc, EnvelopeSpec(0.35, "map-pursuit/1"))
+    assert old.limit(v) == pytest.approx(off["v_ref"], abs=1e-3)
+    assert hint_planner(rc, old) is old and hint_planner(rc, None, "map-pursuit/1").spec == old.spec
+
+
+def test_a_model_names_the_planner_of_its_hint(tmp_path, rc):
+    """A boundary/4 model trained under map-pursuit/1 gets that planner's suggestion, under any
+    envelope a team drives it with."""
+    from edge.envelope import HINT_AGGRESSIVENESS, EnvelopeSpec
+
+    spec = EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/1").to_json()
+    path = linear_q_model(tmp_path / "h1.onnx", rc, encoder="boundary/4", meta_over={"speed_envelope": spec})
+    pol = OnnxPolicy(path, rc)
+    assert pol.hinter is pol.envelope and pol.envelope.spec.id == "map-pursuit/1"
+    for env in (EnvelopeSpec(0.3), EnvelopeSpec(HINT_AGGRESSIVENESS), None):
+        other = OnnxPolicy(path, rc, envelope=env)
+        assert other.hinter.spec == EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/1")
+        assert other.envelope is None or other.envelope.spec.id == "map-pursuit/2"

@@ -349,7 +349,7 @@ def test_export_parity_and_metadata(exported, rc):
     assert res["parity_observations"] == 1000 and res["max_abs_diff"] <= 1e-5
     meta = res["metadata"]
     assert meta["encoder"] == "boundary/3" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
-    assert json.loads(meta["speed_envelope"]) == {"id": "map-pursuit/1", "aggressiveness": 0.35}
+    assert json.loads(meta["speed_envelope"]) == {"id": "map-pursuit/2", "aggressiveness": 0.35}
     pol = OnnxPolicy(d / "model.onnx", rc)
     assert pol.metadata["trained_steps"] == "300" and pol.metadata["action_table"] == pol.table.to_json()
     assert pol.envelope is not None and pol.envelope.spec.aggressiveness == 0.35  # the car applies it too
