@@ -9,7 +9,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-run
 STAMP_DEV := $(VENV)/.installed-dev
 
-.PHONY: demo test test-fast bench clean venv-path
+.PHONY: demo test test-fast bench model clean venv-path
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -37,6 +37,21 @@ test-fast: $(STAMP_DEV)
 
 bench: $(STAMP_DEV)
 	$(PY) bench/world.py
+
+# The shipped model from scratch (README, "The shipped model, measured"): its two training runs at
+# once, one core each, then the selection of their snapshots on validation tracks (2 jobs). About
+# 55 min on a 2-core machine. RUNS=... puts the run folders elsewhere; MODEL=... the model.
+RUNS ?= runs
+MODEL ?= models/rc-1-10.onnx
+model: $(STAMP_DEV)
+	@mkdir -p $(RUNS)
+	OMP_NUM_THREADS=1 $(VENV)/bin/coneracer train --config default --set env.encoder=boundary/4 \
+	  --steps 600000 --out $(RUNS)/m1 --no-progress > $(RUNS)/m1.log 2>&1 & a=$$!; \
+	OMP_NUM_THREADS=1 $(VENV)/bin/coneracer train --config default --set env.encoder=boundary/4 \
+	  --set env.tracks=hard+tight+twisty --steps 600000 --out $(RUNS)/m2 --no-progress > $(RUNS)/m2.log 2>&1 & b=$$!; \
+	wait $$a && wait $$b || { echo "a training run failed: see $(RUNS)/m1.log, $(RUNS)/m2.log"; exit 1; }
+	$(VENV)/bin/coneracer select $(RUNS)/m1 $(RUNS)/m2 --from-step 300000 --every 2 --ensemble 5 --jobs 2 \
+	  --tracks generated:hard:20@50000 generated:tight:10@50000 generated:twisty:10@50000 --out $(MODEL)
 
 venv-path:
 	@echo $(VENV)
