@@ -47,17 +47,16 @@ class MapPursuitParams:
     stop_margin_m: float = 1.0  # keep this much chain in hand when braking for its end
     first_step_m: float | None = None  # the chain's first step may reach this far (the cameras' range)
     # the speed for the curvature the car is steering now: at most sqrt(share x a_lat / kappa_steer)
-    # (0: no such limit). See STEER_SPEED_SHARE.
-    steer_speed_share: float = 0.0
+    # (0: no such limit, speed envelope map-pursuit/1). See STEER_SPEED_SHARE.
+    steer_speed_share: float = STEER_SPEED_SHARE
 
     @classmethod
     def for_profile(cls, profile, aggressiveness: float = 0.45,
-                    steer_speed_share: float = None) -> "MapPursuitParams":
+                    steer_speed_share: float = STEER_SPEED_SHARE) -> "MapPursuitParams":
         s = profile.track.scale
-        share = STEER_SPEED_SHARE if steer_speed_share is None else steer_speed_share
         return cls(pursuit=PursuitParams.for_profile(profile, aggressiveness), scale=s,
                    horizon_m=max(2.0 * profile.sensors.max_range_m, 25.0 * s), stop_margin_m=1.0 * s,
-                   first_step_m=profile.sensors.max_range_m, steer_speed_share=share)
+                   first_step_m=profile.sensors.max_range_m, steer_speed_share=steer_speed_share)
 
 
 def centre_points(xy: np.ndarray, colour: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -242,8 +241,8 @@ class MapPursuit:
         # and the corner the car is in: the path's own curvature limits only its interior vertices,
         # which the car leaves behind mid-corner (then the exit's straight set v_ref and the car
         # accelerated at the limit of grip and spun: STEER_SPEED_SHARE)
-        kappa_steer = abs(math.tan(steer)) / pp.wheelbase_m
-        if self.p.steer_speed_share > 0.0 and kappa_steer > 1e-6:
+        kappa_steer = abs(math.tan(steer)) / pp.wheelbase_m if self.p.steer_speed_share > 0.0 else 0.0
+        if kappa_steer > 1e-6:
             v_ref = min(v_ref, math.sqrt(self.p.steer_speed_share * pp.a_lat_mps2 / kappa_steer))
         # and the car must be able to stop before the mapped path ends
         v_ref = min(v_ref, math.sqrt(2.0 * pp.a_brake_mps2 * max(length - self.p.stop_margin_m, 0.0)))
