@@ -200,7 +200,7 @@ class EdgeDaemon:
         VCU period, up to that period's IMU sample (see `_await_sensors`)."""
         return self.cfg.clock == "vcu" and self.expect_imu
 
-    def _await_sensors(self, t: float, wait_s: float = 0.05) -> None:
+    def _await_sensors(self, t: float, wait_s: float = 0.15) -> None:
         """Lock-step: the HIL publishes a period's camera frames and then its IMU sample before it
         sends that period's VCU frames, but zenoh delivers them on its own threads, possibly after
         the CAN frames. At the start of each period, take the inbox in order up to and including
@@ -208,7 +208,10 @@ class EdgeDaemon:
         is handed to the core in the order the simulation made it and stamped with the period it
         belongs to, the same on every run, so a lock-step drive repeats exactly. If the sample
         does not come in time (a fault), whatever is queued is taken and the wait is counted in
-        `sensor_wait_timeouts`; a HIL that never sends one is stopped being waited for."""
+        `sensor_wait_timeouts`; a HIL that never sends one is stopped being waited for. The bound,
+        0.15 s of wall time, is below the lock-step HIL's wait for the car's answer (0.2 s,
+        hil/lockstep.py); at 0.05 s a sample delivered late on a loaded 2-core machine (two
+        trainings beside the tests) was counted as missing now and then."""
         if not self.expect_imu or t <= 0.0:
             return  # no IMU on this car, or the first period (the world has not stepped yet)
         waited = 0.0  # only time spent waiting for the inbox counts: not the core's own work on

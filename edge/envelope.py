@@ -28,11 +28,17 @@ from dataclasses import dataclass
 from edge.errors import ConeracerError
 from edge.map_pursuit import STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
 
-# Each envelope id is one planner: map-pursuit/1 without the limit on the speed for the curvature
-# being steered (edge/map_pursuit.py STEER_SPEED_SHARE), map-pursuit/2 with it. A model drives under
-# the id it was trained with (its metadata), and its boundary/4 hint comes from that planner too.
-ENVELOPES = {"map-pursuit/1": 0.0, "map-pursuit/2": STEER_SPEED_SHARE}
-ENVELOPE_ID = "map-pursuit/2"  # what training uses now
+# Each envelope id is one planner (edge/map_pursuit.py MapPursuitParams): map-pursuit/1 without the
+# limit on the speed for the curvature being steered (STEER_SPEED_SHARE), map-pursuit/2 with it,
+# map-pursuit/3 also with a centreline chain that does not step across the boundary
+# (BOUNDARY_GAP_WIDTHS). A model drives under the id it was trained with (its metadata), and its
+# boundary/4 hint comes from that planner too.
+ENVELOPES = {
+    "map-pursuit/1": {"steer_speed_share": 0.0, "boundary_edges": False},
+    "map-pursuit/2": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": False},
+    "map-pursuit/3": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": True},
+}
+ENVELOPE_ID = "map-pursuit/3"  # the newest: pure pursuit's, and a training env's unless its config names another
 HINT_AGGRESSIVENESS = 0.35  # the planner whose suggestion the boundary/4 encoder carries (fixed by that encoding)
 
 
@@ -86,8 +92,7 @@ class SpeedEnvelope:
 
     def __init__(self, profile, spec: EnvelopeSpec = EnvelopeSpec()):
         self.spec = spec
-        self.planner = MapPursuit(MapPursuitParams.for_profile(profile, spec.aggressiveness,
-                                                               steer_speed_share=ENVELOPES[spec.id]))
+        self.planner = MapPursuit(MapPursuitParams.for_profile(profile, spec.aggressiveness, **ENVELOPES[spec.id]))
         pp = self.planner.p.pursuit
         self.gain = pp.speed_gain
         self.a_min = -1.5 * pp.a_brake_mps2

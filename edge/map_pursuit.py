@@ -7,7 +7,9 @@ SLAM pose) it builds a local centreline ahead of the car each decision:
    its nearest blue) when they are a plausible track width apart; merged where they coincide.
    Where only one side is mapped, the cone shifted half a nominal width inwards stands in.
 2. Ordering: a greedy chain from the rear axle, each step to the nearest unused centre point
-   ahead within a step length and a turning angle; the chain stops where the map does.
+   ahead within a step length and a turning angle, clear of the cones and not across the
+   boundary (the segments joining neighbouring cones of one colour); the chain stops where the
+   map does.
 3. Pure pursuit on the chain at a speed-dependent lookahead; the speed asked for is the least of
    the curvature limit (lateral budget), the profile's cap, and the speed from which the car can
    still stop before the chain (the part of the track not yet mapped) ends, and the curvature the
@@ -36,6 +38,12 @@ FULL_SIZE_WIDTH_M = 3.0  # nominal FS track width at scale 1
 # spun (generated hard seeds 12, 31 and 38 with the shipped model). 1.5 x the budget leaves the
 # planner's own corner speeds alone and stops that; speed envelope map-pursuit/2 (edge/envelope.py).
 STEER_SPEED_SHARE = 1.5
+# A chain step may not cross the boundary: the segment from a cone to one of its two nearest cones of
+# the same colour, where they are at most BOUNDARY_GAP_WIDTHS track widths apart (real layouts space
+# cones up to 10 m on a straight) and the segment passes no cone of the other colour. Without it, in
+# a hairpin the chain stepped between two yellow cones more than 1.2 m apart to the next leg (ads-dv,
+# EUFS comp 2021) and the car ran wide. Part of planner map-pursuit/3 (edge/envelope.py).
+BOUNDARY_GAP_WIDTHS = 3.4
 
 
 @dataclass(frozen=True)
@@ -49,14 +57,17 @@ class MapPursuitParams:
     # the speed for the curvature the car is steering now: at most sqrt(share x a_lat / kappa_steer)
     # (0: no such limit, speed envelope map-pursuit/1). See STEER_SPEED_SHARE.
     steer_speed_share: float = STEER_SPEED_SHARE
+    # the chain does not step across a boundary segment (False: map-pursuit/1 and /2). See BOUNDARY_GAP_WIDTHS.
+    boundary_edges: bool = True
 
     @classmethod
-    def for_profile(cls, profile, aggressiveness: float = 0.45,
-                    steer_speed_share: float = STEER_SPEED_SHARE) -> "MapPursuitParams":
+    def for_profile(cls, profile, aggressiveness: float = 0.45, steer_speed_share: float = STEER_SPEED_SHARE,
+                    boundary_edges: bool = True) -> "MapPursuitParams":
         s = profile.track.scale
         return cls(pursuit=PursuitParams.for_profile(profile, aggressiveness), scale=s,
                    horizon_m=max(2.0 * profile.sensors.max_range_m, 25.0 * s), stop_margin_m=1.0 * s,
-                   first_step_m=profile.sensors.max_range_m, steer_speed_share=steer_speed_share)
+                   first_step_m=profile.sensors.max_range_m, steer_speed_share=steer_speed_share,
+                   boundary_edges=boundary_edges)
 
 
 def centre_points(xy: np.ndarray, colour: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -123,11 +134,65 @@ def _clear_of(cur: np.ndarray, pts: np.ndarray, cones: np.ndarray, clearance: fl
     return dist.min(axis=1) > clearance
 
 
+def boundary_edges(xy: np.ndarray, colour: np.ndarray, scale: float) -> np.ndarray:
+    """The track's boundary as segments (E, 2, 2): each blue or yellow cone joined to its two nearest
+    cones of the same colour within BOUNDARY_GAP_WIDTHS track widths, unless the segment passes within
+    a tenth of a width of a cone of the other colour (then it lies across the track, not along it)."""
+    w = FULL_SIZE_WIDTH_M * scale
+    out = []
+    for c, other in ((BLUE, YELLOW), (YELLOW, BLUE)):
+        pts, opp = xy[colour == c], xy[colour == other]
+        if len(pts) < 2:
+            continue
+        diff = pts[:, None, :] - pts[None, :, :]
+        d = np.einsum("ijk,ijk->ij", diff, diff)  # squared distances
+        np.fill_diagonal(d, np.inf)
+        n, k = len(pts), min(2, len(pts) - 1)
+        nbr = np.argpartition(d, k - 1, axis=1)[:, :k] if n > k else np.argsort(d, axis=1)[:, :k]
+        i = np.repeat(np.arange(n), k)
+        j = nbr.ravel()
+        keep = d[i, j] <= (BOUNDARY_GAP_WIDTHS * w) ** 2
+        i, j = i[keep], j[keep]
+        code = np.unique(np.minimum(i, j) * n + np.maximum(i, j))  # each segment once
+        i, j = code // n, code % n
+        if len(i) and len(opp):
+            i_ok = _clear_of_segments(pts[i], pts[j], opp, 0.1 * w)
+            i, j = i[i_ok], j[i_ok]
+        out.append(np.stack([pts[i], pts[j]], axis=1))
+    return np.concatenate(out) if out else np.zeros((0, 2, 2))
+
+
+def _clear_of_segments(a: np.ndarray, b: np.ndarray, cones: np.ndarray, clearance: float) -> np.ndarray:
+    """For each segment a[k] -> b[k]: does it keep `clearance` from every cone?"""
+    d = b - a  # (S, 2)
+    L2 = np.maximum((d * d).sum(axis=1), 1e-12)
+    rel = cones[None, :, :] - a[:, None, :]  # (S, C, 2)
+    u = np.clip((rel * d[:, None, :]).sum(axis=2) / L2[:, None], 0.0, 1.0)
+    off = a[:, None, :] + u[:, :, None] * d[:, None, :] - cones[None, :, :]
+    return np.einsum("sck,sck->sc", off, off).min(axis=1) > clearance * clearance
+
+
+def _crosses(cur: np.ndarray, pts: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """For each step cur -> pts[k]: does it properly cross any segment of `edges`?"""
+    if len(edges) == 0:
+        return np.zeros(len(pts), bool)
+    a, b = edges[:, 0], edges[:, 1]  # (E, 2)
+
+    def orient(p, q, r):  # sign of cross(q - p, r - p), broadcast
+        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
+
+    q = pts[:, None, :]  # (P, 1, 2)
+    o1 = orient(cur, q, a[None]) * orient(cur, q, b[None])  # (P, E): a and b on either side of the step
+    o2 = orient(a[None], b[None], cur) * orient(a[None], b[None], q)  # cur and the point on either side of the edge
+    return ((o1 < 0.0) & (o2 < 0.0)).any(axis=1)
+
+
 def chain(points: np.ndarray, start: np.ndarray, scale: float, max_turn_rad: float = 1.0,
           cones: np.ndarray | None = None, lr: np.ndarray | None = None,
-          first_step_m: float | None = None) -> np.ndarray:
+          first_step_m: float | None = None, edges: np.ndarray | None = None) -> np.ndarray:
     """Order centre points into a path from `start` heading +x (car frame), greedily. With `cones`,
-    a step that would pass closer than a fifth of the track width to a cone is not taken.
+    a step that would pass closer than a fifth of the track width to a cone is not taken; with
+    `edges` (boundary_edges), nor one that crosses the boundary.
     `first_step_m` (default: a step's length) bounds the first step: the cameras do not see the
     cones beside the car, so the nearest mapped pair can lie further ahead than a step (a car
     standing on the start line with its first pair out of view)."""
@@ -149,6 +214,9 @@ def chain(points: np.ndarray, start: np.ndarray, scale: float, max_turn_rad: flo
         if cones is not None and ok.any():
             idx = np.flatnonzero(ok)
             ok[idx] = _clear_of(cur, points[idx], cones, 0.2 * FULL_SIZE_WIDTH_M * scale)
+        if edges is not None and len(edges) and ok.any():
+            idx = np.flatnonzero(ok)
+            ok[idx] = ~_crosses(cur, points[idx], edges)
         if not ok.any():
             break
         # nearest, but penalise turning so a point across a hairpin loses to the one ahead
@@ -204,7 +272,8 @@ class MapPursuit:
             local, col = local[keep], np.asarray(colour)[keep]
             pts, lr = centre_points(local, col, self.p.scale)
             cones = local[(col == BLUE) | (col == YELLOW)]
-            path = chain(pts, rear, self.p.scale, cones=cones, lr=lr, first_step_m=self.p.first_step_m) \
+            edges = boundary_edges(local, col, self.p.scale) if self.p.boundary_edges else None
+            path = chain(pts, rear, self.p.scale, cones=cones, lr=lr, first_step_m=self.p.first_step_m, edges=edges) \
                 if len(pts) else rear[None, :]
             self.map_version = map_version
             self.points = len(pts)

@@ -102,23 +102,20 @@ def test_eufs_comp_2021_ads_dv_full_mission_on_the_slam_map_deterministic():
 
 @pytest.mark.slow
 def test_eufs_comp_2021_ads_dv_mission_through_the_bus_and_zenoh(tmp_path):
-    """The same through python-can virtual and zenoh on loopback, the daemon in its own thread.
-    Noise seed 0 has one off-track excursion at about 59 s: the known chain crossing below."""
+    """The same through python-can virtual and zenoh on loopback, the daemon in its own thread."""
     res = mission(EUFS_COMP, "ads-dv", tmp_path)
     assert res["final_state"] == "AS_FINISHED", (res["state_log"], res["faults"], res["edge_fault"])
     assert res["laps_completed"] == 2 and res["edge_laps"] == 2 and res["edge_fault"] is None
-    assert res["off_track"] <= 1, res["off_track"]
+    assert res["off_track"] == 0, res["off_track"]
     assert res["policy"] == "pure-pursuit" and res["profile"] == "ads-dv"
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known defect: in a hairpin the centreline chain can step across the "
-                   "yellow boundary to the next leg (the pursuit steers -0.5 rad for 0.3 s) and the car runs wide")
 def test_the_planners_chain_keeps_to_its_own_leg_of_a_hairpin():
     """ads-dv on EUFS comp 2021, noise seed 0 (the drive of the test above, deterministic): at 58.7 s
-    the chain jumps through the yellow cones to the hairpin's next leg and a wheel leaves the track
-    at 59.3 s. Before map-pursuit/2's steering speed limit this drive passed there at another
-    moment and stayed on; the crossing itself is the planner's. Passes (and so fails) once fixed."""
+    map-pursuit/2's centreline chain stepped through the yellow cones to the hairpin's next leg, the
+    pursuit steered -0.5 rad and a wheel left the track at 59.3 s. map-pursuit/3's chain does not
+    cross the boundary (test_policy has the map of that moment)."""
     from edge.policy import PurePursuitPolicy
     from hil.edge_loop import run_edge_direct
 

@@ -179,7 +179,7 @@ def test_a_model_trained_under_the_speed_envelope_gets_it_on_the_car(tmp_path, r
     assert plain.envelope is None and plain.decide(fast).accel_mps2 == table[k][1]
     assert OnnxPolicy(tmp_path / "env.onnx", rc, envelope=None).decide(fast).accel_mps2 == table[k][1]
     assert OnnxPolicy(tmp_path / "plain.onnx", rc, envelope=EnvelopeSpec(0.35)).decide(fast).accel_mps2 < 0.0
-    for bad, needle in ((json.dumps({"id": "other/1", "aggressiveness": 0.3}), "map-pursuit/1, map-pursuit/2 only"),
+    for bad, needle in ((json.dumps({"id": "other/1", "aggressiveness": 0.3}), "map-pursuit/1, map-pursuit/2, map-pursuit/3 only"),
                         ("{", "not valid"), (json.dumps({"id": "map-pursuit/1", "aggressiveness": 3}), "must be in")):
         with pytest.raises(PolicyError, match=needle):
             OnnxPolicy(linear_q_model(tmp_path / "bad.onnx", rc, b=b, meta_over={"speed_envelope": bad}), rc)
@@ -239,7 +239,7 @@ def test_the_planner_slows_for_the_curvature_it_is_steering(rc):
     assert steer > 0.1, "turning in towards the straight"
     assert info["v_ref"] == pytest.approx(bound, abs=1e-3) and off["v_ref"] > 1.3 * bound
     assert PurePursuitPolicy(rc).decide(v).info["v_ref"] == pytest.approx(bound, abs=1e-3)
-    assert ENVELOPE_ID == "map-pursuit/2" and EnvelopeSpec().id == ENVELOPE_ID
+    assert ENVELOPE_ID == "map-pursuit/3" and EnvelopeSpec().id == ENVELOPE_ID
     assert SpeedEnvelope(rc, EnvelopeSpec(0.35)).limit(v) == pytest.approx(bound, abs=1e-3)
     old = SpeedEnvelope(rc, EnvelopeSpec(0.35, "map-pursuit/1"))
     assert old.limit(v) == pytest.approx(off["v_ref"], abs=1e-3)
@@ -249,7 +249,7 @@ def test_the_planner_slows_for_the_curvature_it_is_steering(rc):
 def test_a_model_names_the_planner_of_its_hint(tmp_path, rc):
     """A boundary/4 model trained under map-pursuit/1 gets that planner's suggestion, under any
     envelope a team drives it with."""
-    from edge.envelope import HINT_AGGRESSIVENESS, EnvelopeSpec
+    from edge.envelope import ENVELOPE_ID, HINT_AGGRESSIVENESS, EnvelopeSpec
 
     spec = EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/1").to_json()
     path = linear_q_model(tmp_path / "h1.onnx", rc, encoder="boundary/4", meta_over={"speed_envelope": spec})
@@ -258,4 +258,81 @@ def test_a_model_names_the_planner_of_its_hint(tmp_path, rc):
     for env in (EnvelopeSpec(0.3), EnvelopeSpec(HINT_AGGRESSIVENESS), None):
         other = OnnxPolicy(path, rc, envelope=env)
         assert other.hinter.spec == EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/1")
-        assert other.envelope is None or other.envelope.spec.id == "map-pursuit/2"
+        assert other.envelope is None or other.envelope.spec.id == ENVELOPE_ID
+
+
+def test_the_centreline_chain_does_not_step_across_the_boundary():
+    """map-pursuit/3: a chain step that crosses the segment between two neighbouring yellow cones is
+    refused. The scene is the car's own map where map-pursuit/2's chain stepped through the yellow
+    cones to the hairpin's next leg (ads-dv, EUFS comp 2021, noise seed 0, tests/data)."""
+    import json
+    from pathlib import Path
+
+    from edge.map_pursuit import _crosses, boundary_edges, centre_points, chain
+
+    d = json.loads((Path(__file__).parent / "data" / "hairpin-crossing.json").read_text())
+    xy, colour = np.array(d["xy"]), np.array(d["colour"])
+    rear = np.array(d["rear_axle_m"])
+    pts, lr = centre_points(xy, colour, 1.0)
+    edges = boundary_edges(xy, colour, 1.0)
+    old = chain(pts, rear, 1.0, cones=xy, lr=lr, first_step_m=d["first_step_m"])
+    new = chain(pts, rear, 1.0, cones=xy, lr=lr, first_step_m=d["first_step_m"], edges=edges)
+    steps = lambda p: [_crosses(a, b[None], edges)[0] for a, b in zip(p[:-1], p[1:])]
+    assert any(steps(old)), "map-pursuit/2's chain crosses the boundary here"
+    assert not any(steps(new))
+    # the step it took: into the next leg, beyond the yellow cones on the car's right
+    assert old[:, 1].min() < -4.0 and new[:, 1].min() > -2.0, (old, new)
+
+
+def test_boundary_segments_join_neighbours_along_a_side_not_across_the_track():
+    from edge.map_pursuit import boundary_edges
+
+    xs = np.arange(0.0, 20.0, 2.0)
+    xy = np.concatenate([np.column_stack([xs, np.full_like(xs, 1.5)]), np.column_stack([xs, np.full_like(xs, -1.5)]),
+                         [[6.0, 0.0]]])  # a stray blue landmark in the middle of the track
+    colour = np.array([0] * len(xs) + [1] * len(xs) + [0])
+    e = boundary_edges(xy, colour, 1.0)
+    segs = {tuple(sorted((tuple(a), tuple(b)))) for a, b in e.tolist()}
+    for y in (1.5, -1.5):  # each side is joined cone to next cone
+        assert all(((x, y), (x + 2.0, y)) in segs for x in xs[:-1])
+    # the stray cone's segments to the blue side are kept (the chain keeps clear of it), none reaches the yellow side
+    assert not any((min(a[1], b[1]) < -1.0) and (max(a[1], b[1]) > -1.0) for a, b in e if not np.isclose(a[1], b[1]))
+    # cones further apart than BOUNDARY_GAP_WIDTHS track widths are not joined
+    far = np.array([[0.0, 1.5], [20.0, 1.5]])
+    assert len(boundary_edges(far, np.array([0, 0]), 1.0)) == 0
+    assert len(boundary_edges(far * 0.2, np.array([0, 0]), 1.0)) == 1
+    assert boundary_edges(np.zeros((0, 2)), np.zeros(0, int), 1.0).shape == (0, 2, 2)
+
+
+def test_boundary_segments_do_not_block_a_real_layout(rc):
+    """On every closed layout in shared/tracks, from the start pose, the chain with the boundary
+    check reaches as far along the track as the chain without it (the boundary lies along the track,
+    never across it)."""
+    import glob
+    import math
+
+    from edge.map_pursuit import FULL_SIZE_WIDTH_M, _crosses, boundary_edges, centre_points, chain
+    from edge.polyline import to_car_frame
+    from hil.trackio import load_track
+
+    files = sorted(f for f in glob.glob("../shared/tracks/*") if f.endswith((".csv", ".yaml")))
+    if not files:
+        pytest.skip("../shared/tracks is not here")
+    for f in files:
+        t = load_track(f)
+        if t.start_pose is None:
+            continue
+        xy = np.concatenate([t.blue, t.yellow])
+        colour = np.array([0] * len(t.blue) + [1] * len(t.yellow))
+        local = to_car_frame(np.asarray(t.start_pose, float), xy)
+        keep = np.linalg.norm(local, axis=1) < 30.0
+        local, col = local[keep], colour[keep]
+        pts, lr = centre_points(local, col, 1.0)
+        edges = boundary_edges(local, col, 1.0)
+        rear = np.array([-0.8, 0.0])
+        old = chain(pts, rear, 1.0, cones=local, lr=lr, first_step_m=12.0)
+        new = chain(pts, rear, 1.0, cones=local, lr=lr, first_step_m=12.0, edges=edges)
+        L = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+        assert L(new) >= 0.8 * L(old) - FULL_SIZE_WIDTH_M, (f, L(new), L(old))
+        assert not any(_crosses(a, b[None], edges)[0] for a, b in zip(new[:-1], new[1:])), f
+        assert math.isfinite(L(new))

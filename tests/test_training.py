@@ -32,6 +32,25 @@ def test_env_passes_gymnasiums_checker(encoder):
     assert env.action_space.n == len(env.table) == 105
 
 
+def test_the_env_trains_under_the_planner_its_config_names():
+    """env.speed_envelope_id picks the planner of the envelope, of boundary/4's hint and of the
+    demonstrations (the shipped config pins the shipped model's, map-pursuit/2); default: the newest."""
+    from edge.envelope import ENVELOPE_ID, ENVELOPES
+    from edge.errors import ConeracerError
+    from training.cli import config_path
+
+    env = ConeRacerEnv({"encoder": "boundary/4", "tracks": "hard", "track_pool": 2, "speed_envelope": 0.35,
+                        "speed_envelope_id": "map-pursuit/2"})
+    assert env.envelope.spec.id == "map-pursuit/2" and env.hinter.spec.id == "map-pursuit/2"
+    assert not env.expert.pursuit.p.boundary_edges and not env.envelope.planner.p.boundary_edges
+    new = ConeRacerEnv({"encoder": "boundary/4", "tracks": "hard", "track_pool": 2})
+    assert new.envelope is None and new.hinter.spec.id == ENVELOPE_ID
+    assert new.expert.pursuit.p.boundary_edges == ENVELOPES[ENVELOPE_ID]["boundary_edges"] is True
+    with pytest.raises(ConeracerError, match="map-pursuit/9"):
+        ConeRacerEnv({"tracks": "hard", "track_pool": 2, "speed_envelope_id": "map-pursuit/9"})
+    assert DqnConfig.load(config_path("default")).env["speed_envelope_id"] == "map-pursuit/2"
+
+
 def test_registered_id_and_vector_env_step_many_tracks():
     register()
     env = gym.make(ENV_ID, tracks="hard", track_pool=5)
@@ -349,7 +368,9 @@ def test_export_parity_and_metadata(exported, rc):
     assert res["parity_observations"] == 1000 and res["max_abs_diff"] <= 1e-5
     meta = res["metadata"]
     assert meta["encoder"] == "boundary/3" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
-    assert json.loads(meta["speed_envelope"]) == {"id": "map-pursuit/2", "aggressiveness": 0.35}
+    from edge.envelope import ENVELOPE_ID
+
+    assert json.loads(meta["speed_envelope"]) == {"id": ENVELOPE_ID, "aggressiveness": 0.35}
     pol = OnnxPolicy(d / "model.onnx", rc)
     assert pol.metadata["trained_steps"] == "300" and pol.metadata["action_table"] == pol.table.to_json()
     assert pol.envelope is not None and pol.envelope.spec.aggressiveness == 0.35  # the car applies it too

@@ -32,7 +32,7 @@ import numpy as np
 from edge.actions import ActionTable
 from edge.detections import COLOUR_CODE
 from edge.encoder import make_encoder
-from edge.envelope import EnvelopeSpec, SpeedEnvelope, hint_planner
+from edge.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner
 from edge.errors import ConeracerError
 from edge.policy import PolicyView, PurePursuitPolicy
 from edge.polyline import to_car_frame
@@ -73,6 +73,8 @@ class EnvConfig:
     # the car's speed envelope (edge/envelope.py), applied to every action as the car will: the
     # lateral budget's share of mu g (0.35: the car's pure pursuit), 0 for none
     speed_envelope: float = 0.0
+    # which planner's envelope (and boundary/4 hint): an id of edge/envelope.py ENVELOPES
+    speed_envelope_id: str = ENVELOPE_ID
     # SLAM-like map errors (all off by default; full-scale metres): a pose error that drifts
     # (an Ornstein-Uhlenbeck process with this stationary std and time constant; each cone enters
     # the map through the pose of its first sighting, so the map is consistent with the pose
@@ -133,9 +135,11 @@ class ConeRacerEnv(gym.Env):
         self.period = self.n_sub * self.profile.sim.dt_s
         self.speed_cap = 0.8 * self.profile.max_speed_mps  # the supervisor's cap
         self.world: World | None = None
-        self.expert = PurePursuitPolicy(self.profile)
-        self.envelope = SpeedEnvelope(self.profile, EnvelopeSpec(cfg.speed_envelope)) if cfg.speed_envelope != 0 else None
-        self.hinter = hint_planner(self.profile, self.envelope) if self.encoder.needs_hint else None
+        EnvelopeSpec(0.35, cfg.speed_envelope_id)  # an unknown id is refused here, envelope or not
+        self.expert = PurePursuitPolicy(self.profile, planner=cfg.speed_envelope_id)  # demonstrations
+        self.envelope = SpeedEnvelope(self.profile, EnvelopeSpec(cfg.speed_envelope, cfg.speed_envelope_id)) \
+            if cfg.speed_envelope != 0 else None
+        self.hinter = hint_planner(self.profile, self.envelope, cfg.speed_envelope_id) if self.encoder.needs_hint else None
         self._last_plan = None
         # the drifting pose error: stationary std, per-step decay and innovation std (None: no drift)
         self._drift_a = float(np.exp(-self.period / cfg.drift_tau_s))
