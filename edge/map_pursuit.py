@@ -121,17 +121,18 @@ def merge_near(p: np.ndarray, radius: float) -> list[int]:
     return out
 
 
-def _clear_of(cur: np.ndarray, pts: np.ndarray, cones: np.ndarray, clearance: float) -> np.ndarray:
-    """For each segment cur -> pts[k]: does it keep `clearance` from every cone?"""
+def _clear_of(a: np.ndarray, b: np.ndarray, cones: np.ndarray, clearance: float) -> np.ndarray:
+    """For each segment a[k] -> b[k] (`a` may be one point, the start of every segment): does it
+    keep `clearance` from every cone?"""
     if len(cones) == 0:
-        return np.ones(len(pts), bool)
-    d = pts - cur  # (P, 2)
+        return np.ones(len(b), bool)
+    a = np.broadcast_to(a, b.shape)
+    d = b - a  # (S, 2)
     L2 = np.maximum((d * d).sum(axis=1), 1e-12)
-    rel = cones[None, :, :] - cur  # (1, C, 2)
-    u = np.clip((rel * d[:, None, :]).sum(axis=2) / L2[:, None], 0.0, 1.0)  # (P, C)
-    near = cur + u[:, :, None] * d[:, None, :]
-    dist = np.linalg.norm(near - cones[None, :, :], axis=2)
-    return dist.min(axis=1) > clearance
+    rel = cones[None, :, :] - a[:, None, :]  # (S, C, 2)
+    u = np.clip((rel * d[:, None, :]).sum(axis=2) / L2[:, None], 0.0, 1.0)
+    off = a[:, None, :] + u[:, :, None] * d[:, None, :] - cones[None, :, :]
+    return np.einsum("sck,sck->sc", off, off).min(axis=1) > clearance * clearance
 
 
 def boundary_edges(xy: np.ndarray, colour: np.ndarray, scale: float) -> np.ndarray:
@@ -155,21 +156,11 @@ def boundary_edges(xy: np.ndarray, colour: np.ndarray, scale: float) -> np.ndarr
         i, j = i[keep], j[keep]
         code = np.unique(np.minimum(i, j) * n + np.maximum(i, j))  # each segment once
         i, j = code // n, code % n
-        if len(i) and len(opp):
-            i_ok = _clear_of_segments(pts[i], pts[j], opp, 0.1 * w)
-            i, j = i[i_ok], j[i_ok]
+        if len(i):
+            ok = _clear_of(pts[i], pts[j], opp, 0.1 * w)
+            i, j = i[ok], j[ok]
         out.append(np.stack([pts[i], pts[j]], axis=1))
     return np.concatenate(out) if out else np.zeros((0, 2, 2))
-
-
-def _clear_of_segments(a: np.ndarray, b: np.ndarray, cones: np.ndarray, clearance: float) -> np.ndarray:
-    """For each segment a[k] -> b[k]: does it keep `clearance` from every cone?"""
-    d = b - a  # (S, 2)
-    L2 = np.maximum((d * d).sum(axis=1), 1e-12)
-    rel = cones[None, :, :] - a[:, None, :]  # (S, C, 2)
-    u = np.clip((rel * d[:, None, :]).sum(axis=2) / L2[:, None], 0.0, 1.0)
-    off = a[:, None, :] + u[:, :, None] * d[:, None, :] - cones[None, :, :]
-    return np.einsum("sck,sck->sc", off, off).min(axis=1) > clearance * clearance
 
 
 def _crosses(cur: np.ndarray, pts: np.ndarray, edges: np.ndarray) -> np.ndarray:

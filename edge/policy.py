@@ -25,7 +25,7 @@ import numpy as np
 
 from edge.actions import ActionTable
 from edge.encoder import VERSIONS, make_encoder
-from edge.envelope import ENVELOPES, EnvelopeSpec, SpeedEnvelope, hint_planner
+from edge.envelope import ENVELOPE_ID, ENVELOPES, EnvelopeSpec, SpeedEnvelope, hint_planner
 from edge.errors import ConeracerError
 from edge.map_pursuit import MapPursuit, MapPursuitParams
 
@@ -69,13 +69,12 @@ def file_sha256(path: str | Path) -> str:
 class PurePursuitPolicy:
     name = "pure-pursuit"
 
-    def __init__(self, profile, aggressiveness: float = 0.35, planner: str | None = None):
+    def __init__(self, profile, aggressiveness: float = 0.35, planner: str = ENVELOPE_ID):
         """`planner`: an envelope id (edge/envelope.py ENVELOPES) naming the planner's version; by
         default the newest (training's demonstrations use the one their envelope names)."""
-        if planner is not None and planner not in ENVELOPES:
+        if planner not in ENVELOPES:
             raise PolicyError(f"planner {planner!r}: this build has {', '.join(ENVELOPES)} only")
-        over = ENVELOPES[planner] if planner is not None else {}
-        self.pursuit = MapPursuit(MapPursuitParams.for_profile(profile, aggressiveness, **over))
+        self.pursuit = MapPursuit(MapPursuitParams.for_profile(profile, aggressiveness, **ENVELOPES[planner]))
         self.model_sha256 = None
 
     def reset(self) -> None:

@@ -308,20 +308,17 @@ def test_boundary_segments_do_not_block_a_real_layout(rc):
     """On every closed layout in shared/tracks, from the start pose, the chain with the boundary
     check reaches as far along the track as the chain without it (the boundary lies along the track,
     never across it)."""
-    import glob
-    import math
-
     from edge.map_pursuit import FULL_SIZE_WIDTH_M, _crosses, boundary_edges, centre_points, chain
     from edge.polyline import to_car_frame
     from hil.trackio import load_track
+    from tests.conftest import closed_track_files
 
-    files = sorted(f for f in glob.glob("../shared/tracks/*") if f.endswith((".csv", ".yaml")))
+    files = closed_track_files()
     if not files:
-        pytest.skip("../shared/tracks is not here")
+        pytest.skip("the real layouts (../shared/tracks) are not here")
     for f in files:
         t = load_track(f)
-        if t.start_pose is None:
-            continue
+        assert t.start_pose is not None, f
         xy = np.concatenate([t.blue, t.yellow])
         colour = np.array([0] * len(t.blue) + [1] * len(t.yellow))
         local = to_car_frame(np.asarray(t.start_pose, float), xy)
@@ -335,4 +332,3 @@ def test_boundary_segments_do_not_block_a_real_layout(rc):
         L = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
         assert L(new) >= 0.8 * L(old) - FULL_SIZE_WIDTH_M, (f, L(new), L(old))
         assert not any(_crosses(a, b[None], edges)[0] for a, b in zip(new[:-1], new[1:])), f
-        assert math.isfinite(L(new))

@@ -32,7 +32,7 @@ import numpy as np
 from edge.actions import ActionTable
 from edge.detections import COLOUR_CODE
 from edge.encoder import make_encoder
-from edge.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner
+from edge.envelope import ENVELOPE_ID, ENVELOPES, EnvelopeSpec, SpeedEnvelope, hint_planner
 from edge.errors import ConeracerError
 from edge.policy import PolicyView, PurePursuitPolicy
 from edge.polyline import to_car_frame
@@ -93,6 +93,10 @@ class EnvConfig:
         bad = sorted(set(d) - known)
         if bad:
             raise ConeracerError(f"env config: unknown keys {bad}; known: {sorted(known)}")
+        ident = d.get("speed_envelope_id", ENVELOPE_ID)
+        if ident not in ENVELOPES:
+            raise ConeracerError(f"env config: speed_envelope_id {ident!r} is not a planner of this build; "
+                                 f"use one of {', '.join(ENVELOPES)}")
         return cls(**d)
 
     def as_dict(self) -> dict:
@@ -135,7 +139,6 @@ class ConeRacerEnv(gym.Env):
         self.period = self.n_sub * self.profile.sim.dt_s
         self.speed_cap = 0.8 * self.profile.max_speed_mps  # the supervisor's cap
         self.world: World | None = None
-        EnvelopeSpec(0.35, cfg.speed_envelope_id)  # an unknown id is refused here, envelope or not
         self.expert = PurePursuitPolicy(self.profile, planner=cfg.speed_envelope_id)  # demonstrations
         self.envelope = SpeedEnvelope(self.profile, EnvelopeSpec(cfg.speed_envelope, cfg.speed_envelope_id)) \
             if cfg.speed_envelope != 0 else None
