@@ -26,19 +26,21 @@ import math
 from dataclasses import dataclass
 
 from edge.errors import ConeracerError
-from edge.map_pursuit import STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
+from edge.map_pursuit import SHARP_TURN_RAD, STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
 
 # Each envelope id is one planner (edge/map_pursuit.py MapPursuitParams): map-pursuit/1 without the
 # limit on the speed for the curvature being steered (STEER_SPEED_SHARE), map-pursuit/2 with it,
 # map-pursuit/3 also with a centreline chain that does not step across the boundary
-# (BOUNDARY_GAP_WIDTHS). A model drives under the id it was trained with (its metadata), and its
+# (BOUNDARY_GAP_WIDTHS), map-pursuit/4 also with a chain that turns square corners
+# (SHARP_TURN_RAD). A model drives under the id it was trained with (its metadata), and its
 # boundary/4 hint comes from that planner too.
 ENVELOPES = {
-    "map-pursuit/1": {"steer_speed_share": 0.0, "boundary_edges": False},
-    "map-pursuit/2": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": False},
-    "map-pursuit/3": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": True},
+    "map-pursuit/1": {"steer_speed_share": 0.0, "boundary_edges": False, "sharp_turn_rad": 0.0},
+    "map-pursuit/2": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": False, "sharp_turn_rad": 0.0},
+    "map-pursuit/3": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": True, "sharp_turn_rad": 0.0},
+    "map-pursuit/4": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": True, "sharp_turn_rad": SHARP_TURN_RAD},
 }
-ENVELOPE_ID = "map-pursuit/3"  # the newest: pure pursuit's, and a training env's unless its config names another
+ENVELOPE_ID = "map-pursuit/4"  # the newest: pure pursuit's, and a training env's unless its config names another
 HINT_AGGRESSIVENESS = 0.35  # the planner whose suggestion the boundary/4 encoder carries (fixed by that encoding)
 
 

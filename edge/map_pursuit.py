@@ -8,8 +8,8 @@ SLAM pose) it builds a local centreline ahead of the car each decision:
    Where only one side is mapped, the cone shifted half a nominal width inwards stands in.
 2. Ordering: a greedy chain from the rear axle, each step to the nearest unused centre point
    ahead within a step length and a turning angle, clear of the cones and not across the
-   boundary (the segments joining neighbouring cones of one colour); the chain stops where the
-   map does.
+   boundary (the segments joining neighbouring cones of one colour), turning further only at a
+   square corner; the chain stops where the map does.
 3. Pure pursuit on the chain at a speed-dependent lookahead; the speed asked for is the least of
    the curvature limit (lateral budget), the profile's cap, and the speed from which the car can
    still stop before the chain (the part of the track not yet mapped) ends, and the curvature the
@@ -44,6 +44,19 @@ STEER_SPEED_SHARE = 1.5
 # a hairpin the chain stepped between two yellow cones more than 1.2 m apart to the next leg (ads-dv,
 # EUFS comp 2021) and the car ran wide. Part of planner map-pursuit/3 (edge/envelope.py).
 BOUNDARY_GAP_WIDTHS = 3.4
+# A square corner (EUFS rectangle: 90 degrees round one cone) turns the centreline by ~1.5 rad in one
+# step, more than the chain's usual 1 rad: the chain stopped at the corner, the car braked for the
+# chain's end and, with the speed controller's lag, ran on into the corner. A step may turn up to
+# SHARP_TURN_RAD only where no ordinary step is left, from the chain's third point on (the car's own
+# heading is not the track's), onto a cone pair whose own direction (yellow -> blue turned right)
+# lies within SHARP_PAIR_ALIGN_RAD of the step, and where the boundary segment nearest that pair runs
+# within SHARP_EDGE_ALIGN_RAD of the step: the boundary turns there too. Without the last three, the
+# chain took sideways steps on ordinary corners and the car ran wide (wheels off on 6 of 50 generated
+# hard tracks). Planner map-pursuit/4 (edge/envelope.py).
+SHARP_TURN_RAD = 0.5 * math.pi
+SHARP_AFTER_STEPS = 2
+SHARP_PAIR_ALIGN_RAD = 0.5
+SHARP_EDGE_ALIGN_RAD = 0.35
 
 
 @dataclass(frozen=True)
@@ -59,15 +72,18 @@ class MapPursuitParams:
     steer_speed_share: float = STEER_SPEED_SHARE
     # the chain does not step across a boundary segment (False: map-pursuit/1 and /2). See BOUNDARY_GAP_WIDTHS.
     boundary_edges: bool = True
+    # the most the chain turns in one step at a square corner (0: never past the usual 1 rad,
+    # map-pursuit/1 to /3). See SHARP_TURN_RAD.
+    sharp_turn_rad: float = SHARP_TURN_RAD
 
     @classmethod
     def for_profile(cls, profile, aggressiveness: float = 0.45, steer_speed_share: float = STEER_SPEED_SHARE,
-                    boundary_edges: bool = True) -> "MapPursuitParams":
+                    boundary_edges: bool = True, sharp_turn_rad: float = SHARP_TURN_RAD) -> "MapPursuitParams":
         s = profile.track.scale
         return cls(pursuit=PursuitParams.for_profile(profile, aggressiveness), scale=s,
                    horizon_m=max(2.0 * profile.sensors.max_range_m, 25.0 * s), stop_margin_m=1.0 * s,
                    first_step_m=profile.sensors.max_range_m, steer_speed_share=steer_speed_share,
-                   boundary_edges=boundary_edges)
+                   boundary_edges=boundary_edges, sharp_turn_rad=sharp_turn_rad)
 
 
 def centre_points(xy: np.ndarray, colour: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -178,12 +194,31 @@ def _crosses(cur: np.ndarray, pts: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return ((o1 < 0.0) & (o2 < 0.0)).any(axis=1)
 
 
+def _along_boundary(cur: np.ndarray, pts: np.ndarray, edges: np.ndarray, max_rad: float) -> np.ndarray:
+    """For each step cur -> pts[k]: does the boundary segment nearest pts[k] run within `max_rad`
+    of the step's direction (either way along it)?"""
+    if len(edges) == 0:
+        return np.zeros(len(pts), bool)
+    a, e = edges[:, 0], edges[:, 1] - edges[:, 0]  # (E, 2)
+    L2 = np.maximum((e * e).sum(axis=1), 1e-12)
+    rel = pts[:, None, :] - a[None, :, :]  # (P, E, 2)
+    u = np.clip((rel * e[None]).sum(axis=2) / L2, 0.0, 1.0)
+    off = rel - u[:, :, None] * e[None]
+    j = np.einsum("pek,pek->pe", off, off).argmin(axis=1)
+    step = pts - cur
+    cos = np.abs((step * e[j]).sum(axis=1)) / np.maximum(np.linalg.norm(step, axis=1) * np.sqrt(L2[j]), 1e-12)
+    return cos > math.cos(max_rad)
+
+
 def chain(points: np.ndarray, start: np.ndarray, scale: float, max_turn_rad: float = 1.0,
           cones: np.ndarray | None = None, lr: np.ndarray | None = None,
-          first_step_m: float | None = None, edges: np.ndarray | None = None) -> np.ndarray:
+          first_step_m: float | None = None, edges: np.ndarray | None = None,
+          sharp_turn_rad: float = 0.0) -> np.ndarray:
     """Order centre points into a path from `start` heading +x (car frame), greedily. With `cones`,
     a step that would pass closer than a fifth of the track width to a cone is not taken; with
-    `edges` (boundary_edges), nor one that crosses the boundary.
+    `edges` (boundary_edges), nor one that crosses the boundary. With `sharp_turn_rad` (and `lr` and
+    `edges`), where no step within `max_turn_rad` is left, one may turn up to it at a square corner
+    (SHARP_TURN_RAD).
     `first_step_m` (default: a step's length) bounds the first step: the cameras do not see the
     cones beside the car, so the nearest mapped pair can lie further ahead than a step (a car
     standing on the start line with its first pair out of view)."""
@@ -197,7 +232,9 @@ def chain(points: np.ndarray, start: np.ndarray, scale: float, max_turn_rad: flo
         d = points - cur
         dist = np.linalg.norm(d, axis=1)
         cosang = (d @ heading) / np.maximum(dist, 1e-9)
-        ok = ~used & (dist < (first if len(path) == 1 else step_max)) & (dist > 1e-6) & (cosang > math.cos(max_turn_rad))
+        sharp = sharp_turn_rad > max_turn_rad and lr is not None and edges is not None and len(path) > SHARP_AFTER_STEPS
+        turn = sharp_turn_rad if sharp else max_turn_rad
+        ok = ~used & (dist < (first if len(path) == 1 else step_max)) & (dist > 1e-6) & (cosang > math.cos(turn))
         if lr is not None and ok.any():
             # blue must lie left of travel, yellow right: cross(step, yellow->blue) > 0
             side = d[:, 0] * lr[:, 1] - d[:, 1] * lr[:, 0]
@@ -208,6 +245,18 @@ def chain(points: np.ndarray, start: np.ndarray, scale: float, max_turn_rad: flo
         if edges is not None and len(edges) and ok.any():
             idx = np.flatnonzero(ok)
             ok[idx] = ~_crosses(cur, points[idx], edges)
+        if sharp and ok.any():
+            ordinary = ok & (cosang > math.cos(max_turn_rad))
+            if ordinary.any():
+                ok = ordinary
+            else:  # a square corner: onto a pair that runs the way of the step, by a boundary that does too
+                idx = np.flatnonzero(ok)
+                travel = np.stack([lr[idx, 1], -lr[idx, 0]], axis=1)  # the pair's own direction of travel
+                tn = np.linalg.norm(travel, axis=1)
+                c = (d[idx] * travel).sum(axis=1) / np.maximum(dist[idx] * tn, 1e-12)
+                good = (tn > 0.0) & (c > math.cos(SHARP_PAIR_ALIGN_RAD))
+                good[good] = _along_boundary(cur, points[idx[good]], edges, SHARP_EDGE_ALIGN_RAD)
+                ok[idx] = good
         if not ok.any():
             break
         # nearest, but penalise turning so a point across a hairpin loses to the one ahead
@@ -264,7 +313,8 @@ class MapPursuit:
             pts, lr = centre_points(local, col, self.p.scale)
             cones = local[(col == BLUE) | (col == YELLOW)]
             edges = boundary_edges(local, col, self.p.scale) if self.p.boundary_edges else None
-            path = chain(pts, rear, self.p.scale, cones=cones, lr=lr, first_step_m=self.p.first_step_m, edges=edges) \
+            path = chain(pts, rear, self.p.scale, cones=cones, lr=lr, first_step_m=self.p.first_step_m, edges=edges,
+                         sharp_turn_rad=self.p.sharp_turn_rad) \
                 if len(pts) else rear[None, :]
             self.map_version = map_version
             self.points = len(pts)

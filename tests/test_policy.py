@@ -179,7 +179,7 @@ def test_a_model_trained_under_the_speed_envelope_gets_it_on_the_car(tmp_path, r
     assert plain.envelope is None and plain.decide(fast).accel_mps2 == table[k][1]
     assert OnnxPolicy(tmp_path / "env.onnx", rc, envelope=None).decide(fast).accel_mps2 == table[k][1]
     assert OnnxPolicy(tmp_path / "plain.onnx", rc, envelope=EnvelopeSpec(0.35)).decide(fast).accel_mps2 < 0.0
-    for bad, needle in ((json.dumps({"id": "other/1", "aggressiveness": 0.3}), "map-pursuit/1, map-pursuit/2, map-pursuit/3 only"),
+    for bad, needle in ((json.dumps({"id": "other/1", "aggressiveness": 0.3}), "map-pursuit/1, map-pursuit/2, map-pursuit/3, map-pursuit/4 only"),
                         ("{", "not valid"), (json.dumps({"id": "map-pursuit/1", "aggressiveness": 3}), "must be in")):
         with pytest.raises(PolicyError, match=needle):
             OnnxPolicy(linear_q_model(tmp_path / "bad.onnx", rc, b=b, meta_over={"speed_envelope": bad}), rc)
@@ -239,7 +239,7 @@ def test_the_planner_slows_for_the_curvature_it_is_steering(rc):
     assert steer > 0.1, "turning in towards the straight"
     assert info["v_ref"] == pytest.approx(bound, abs=1e-3) and off["v_ref"] > 1.3 * bound
     assert PurePursuitPolicy(rc).decide(v).info["v_ref"] == pytest.approx(bound, abs=1e-3)
-    assert ENVELOPE_ID == "map-pursuit/3" and EnvelopeSpec().id == ENVELOPE_ID
+    assert ENVELOPE_ID == "map-pursuit/4" and EnvelopeSpec().id == ENVELOPE_ID
     assert SpeedEnvelope(rc, EnvelopeSpec(0.35)).limit(v) == pytest.approx(bound, abs=1e-3)
     old = SpeedEnvelope(rc, EnvelopeSpec(0.35, "map-pursuit/1"))
     assert old.limit(v) == pytest.approx(off["v_ref"], abs=1e-3)
