@@ -39,8 +39,9 @@ bench: $(STAMP_DEV)
 	$(PY) bench/world.py
 
 # The shipped model from scratch (README, "The shipped model, measured"): its two training runs at
-# once, one core each, then the selection of their snapshots on validation tracks (2 jobs). About
-# 55 min on a 2-core machine. RUNS=... puts the run folders elsewhere; MODEL=... the model.
+# once, one core each, then the selection of their snapshots on validation tracks (2 jobs), then the
+# planner it drives under (trained under map-pursuit/2, it drives under /4). About 55 min on a
+# 2-core machine. RUNS=... puts the run folders elsewhere; MODEL=... the model.
 RUNS ?= runs
 MODEL ?= models/rc-1-10.onnx
 model: $(STAMP_DEV)
@@ -52,6 +53,7 @@ model: $(STAMP_DEV)
 	wait $$a && wait $$b || { echo "a training run failed: see $(RUNS)/m1.log, $(RUNS)/m2.log"; exit 1; }
 	$(VENV)/bin/coneracer select $(RUNS)/m1 $(RUNS)/m2 --from-step 300000 --every 2 --ensemble 5 --jobs 2 \
 	  --tracks generated:hard:20@50000 generated:tight:10@50000 generated:twisty:10@50000 --out $(MODEL)
+	$(VENV)/bin/coneracer export $(MODEL) --planner map-pursuit/4 --out $(MODEL)
 
 venv-path:
 	@echo $(VENV)

@@ -18,7 +18,7 @@ Both answer `decide(view) -> Decision` where `view` is a `PolicyView` (pose, map
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -152,13 +152,20 @@ class OnnxPolicy:
             trained = EnvelopeSpec.from_json(meta["speed_envelope"]) if meta.get("speed_envelope") else None
         except ConeracerError as e:
             raise PolicyError(f"model {path}: {e}") from None
+        # `planner` (optional, `coneracer export MODEL.onnx --planner ID`): the planner the model drives
+        # under, its envelope's and its hint's, where that is not the one it was trained under
+        self.planner_id = meta.get("planner") or (trained.id if trained else None)
+        if meta.get("planner"):
+            if meta["planner"] not in ENVELOPES:
+                raise PolicyError(f"model {path}: planner {meta['planner']!r}: this build has {', '.join(ENVELOPES)} only")
+            if trained is None:
+                raise PolicyError(f"model {path}: metadata names a planner but no speed_envelope to drive it with")
         if envelope == "model":
-            envelope = trained
+            envelope = replace(trained, id=self.planner_id) if trained else None
         self.envelope = SpeedEnvelope(profile, envelope) if envelope is not None else None
-        # boundary/4 carries the suggestion of the planner it was trained with (whatever envelope the
-        # team drives it under); where the envelope is that planner they share one call a decision
-        self.hinter = hint_planner(profile, self.envelope, trained.id if trained else None) \
-            if self.encoder.needs_hint else None
+        # boundary/4 carries the suggestion of the model's planner (whatever envelope the team drives
+        # it under); where the envelope is that planner they share one call a decision
+        self.hinter = hint_planner(profile, self.envelope, self.planner_id) if self.encoder.needs_hint else None
         self.q(np.zeros(self.encoder.shape, np.float32))  # warm-up before the car reports ready
         self.reset()
 

@@ -125,6 +125,21 @@ def test_the_planners_chain_keeps_to_its_own_leg_of_a_hairpin():
 
 
 @pytest.mark.slow
+def test_pure_pursuit_goes_round_the_square_corners_of_eufs_rectangle():
+    """rc-1-10 on EUFS rectangle, noise seed 0, SLAM in the loop: map-pursuit/3's chain stopped at the
+    first 90-degree corner (it turns at most 1 rad a step), the car braked for its end and ran on into
+    the corner ("left the track"). map-pursuit/4's chain turns square corners."""
+    from edge.policy import PurePursuitPolicy
+    from hil.edge_loop import run_edge_direct
+
+    prof = load_profile("rc-1-10")
+    track = load_track(Path(DEFAULT_TRACK).parent / "eufs_rectangle.csv").scaled(prof.track.scale)
+    res = run_edge_direct(track, prof, PurePursuitPolicy(prof), laps=1, seed=0, max_time_s=40.0).result
+    assert res["laps_completed"] == 1, res["dnf_reason"]
+    assert res["off_track"] <= 1 and res["cones_hit"] <= 4, (res["off_track"], res["cones_hit"])
+
+
+@pytest.mark.slow
 def test_wall_clock_daemon_with_a_real_time_hil_reaches_driving():
     """The separate-process arrangement (edge on the car's clock, HIL in real time), in one process."""
     from hil.lockstep import run_lockstep

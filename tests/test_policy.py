@@ -1,5 +1,6 @@
 """The policy runner: it refuses models that do not fit the car, and a NaN output is a fault."""
 
+import math
 import re
 
 import numpy as np
@@ -261,6 +262,29 @@ def test_a_model_names_the_planner_of_its_hint(tmp_path, rc):
         assert other.envelope is None or other.envelope.spec.id == ENVELOPE_ID
 
 
+
+def test_a_model_drives_under_the_planner_its_metadata_names(tmp_path, rc):
+    """`planner` in the metadata (coneracer export MODEL.onnx --planner ID): the envelope and the
+    boundary/4 hint use that planner, at the trained envelope's budget; a team's envelope setting
+    still replaces the envelope, not the hint's planner. An unknown id, or a planner with no envelope
+    to drive it, is refused naming the model."""
+    from edge.envelope import HINT_AGGRESSIVENESS, EnvelopeSpec
+
+    spec = EnvelopeSpec(0.3, "map-pursuit/2").to_json()
+    path = linear_q_model(tmp_path / "p4.onnx", rc, encoder="boundary/4",
+                          meta_over={"speed_envelope": spec, "planner": "map-pursuit/4"})
+    pol = OnnxPolicy(path, rc)
+    assert pol.planner_id == "map-pursuit/4" and pol.envelope.spec == EnvelopeSpec(0.3, "map-pursuit/4")
+    assert pol.envelope.planner.p.sharp_turn_rad > 1.0 and pol.hinter.spec == EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/4")
+    off = OnnxPolicy(path, rc, envelope=None)
+    assert off.envelope is None and off.hinter.spec.id == "map-pursuit/4"
+    plain = OnnxPolicy(linear_q_model(tmp_path / "p2.onnx", rc, encoder="boundary/4", meta_over={"speed_envelope": spec}), rc)
+    assert plain.planner_id == "map-pursuit/2" and plain.envelope.planner.p.sharp_turn_rad == 0.0
+    with pytest.raises(PolicyError, match="planner 'map-pursuit/9'"):
+        OnnxPolicy(linear_q_model(tmp_path / "bad.onnx", rc, meta_over={"speed_envelope": spec, "planner": "map-pursuit/9"}), rc)
+    with pytest.raises(PolicyError, match="no speed_envelope"):
+        OnnxPolicy(linear_q_model(tmp_path / "bare.onnx", rc, meta_over={"planner": "map-pursuit/4"}), rc)
+
 def test_the_centreline_chain_does_not_step_across_the_boundary():
     """map-pursuit/3: a chain step that crosses the segment between two neighbouring yellow cones is
     refused. The scene is the car's own map where map-pursuit/2's chain stepped through the yellow
@@ -307,8 +331,8 @@ def test_boundary_segments_join_neighbours_along_a_side_not_across_the_track():
 def test_boundary_segments_do_not_block_a_real_layout(rc):
     """On every closed layout in shared/tracks, from the start pose, the chain with the boundary
     check reaches as far along the track as the chain without it (the boundary lies along the track,
-    never across it)."""
-    from edge.map_pursuit import FULL_SIZE_WIDTH_M, _crosses, boundary_edges, centre_points, chain
+    never across it), and the one that turns square corners too."""
+    from edge.map_pursuit import FULL_SIZE_WIDTH_M, SHARP_TURN_RAD, _crosses, boundary_edges, centre_points, chain
     from edge.polyline import to_car_frame
     from hil.trackio import load_track
     from tests.conftest import closed_track_files
@@ -332,3 +356,58 @@ def test_boundary_segments_do_not_block_a_real_layout(rc):
         L = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
         assert L(new) >= 0.8 * L(old) - FULL_SIZE_WIDTH_M, (f, L(new), L(old))
         assert not any(_crosses(a, b[None], edges)[0] for a, b in zip(new[:-1], new[1:])), f
+        # map-pursuit/4 turns further only where that chain stops: the same chain, perhaps longer
+        sharp = chain(pts, rear, 1.0, cones=local, lr=lr, first_step_m=12.0, edges=edges, sharp_turn_rad=SHARP_TURN_RAD)
+        assert len(sharp) >= len(new) and np.array_equal(sharp[:len(new)], new), f
+        assert not any(_crosses(a, b[None], edges)[0] for a, b in zip(sharp[:-1], sharp[1:])), f
+
+
+def _square_corner():
+    """A track along +x that turns left by 85 degrees round one blue cone (EUFS rectangle's corners
+    are about square), cones 2 m apart, 4 m wide, at full size."""
+    lean = math.tan(math.radians(5.0))
+    bx = np.arange(0.0, 20.1, 2.0)
+    by = np.arange(4.0, 16.1, 2.0)
+    yx = np.arange(0.0, 24.1, 2.0)
+    yy = np.arange(0.0, 16.1, 2.0)
+    blue = np.concatenate([np.column_stack([bx, np.full_like(bx, 2.0)]), np.column_stack([20.0 + lean * (by - 2.0), by])])
+    yellow = np.concatenate([np.column_stack([yx, np.full_like(yx, -2.0)]), np.column_stack([24.0 + lean * (yy + 2.0), yy])])
+    return np.concatenate([blue, yellow]), np.array([0] * len(blue) + [1] * len(yellow))
+
+
+def test_the_centreline_chain_turns_a_square_corner():
+    """map-pursuit/4: the chain goes round a 90-degree corner; map-pursuit/3's stopped at it (its
+    steps turn at most 1 rad), and the car braked for the chain's end and ran on into the corner."""
+    from edge.map_pursuit import SHARP_TURN_RAD, _crosses, boundary_edges, centre_points, chain
+
+    xy, colour = _square_corner()
+    pts, lr = centre_points(xy, colour, 1.0)
+    edges = boundary_edges(xy, colour, 1.0)
+    rear = np.array([-1.0, 0.0])
+    old = chain(pts, rear, 1.0, cones=xy, lr=lr, edges=edges)
+    new = chain(pts, rear, 1.0, cones=xy, lr=lr, edges=edges, sharp_turn_rad=SHARP_TURN_RAD)
+    assert old[:, 1].max() < 1.0 and old[:, 0].max() > 18.0, "the old chain reaches the corner and stops"
+    assert new[:, 1].max() > 12.0, "round the corner and up the next leg"
+    assert np.all((new[:, 0] > 20.5 + (new[:, 1] - 2.0) * math.tan(math.radians(5.0))) | (new[:, 1] < 1.5)), \
+        "the chain keeps to the track (right of the blue cones on the new leg)"
+    assert not any(_crosses(a, b[None], edges)[0] for a, b in zip(new[:-1], new[1:]))
+    # only where no ordinary step is left: on the straight before it the two chains are the same
+    n = int(np.argmax(old[:, 0] > 16.0))
+    assert np.allclose(old[:n], new[:n])
+
+
+def test_a_sharp_turn_needs_a_boundary_that_turns_too():
+    """The sharp step is refused onto a pair beside which the boundary runs across the step, and onto
+    a one-sided centre point (no pair to say which way the track runs)."""
+    from edge.map_pursuit import SHARP_EDGE_ALIGN_RAD, SHARP_TURN_RAD, _along_boundary, boundary_edges, centre_points, chain
+
+    edges = np.array([[[20.0, 4.0], [20.0, 6.0]]])  # a boundary along +y
+    cur = np.array([22.0, 0.0])
+    assert _along_boundary(cur, np.array([[22.0, 5.0], [26.0, 1.0]]), edges, SHARP_EDGE_ALIGN_RAD).tolist() == [True, False]
+    assert not _along_boundary(cur, np.array([[22.0, 5.0]]), np.zeros((0, 2, 2)), SHARP_EDGE_ALIGN_RAD).any()
+    xy, colour = _square_corner()
+    pts, lr = centre_points(xy, colour, 1.0)
+    edges = boundary_edges(xy, colour, 1.0)
+    rear = np.array([-1.0, 0.0])
+    one_sided = chain(pts, rear, 1.0, cones=xy, lr=np.zeros_like(lr), edges=edges, sharp_turn_rad=SHARP_TURN_RAD)
+    assert one_sided[:, 1].max() < 1.0

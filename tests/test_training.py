@@ -377,6 +377,44 @@ def test_export_parity_and_metadata(exported, rc):
     assert OnnxPolicy(d / "model.onnx", rc, envelope=None).envelope is None
 
 
+
+def test_an_exported_model_can_be_set_to_drive_under_another_planner(exported, tmp_path, rc):
+    """`coneracer export MODEL.onnx --planner ID`: the same network and metadata plus `planner`; the
+    car then drives it under that planner; naming the planner it was trained under gives the
+    original file back; a model without an envelope, an unknown id and checkpoints are refused."""
+    import onnx
+
+    from edge.envelope import ENVELOPE_ID
+    from edge.errors import ConeracerError
+    from training.export import set_planner
+
+    d, _ = exported
+    src = d / "model.onnx"
+    res = set_planner(src, "map-pursuit/1", tmp_path / "p1.onnx")
+    assert res["trained_under"] == ENVELOPE_ID and res["planner"] == "map-pursuit/1"
+    a, b = onnx.load(str(src)), onnx.load(str(tmp_path / "p1.onnx"))
+    assert a.graph.SerializeToString() == b.graph.SerializeToString()
+    meta_a, meta_b = ({p.key: p.value for p in m.metadata_props} for m in (a, b))
+    assert meta_b == {**meta_a, "planner": "map-pursuit/1"}
+    pol = OnnxPolicy(tmp_path / "p1.onnx", rc)
+    assert pol.envelope.spec.id == "map-pursuit/1" and json.loads(pol.metadata["speed_envelope"])["id"] == ENVELOPE_ID
+    set_planner(tmp_path / "p1.onnx", ENVELOPE_ID, tmp_path / "back.onnx")
+    assert (tmp_path / "back.onnx").read_bytes() == src.read_bytes()
+    with pytest.raises(ConeracerError, match="map-pursuit/9.*only"):
+        set_planner(src, "map-pursuit/9", tmp_path / "x.onnx")
+    bare = tmp_path / "bare.onnx"
+    m = onnx.load(str(src))
+    keep = [p for p in m.metadata_props if p.key != "speed_envelope"]
+    del m.metadata_props[:]
+    m.metadata_props.extend(keep)
+    onnx.save(m, str(bare))
+    with pytest.raises(ConeracerError, match="without a speed envelope"):
+        set_planner(bare, "map-pursuit/4", tmp_path / "x.onnx")
+    assert not (tmp_path / "x.onnx").exists()
+    r = subprocess.run([sys.executable, "-m", "training", "export", str(d / "run" / "checkpoint.pt"), "--planner",
+                        "map-pursuit/4", "--out", str(tmp_path / "y.onnx")], capture_output=True, text=True)
+    assert r.returncode != 0 and "one exported model" in r.stderr, r.stderr
+
 def test_an_ensemble_exports_the_mean_q_of_its_members_as_one_model(exported, tmp_path, rc):
     import onnxruntime as ort
 
@@ -560,6 +598,9 @@ def test_the_shipped_model_fits_the_car_and_says_how_it_was_made(rc):
     assert float(pol.metadata["decision_period_s"]) == pytest.approx(0.05)
     assert pol.encoder.name == "boundary/4" and pol.envelope is not None, "trained under the speed envelope, which the car applies"
     assert pol.hinter is pol.envelope, "boundary/4's hint comes from the envelope's own planner call"
+    # trained under map-pursuit/2, set to drive under /4 (`coneracer export MODEL --planner`, README)
+    assert json.loads(pol.metadata["speed_envelope"])["id"] == "map-pursuit/2"
+    assert pol.planner_id == pol.envelope.spec.id == "map-pursuit/4"
     from pathlib import Path
 
     assert Path(path).stat().st_size < 5_000_000

@@ -133,7 +133,7 @@ def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, 
         r["group"] = g  # the --tracks spec the track came from
     mine = [r for r in rows if r["policy"] == "onnx"]
     res = {"model": str(model), "model_sha256": pol.model_sha256, "encoder": pol.encoder.name, "profile": profile_name,
-           "speed_envelope": pol.envelope.spec.to_json() if pol.envelope else None,
+           "speed_envelope": pol.envelope.spec.to_json() if pol.envelope else None, "planner": pol.planner_id,
            "laps": laps, "seed": seed, **summarise(mine, laps), "skipped": skipped,
            "wall_s": round(time.perf_counter() - t0, 1)}
     if baseline:

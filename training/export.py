@@ -150,6 +150,46 @@ def export(checkpoint, out: str | Path, *, parity_n: int = 1000, extra: dict | N
             "max_abs_diff": diff, "argmax_agreement": agree, "metadata": props}
 
 
+def set_planner(model_path, planner: str, out) -> dict:
+    """A copy of an exported model whose metadata `planner` names the planner it drives under (its
+    speed envelope's and boundary/4 hint's): the network and every other entry as they were, the
+    planner it was trained under still in `speed_envelope`. Naming that one removes the key."""
+    import onnx
+
+    from edge.envelope import ENVELOPES, EnvelopeSpec
+    from edge.policy import OnnxPolicy
+    from edge.profile import load_profile
+
+    model_path, out = Path(model_path), Path(out)
+    if planner not in ENVELOPES:
+        raise ConeracerError(f"planner {planner!r}: this build has {', '.join(ENVELOPES)} only")
+    if not model_path.is_file():
+        raise ConeracerError(f"model {model_path}: no such file")
+    model = onnx.load(str(model_path))
+    props = {p.key: p.value for p in model.metadata_props}
+    if not props.get("speed_envelope"):
+        raise ConeracerError(f"model {model_path} was trained without a speed envelope: it has no planner to change")
+    trained = EnvelopeSpec.from_json(props["speed_envelope"]).id
+    props.pop("planner", None)
+    if planner != trained:
+        props["planner"] = planner
+    del model.metadata_props[:]
+    for k, v in props.items():
+        e = model.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.checker.check_model(model)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp.onnx")
+    onnx.save(model, str(tmp))
+    try:
+        OnnxPolicy(tmp, load_profile(props["profile"]))  # the car's own checks
+    except Exception:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(out)
+    return {"model": str(out), "trained_under": trained, "planner": planner, "bytes": out.stat().st_size}
+
+
 def register_export(sub) -> None:
     p = sub.add_parser("export", help="a training checkpoint to the ONNX model the car runs (with a parity check)",
                        description=__doc__.split("\n\n")[0])
@@ -157,6 +197,9 @@ def register_export(sub) -> None:
                                                  "several: their mean-Q ensemble, one model")
     p.add_argument("--out", required=True, help="the .onnx file to write")
     p.add_argument("--parity", type=int, default=1000, help="observations for the parity check (default 1000)")
+    p.add_argument("--planner", default=None, metavar="ID",
+                   help="with one exported MODEL.onnx as the input: write a copy that drives under this planner "
+                        "(edge/envelope.py, e.g. map-pursuit/4) instead of the one it was trained under; needs no torch")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)
 
@@ -164,6 +207,13 @@ def register_export(sub) -> None:
 def cmd_export(args) -> int:
     from training.cli import need_torch
 
+    if args.planner is not None:
+        if len(args.checkpoint) != 1 or not args.checkpoint[0].endswith(".onnx"):
+            raise ConeracerError("--planner takes one exported model (MODEL.onnx), not checkpoints")
+        res = set_planner(args.checkpoint[0], args.planner, args.out)
+        print(json.dumps(res) if args.json else
+              f"wrote {res['model']}: trained under {res['trained_under']}, drives under {res['planner']}")
+        return 0
     need_torch("export")
     cks = [Path(c) / "checkpoint.pt" if Path(c).is_dir() else Path(c) for c in args.checkpoint]
     res = export(cks if len(cks) > 1 else cks[0], args.out, parity_n=args.parity)
