@@ -32,7 +32,8 @@ from edge.map_pursuit import SHARP_TURN_RAD, STEER_SPEED_SHARE, MapPursuit, MapP
 # limit on the speed for the curvature being steered (STEER_SPEED_SHARE), map-pursuit/2 with it,
 # map-pursuit/3 also with a centreline chain that does not step across the boundary
 # (BOUNDARY_GAP_WIDTHS), map-pursuit/4 also with a chain that turns square corners
-# (SHARP_TURN_RAD). A model drives under the id it was trained with (its metadata), and its
+# (SHARP_TURN_RAD). A model drives under the id it was trained with (metadata `speed_envelope`),
+# or the one its metadata `planner` names (`coneracer export MODEL.onnx --planner ID`), and its
 # boundary/4 hint comes from that planner too.
 ENVELOPES = {
     "map-pursuit/1": {"steer_speed_share": 0.0, "boundary_edges": False, "sharp_turn_rad": 0.0},
