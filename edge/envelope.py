@@ -45,14 +45,25 @@ ENVELOPE_ID = "map-pursuit/4"  # the newest: pure pursuit's, and a training env'
 HINT_AGGRESSIVENESS = 0.35  # the planner whose suggestion the boundary/4 encoder carries (fixed by that encoding)
 
 
+def planner_overrides(ident) -> dict:
+    """The MapPursuitParams overrides of planner `ident` (an ENVELOPES id), or an error naming the
+    ids this build has: every way a planner is named (metadata, env config, --planner) comes here."""
+    try:
+        return ENVELOPES[ident]
+    except (KeyError, TypeError):
+        raise ConeracerError(f"planner {ident!r}: this build has {', '.join(ENVELOPES)} only") from None
+
+
 @dataclass(frozen=True)
 class EnvelopeSpec:
     aggressiveness: float = 0.35  # the lateral budget as a share of mu g (the car's pure pursuit: 0.35)
     id: str = ENVELOPE_ID
 
     def __post_init__(self):  # every way in (metadata, env config, --envelope) is checked here
-        if self.id not in ENVELOPES:
-            raise ConeracerError(f"speed_envelope {self.id!r}: this build has {', '.join(ENVELOPES)} only")
+        try:
+            planner_overrides(self.id)
+        except ConeracerError as err:
+            raise ConeracerError(f"speed_envelope: {err}") from None
         if not (0.0 < self.aggressiveness <= 1.0):
             raise ConeracerError(f"speed_envelope aggressiveness {self.aggressiveness}: must be in (0, 1]")
 
@@ -95,7 +106,7 @@ class SpeedEnvelope:
 
     def __init__(self, profile, spec: EnvelopeSpec = EnvelopeSpec()):
         self.spec = spec
-        self.planner = MapPursuit(MapPursuitParams.for_profile(profile, spec.aggressiveness, **ENVELOPES[spec.id]))
+        self.planner = MapPursuit(MapPursuitParams.for_profile(profile, spec.aggressiveness, **planner_overrides(spec.id)))
         pp = self.planner.p.pursuit
         self.gain = pp.speed_gain
         self.a_min = -1.5 * pp.a_brake_mps2

@@ -25,7 +25,7 @@ import numpy as np
 
 from edge.actions import ActionTable
 from edge.encoder import VERSIONS, make_encoder
-from edge.envelope import ENVELOPE_ID, ENVELOPES, EnvelopeSpec, SpeedEnvelope, hint_planner
+from edge.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner, planner_overrides
 from edge.errors import ConeracerError
 from edge.map_pursuit import MapPursuit, MapPursuitParams
 
@@ -72,9 +72,11 @@ class PurePursuitPolicy:
     def __init__(self, profile, aggressiveness: float = 0.35, planner: str = ENVELOPE_ID):
         """`planner`: an envelope id (edge/envelope.py ENVELOPES) naming the planner's version; by
         default the newest (training's demonstrations use the one their envelope names)."""
-        if planner not in ENVELOPES:
-            raise PolicyError(f"planner {planner!r}: this build has {', '.join(ENVELOPES)} only")
-        self.pursuit = MapPursuit(MapPursuitParams.for_profile(profile, aggressiveness, **ENVELOPES[planner]))
+        try:
+            over = planner_overrides(planner)
+        except ConeracerError as e:
+            raise PolicyError(str(e)) from None
+        self.pursuit = MapPursuit(MapPursuitParams.for_profile(profile, aggressiveness, **over))
         self.model_sha256 = None
 
     def reset(self) -> None:
@@ -156,8 +158,10 @@ class OnnxPolicy:
         # under, its envelope's and its hint's, where that is not the one it was trained under
         self.planner_id = meta.get("planner") or (trained.id if trained else None)
         if meta.get("planner"):
-            if meta["planner"] not in ENVELOPES:
-                raise PolicyError(f"model {path}: planner {meta['planner']!r}: this build has {', '.join(ENVELOPES)} only")
+            try:
+                planner_overrides(meta["planner"])
+            except ConeracerError as e:
+                raise PolicyError(f"model {path}: {e}") from None
             if trained is None:
                 raise PolicyError(f"model {path}: metadata names a planner but no speed_envelope to drive it with")
         if envelope == "model":

@@ -411,3 +411,7 @@ def test_a_sharp_turn_needs_a_boundary_that_turns_too():
     rear = np.array([-1.0, 0.0])
     one_sided = chain(pts, rear, 1.0, cones=xy, lr=np.zeros_like(lr), edges=edges, sharp_turn_rad=SHARP_TURN_RAD)
     assert one_sided[:, 1].max() < 1.0
+    # the same corner with only the yellow cones' bottom row as the boundary: next to the corner's
+    # pairs the boundary runs along the old leg, across the step, and the chain stops as /3's does
+    flat = edges[(edges[:, :, 1] < -1.0).all(axis=1)]
+    assert len(flat) and chain(pts, rear, 1.0, cones=xy, lr=lr, edges=flat, sharp_turn_rad=SHARP_TURN_RAD)[:, 1].max() < 1.0

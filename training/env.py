@@ -32,7 +32,7 @@ import numpy as np
 from edge.actions import ActionTable
 from edge.detections import COLOUR_CODE
 from edge.encoder import make_encoder
-from edge.envelope import ENVELOPE_ID, ENVELOPES, EnvelopeSpec, SpeedEnvelope, hint_planner
+from edge.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner, planner_overrides
 from edge.errors import ConeracerError
 from edge.policy import PolicyView, PurePursuitPolicy
 from edge.polyline import to_car_frame
@@ -93,10 +93,10 @@ class EnvConfig:
         bad = sorted(set(d) - known)
         if bad:
             raise ConeracerError(f"env config: unknown keys {bad}; known: {sorted(known)}")
-        ident = d.get("speed_envelope_id", ENVELOPE_ID)
-        if ident not in ENVELOPES:
-            raise ConeracerError(f"env config: speed_envelope_id {ident!r} is not a planner of this build; "
-                                 f"use one of {', '.join(ENVELOPES)}")
+        try:
+            planner_overrides(d.get("speed_envelope_id", ENVELOPE_ID))
+        except ConeracerError as e:
+            raise ConeracerError(f"env config: speed_envelope_id: {e}") from None
         return cls(**d)
 
     def as_dict(self) -> dict:

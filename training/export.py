@@ -156,13 +156,12 @@ def set_planner(model_path, planner: str, out) -> dict:
     planner it was trained under still in `speed_envelope`. Naming that one removes the key."""
     import onnx
 
-    from edge.envelope import ENVELOPES, EnvelopeSpec
+    from edge.envelope import EnvelopeSpec, planner_overrides
     from edge.policy import OnnxPolicy
     from edge.profile import load_profile
 
     model_path, out = Path(model_path), Path(out)
-    if planner not in ENVELOPES:
-        raise ConeracerError(f"planner {planner!r}: this build has {', '.join(ENVELOPES)} only")
+    planner_overrides(planner)  # an id this build has
     if not model_path.is_file():
         raise ConeracerError(f"model {model_path}: no such file")
     model = onnx.load(str(model_path))
