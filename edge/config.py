@@ -19,6 +19,7 @@
     [slam]
     particles = 100
     seed = 0
+    # any other SlamConfig setting (edge/fastslam.py; README, SLAM), e.g. odometry_trapezoid = true
     [log]
     dir = "logs"                             # "" disables the drive log
     segment_s = 60.0
@@ -66,10 +67,12 @@ class EdgeConfig:
     log_dir: str | None = "logs"
     segment_s: float = 60.0
     clock: str = "wall"
+    slam: dict = field(default_factory=dict)  # SlamConfig settings beyond particles and seed (CoreConfig.slam)
 
     def as_dict(self) -> dict:
         return {"can": dict(self.can.__dict__), "zenoh": {k: list(v) if isinstance(v, tuple) else v for k, v in self.zenoh.__dict__.items()},
-                **{k: getattr(self, k) for k in ("profile", "policy", "model", "envelope", "laps", "particles", "seed", "log_dir", "segment_s", "clock")}}
+                **{k: getattr(self, k) for k in ("profile", "policy", "model", "envelope", "laps", "particles", "seed", "log_dir", "segment_s", "clock")},
+                "slam": dict(self.slam)}
 
 
 _FLAT = {("vehicle", "profile"): "profile", ("policy", "kind"): "policy", ("policy", "model"): "model", ("policy", "envelope"): "envelope",
@@ -107,9 +110,17 @@ def load_config(path: str | Path | None) -> EdgeConfig:
             over[section] = cls(**vals)
             continue
         for k, v in body.items():
-            if (section, k) not in _FLAT:
+            if (section, k) in _FLAT:
+                over[_FLAT[(section, k)]] = v
+            elif section == "slam":
+                from edge.fastslam import SlamConfig
+
+                try:
+                    over.setdefault("slam", {}).update(SlamConfig.parse_overrides({k: v}))
+                except ConeracerError as e:
+                    raise ConeracerError(f"edge config {p}: [slam] {e}") from None
+            else:
                 raise ConeracerError(f"edge config {p}: unknown key [{section}] {k}")
-            over[_FLAT[(section, k)]] = v
     cfg = replace(EdgeConfig(), **over)
     if cfg.clock not in ("wall", "vcu"):
         raise ConeracerError(f"edge config {p}: [loop] clock must be wall or vcu, not {cfg.clock!r}")

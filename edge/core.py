@@ -62,6 +62,7 @@ class CoreConfig:
     recent_s: float = 3.0  # the policy sees landmarks matched within this long
     slip_model: str = "kinematic"  # odometry's side slip: kinematic | single-track (edge/odometry.py)
     supervisor: dict = field(default_factory=dict)  # overrides of SupervisorConfig
+    slam: dict = field(default_factory=dict)  # overrides of SlamConfig (edge/fastslam.py), e.g. {"odometry_trapezoid": True}
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -98,12 +99,13 @@ class EdgeCore:
         check_slip_model(cfg.slip_model)
         self.codec = Codec()
         self.ai = AiHalf(self.codec)
-        self.slam = FastSlam(SlamConfig.for_profile(profile, particles=cfg.particles, seed=cfg.seed))
+        self.slam = FastSlam(SlamConfig.for_profile(profile, particles=cfg.particles, seed=cfg.seed,
+                                                    **SlamConfig.parse_overrides(cfg.slam)))
         self.tri = StereoTriangulator(profile)
         self.sup = Supervisor(SupervisorConfig.for_profile(profile, **cfg.supervisor))
         self.laps = LapCounter(np.zeros(3), profile.track.scale)
         self.count = Counters()
-        self.odo: list[tuple[float, float, float, float]] = []  # (t, v, yaw rate, slip) not yet in SLAM
+        self.odo: list[tuple[float, float, float, float, bool]] = []  # (t, v, yaw rate, slip, gyro) not yet in SLAM
         self.last_odo_t: float | None = None
         self.speed = 0.0
         self.yaw_rate = 0.0
@@ -147,11 +149,13 @@ class EdgeCore:
                 "fl_wheel_speed_rpm", "fr_wheel_speed_rpm", "rl_wheel_speed_rpm", "rr_wheel_speed_rpm")) < STANDSTILL_RPM
             self.gyro.update(self.imu[1], standstill=still)
             w = self.gyro.correct(self.imu[1])
+            gyro = self.gyro.learnt
         else:
+            gyro = False
             w = speed * math.tan(self.steer_meas) / veh.wheelbase_m
         beta = side_slip(self.profile, speed, w, self.steer_meas, self.cfg.slip_model)
         self.speed, self.yaw_rate = speed, w
-        self.odo.append((t, speed, w, beta))
+        self.odo.append((t, speed, w, beta, gyro))
         if self.last_odo_t is None:
             self.slam.predict(0.0, 0.0, t)
         self.last_odo_t = t
@@ -160,8 +164,8 @@ class EdgeCore:
 
     def _advance_slam(self, until: float) -> None:
         while self.odo and self.odo[0][0] <= until + 1e-9:
-            tt, vv, ww, bb = self.odo.pop(0)
-            self.slam.predict(vv, ww, tt, bb)
+            tt, vv, ww, bb, gg = self.odo.pop(0)
+            self.slam.predict(vv, ww, tt, bb, gyro=gg)
 
     def _bad_payload(self, t: float, source: str, e: Exception) -> Out:
         """A payload that does not parse: counted, noted in the log, dropped."""
@@ -219,7 +223,7 @@ class EdgeCore:
         pose, cov = self.slam.estimate()
         x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
         prev = self.slam.t
-        for tt, vv, ww, bb in self.odo:
+        for tt, vv, ww, bb, _ in self.odo:
             if prev is None:
                 prev = tt
                 continue

@@ -63,7 +63,7 @@ class EdgeDaemon:
         # refuses a mismatch, warms up; the envelope setting is in the log's config, so replay applies it too
         self.policy = load_policy(config.policy, self.profile, config.model, parse_setting(config.envelope))
         self.core = EdgeCore(self.profile, self.policy, CoreConfig(laps=config.laps, particles=config.particles,
-                                                                   seed=config.seed))
+                                                                   seed=config.seed, slam=dict(config.slam)))
         c = config.can
         self.bus = bus or open_bus(can_spec, interface=c.interface, channel=c.channel, bitrate=c.bitrate)
         self.keys = Keys(config.zenoh.car)

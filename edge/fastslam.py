@@ -61,6 +61,9 @@ class SlamConfig:
     existence_missed: float = 0.4
     existence_min: float = -0.5
     resample_ess_frac: float = 0.5
+    # odometry readings as samples at their stamps: the motion between two integrated with their mean
+    # (trapezoid), not the later one held over the interval before it (which runs the heading r dt / 2 ahead)
+    odometry_trapezoid: bool = False
     # loop closure (edge/fastslam_kernel.py `_closure_correction`): landmarks last seen more than
     # loop_closure_after_m of driving ago (0: off) are searched with the drift accrued since added to
     # the pose covariance (position sd drift_pos_frac * d, heading sd drift_heading_radpm * d, capped);
@@ -94,6 +97,13 @@ class SlamConfig:
     smooth_max_frames: int = 6000  # history kept for the graph, 4 min at 25 Hz (older frames are forgotten;
     # a quarter more between trims)
     smooth_assoc_radius_m: float = 1.0
+    # options, off by default (README, SLAM: they make SLAM measured against the truth better, and
+    # the shipped model drive worse on the real layouts); CoreConfig.slam / `--slam KEY=VALUE` set them:
+    # landmarks this near that no frame saw both of are one cone mapped twice, merged in the graph (m; 0: never)
+    smooth_twin_radius_m: float = 0.0
+    # the graph's odometry heading noise as a share of the filter's yaw-rate noise, where the yaw rate
+    # is a gyro's with its bias learnt (the filter's is widened for the bias and for particle diversity)
+    smooth_yaw_noise_share: float = 1.0
     smooth_threaded: bool = True  # False: solved inline when submitted (the same result, applied at the same frame)
     seed: int = 0
     use_numba: bool = True  # the compiled association (edge/fastslam_kernel.py); False: the numpy reference
@@ -115,6 +125,52 @@ class SlamConfig:
                    smooth_assoc_radius_m=1.0 * profile.track.scale)
         cfg.update(over)
         return cls(**cfg)
+
+    @classmethod
+    def parse_overrides(cls, items) -> dict:
+        """KEY=VALUE strings (or a dict) as typed SlamConfig overrides; an unknown key or a value of
+        the wrong type is a ConeracerError naming it."""
+        from dataclasses import fields
+
+        from edge.errors import ConeracerError
+
+        types = {f.name: type(f.default) for f in fields(cls)}
+        pairs = items.items() if isinstance(items, dict) else [_split_setting(x) for x in items]
+        out = {}
+        for key, val in pairs:
+            if key not in types:
+                raise ConeracerError(f"SLAM setting {key!r} does not exist; settings: {', '.join(sorted(types))}")
+            want = types[key]
+            try:
+                if want is bool:
+                    if isinstance(val, str):
+                        if val.lower() not in ("true", "false", "1", "0"):
+                            raise ValueError(val)
+                        val = val.lower() in ("true", "1")
+                    elif not isinstance(val, bool):
+                        raise ValueError(val)
+                elif want is int:
+                    if isinstance(val, bool) or (isinstance(val, float) and not val.is_integer()):
+                        raise ValueError(val)
+                    val = int(val)
+                else:
+                    if isinstance(val, bool):
+                        raise ValueError(val)
+                    val = want(val)
+            except (TypeError, ValueError):
+                kind = {bool: "true or false", int: "a whole number"}.get(want, "a number")
+                raise ConeracerError(f"SLAM setting {key}={val!r}: want {kind}") from None
+            out[key] = val
+        return out
+
+
+def _split_setting(text: str) -> tuple[str, str]:
+    from edge.errors import ConeracerError
+
+    key, sep, val = str(text).partition("=")
+    if not sep or not key.strip():
+        raise ConeracerError(f"SLAM setting {text!r}: write KEY=VALUE, e.g. smooth_yaw_noise_share=0.5")
+    return key.strip(), val.strip()
 
 
 @dataclass
@@ -196,6 +252,7 @@ class FastSlam:
         # the back end's history: per frame the estimate, the odometry since the frame before (in
         # that frame's coordinates, with its covariance) and the observations
         self._odo = [0.0, 0.0, 0.0]
+        self._last_odo: tuple[float, float, float] | None = None  # the odometry reading before (trapezoid)
         self._odo_cov = np.zeros((3, 3))
         self._hist_pose = np.zeros((256, 3))
         self._hist_odo = np.zeros((256, 3))
@@ -233,14 +290,19 @@ class FastSlam:
         return self.lm.shape[1]
 
     # -- motion ----------------------------------------------------------------------------
-    def predict(self, v: float, yaw_rate: float, t: float, slip_rad: float = 0.0) -> None:
-        """Odometry held since the last call, up to time t: speed, yaw rate and the side-slip angle
-        between heading and travel (the bicycle model's beta from the measured steering)."""
+    def predict(self, v: float, yaw_rate: float, t: float, slip_rad: float = 0.0, gyro: bool = False) -> None:
+        """Odometry read at time t: speed, yaw rate and the side-slip angle between heading and
+        travel (the bicycle model's beta from the measured steering), held over the interval since
+        the last call (with `odometry_trapezoid`, averaged with the reading before; the first call
+        only starts the clock). gyro: the yaw rate is a gyro's,
+        its bias learnt at standstill; the back end then takes `smooth_yaw_noise_share` of the
+        filter's yaw noise (an unlearnt bias, or a yaw rate from the steering, keeps all of it)."""
         if not (math.isfinite(v) and math.isfinite(yaw_rate) and math.isfinite(t) and math.isfinite(slip_rad)):
             self.health.non_finite_inputs += 1
             return
         if self.t is None:
             self.t = t
+            self._last_odo = (v, yaw_rate, slip_rad)
             return
         dt = t - self.t
         if dt < 0:
@@ -251,6 +313,11 @@ class FastSlam:
             return
         self.health.predicts += 1
         c = self.cfg
+        if c.odometry_trapezoid:
+            last = self._last_odo
+            self._last_odo = (v, yaw_rate, slip_rad)
+            if last is not None:
+                v, yaw_rate, slip_rad = 0.5 * (v + last[0]), 0.5 * (yaw_rate + last[1]), 0.5 * (slip_rad + last[2])
         th = self.pose[:, 2] + 0.5 * yaw_rate * dt + slip_rad
         cos, sin = np.cos(th), np.sin(th)
         self.pose[:, 0] += v * dt * cos
@@ -278,7 +345,10 @@ class FastSlam:
             gl = np.array([[dt * cl, -dt * sl_, -0.5 * v * dt * dt * sl_],
                            [dt * sl_, dt * cl, 0.5 * v * dt * dt * cl],
                            [0.0, 0.0, dt]])
-            self._odo_cov += gl @ q @ gl.T
+            qs = q.copy()
+            if gyro:
+                qs[2, 2] *= c.smooth_yaw_noise_share ** 2
+            self._odo_cov += gl @ qs @ gl.T
 
     # -- observations ----------------------------------------------------------------------
     def update(self, xy: np.ndarray, cov: np.ndarray, colour: np.ndarray, t: float | None = None,
@@ -683,7 +753,8 @@ class FastSlam:
         # copies of everything the job reads (the frames' observation arrays are never written again)
         args = (self._hist_pose[:n].copy(), self._hist_odo[:n].copy(), self._hist_odo_cov[:n].copy(),
                 list(self._hist_obs), lm, self.lm_cov[i, slots].copy(), self.lm_colour[i, slots].copy(),
-                c.smooth_keyframe_every, SmootherConfig(assoc_radius_m=c.smooth_assoc_radius_m))
+                c.smooth_keyframe_every,
+                SmootherConfig(assoc_radius_m=c.smooth_assoc_radius_m, twin_radius_m=c.smooth_twin_radius_m))
         if c.smooth_threaded:
             job = _executor().submit(_smooth_job, *args)
         else:
@@ -728,12 +799,22 @@ class FastSlam:
         keep = same & res.observed
         s = slots[keep]
         new_lm[s] = res.landmarks[keep] + (self.lm[i, s] - old[keep])  # the smoothed place, plus any update since
+        # a twin (one cone mapped twice, its observations given to the other in the graph) goes; the
+        # landmark it joined takes its count and its last sighting
+        twin = same & (res.merged_into >= 0)
+        twin[same] &= same[res.merged_into[same].clip(0)]
+        gone, into = slots[twin], slots[res.merged_into[twin]]
+        seen, last, odo = self.lm_seen[i].copy(), self.lm_last[i].copy(), self.lm_odo[i].copy()
+        np.add.at(seen, into, seen[gone])
+        np.maximum.at(last, into, last[gone])
+        np.maximum.at(odo, into, odo[gone])
+        active = self.active[i].copy()
+        active[gone] = False
         lm_cov = rot @ self.lm_cov[i] @ rot.T
         # every particle takes the smoothed map (into its own storage) and the rigid correction of its pose
         for arr, val in ((self.lm, new_lm), (self.lm_cov, lm_cov), (self.lm_colour, self.lm_colour[i].copy()),
-                         (self.lm_seen, self.lm_seen[i].copy()), (self.lm_exist, self.lm_exist[i].copy()),
-                         (self.active, self.active[i].copy()), (self.lm_last, self.lm_last[i].copy()),
-                         (self.lm_odo, self.lm_odo[i].copy())):
+                         (self.lm_seen, seen), (self.lm_exist, self.lm_exist[i].copy()),
+                         (self.active, active), (self.lm_last, last), (self.lm_odo, odo)):
             arr[:] = val
         self.pose[:, :2] = self.pose[:, :2] @ rot.T + shift
         self.pose[:, 2] = (self.pose[:, 2] + dth + np.pi) % (2 * np.pi) - np.pi
@@ -745,6 +826,7 @@ class FastSlam:
         h[n:m, :2] = h[n:m, :2] @ rot.T + shift
         h[n:m, 2] = (h[n:m, 2] + dth + np.pi) % (2 * np.pi) - np.pi
         self.health.smoothings += 1
+        self.health.merged_landmarks += int(len(gone))
 
     # -- outputs ---------------------------------------------------------------------------
     def weights(self) -> np.ndarray:

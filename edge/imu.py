@@ -78,5 +78,10 @@ class GyroBias:
     def bias(self) -> float:
         return self.total / len(self.samples) if len(self.samples) >= self.min_samples else 0.0
 
+    @property
+    def learnt(self) -> bool:
+        """Enough standstill readings for `bias` to be the estimate (else it is 0)."""
+        return len(self.samples) >= self.min_samples
+
     def correct(self, yaw_rate_radps: float) -> float:
         return yaw_rate_radps - self.bias

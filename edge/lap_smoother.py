@@ -43,6 +43,8 @@ class SmootherConfig:
     huber: float = 2.5  # Mahalanobis distance beyond which an observation's weight falls off
     iterations: int = 6
     tol: float = 1e-4  # stop when no pose moves more than this (m or rad)
+    # twins: landmarks nearer than this that are one cone mapped twice (`merge_twins`; 0: never merged)
+    twin_radius_m: float = 0.0
 
 
 @dataclass
@@ -50,6 +52,8 @@ class SmoothResult:
     poses: np.ndarray  # (K, 3) the smoothed path
     landmarks: np.ndarray  # (M, 2) the smoothed map, in the order given
     observed: np.ndarray  # (M,) bool: landmarks that any observation constrained (the rest stay put)
+    merged_into: np.ndarray  # (M,) int: the landmark a twin's observations went to (-1: none); a twin's place
+    # in `landmarks` is that landmark's
     associations: int  # observations used
     iterations: int
     cost_before: float
@@ -116,6 +120,9 @@ def solve(poses: np.ndarray, odo: np.ndarray, odo_cov: np.ndarray, frame_of: np.
     x = np.array(poses, float)
     l = np.array(lm, float)
     a = associate(x, frame_of, z, z_cov, z_colour, l, lm_cov, lm_colour, cfg)
+    merged_into = merge_twins(a, frame_of, l, lm_colour, cfg.twin_radius_m)
+    twin_of = merged_into[np.maximum(a, 0)]
+    a = np.where((a >= 0) & (twin_of >= 0), twin_of, a)  # a twin's observations go to the landmark it joins
     use = a >= 0
     fo, zz, li = frame_of[use], z[use], a[use]
     wz = _whiten(z_cov[use]) if use.any() else np.zeros((0, 2, 2))
@@ -195,8 +202,59 @@ def solve(poses: np.ndarray, odo: np.ndarray, odo_cov: np.ndarray, frame_of: np.
         l = l + step[n_pose:].reshape(m, 2)
         if np.max(np.abs(step[:n_pose])) < cfg.tol:
             break
-    return SmoothResult(poses=x, landmarks=l, observed=observed, associations=int(use.sum()), iterations=it,
-                        cost_before=cost0, cost_after=cost(x, l))
+    twin = merged_into >= 0
+    l[twin] = l[merged_into[twin]]
+    return SmoothResult(poses=x, landmarks=l, observed=observed, merged_into=merged_into, associations=int(use.sum()),
+                        iterations=it, cost_before=cost0, cost_after=cost(x, l))
+
+
+def merge_twins(assoc: np.ndarray, frame_of: np.ndarray, lm: np.ndarray, lm_colour: np.ndarray,
+                radius_m: float) -> np.ndarray:
+    """For each landmark, the one it is a twin of (-1: none). A camera sees a cone once per frame,
+    so two landmarks are one cone mapped twice when they have compatible colours, lie nearer than
+    `radius_m`, are both observed, and never had two observations between them in one frame (not
+    one each, and not two on either: a landmark that takes two observations in a frame stands for
+    two cones, as where cones stand close in a hairpin). Nearest pairs first; the landmark with
+    fewer observations goes into the other, whose frames it then adds to for later pairs (three
+    copies of one cone become one; a landmark between two real cones joins at most one)."""
+    m = len(lm)
+    into = np.full(m, -1, np.int64)
+    if m < 2 or radius_m <= 0:
+        return into
+    use = assoc >= 0
+    frames: list[set] = [set() for _ in range(m)]
+    double = np.zeros(m, bool)  # a frame gave this landmark two observations
+    for f, j in zip(frame_of[use].tolist(), assoc[use].tolist()):
+        if f in frames[j]:
+            double[j] = True
+        frames[j].add(f)
+    pairs = cKDTree(lm).query_pairs(radius_m, output_type="ndarray")
+    if len(pairs) == 0:
+        return into
+    dist = np.hypot(*(lm[pairs[:, 0]] - lm[pairs[:, 1]]).T)
+    root = np.arange(m)
+    for i, j in pairs[np.argsort(dist, kind="stable")].tolist():
+        while root[i] != i:
+            i = int(root[i])
+        while root[j] != j:
+            j = int(root[j])
+        if i == j or double[i] or double[j] or not frames[i] or not frames[j] or not frames[i].isdisjoint(frames[j]):
+            continue
+        ci, cj = int(lm_colour[i]), int(lm_colour[j])
+        if ci != cj and UNKNOWN not in (ci, cj):
+            continue
+        if len(frames[j]) > len(frames[i]):
+            i, j = j, i
+        root[j] = i
+        frames[i] |= frames[j]
+        frames[j] = set()
+    for j in range(m):
+        r = j
+        while root[r] != r:
+            r = int(root[r])
+        if r != j:
+            into[j] = r
+    return into
 
 
 def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -3,8 +3,9 @@
 Two models (`SLIP_MODELS`): `kinematic` (the default) and `single-track`. The single track follows
 the car far better (below), and SLAM measured against the truth gains from it on rc-1-10's hard
 tracks, but the car drove worse with it: over 105 eval tracks the shipped model lapped 89 against
-91 and the car's pure pursuit 93-95 against 99 (README, SLAM). So it is an option
-(`CoreConfig.slip_model`, `coneracer slam eval --slip-model`) until that is understood.
+91 and the car's pure pursuit 93-95 against 99, and the model shipped later 13 against 15 of the 15
+real layouts (README, SLAM). So it is an option (`CoreConfig.slip_model`, `coneracer slam eval
+--slip-model`) until that is understood.
 
 The motion model moves the car along heading + slip. The kinematic bicycle's slip,
 atan(l_r / L tan(steer)), is right only at walking pace: cornering, the rear tyres run at a slip

@@ -348,6 +348,9 @@ def register_slam(sub) -> None:
 
     ev.add_argument("--slip-model", default="kinematic", choices=SLIP_MODELS,
                     help="odometry's side slip (edge/odometry.py; default kinematic, as the car)")
+    ev.add_argument("--slam", metavar="KEY=VALUE", action="append", default=[],
+                    help="a SlamConfig setting (edge/fastslam.py), as the car's CoreConfig.slam takes it; repeat for "
+                    "more, e.g. --slam odometry_trapezoid=true --slam smooth_yaw_noise_share=0.5")
     ev.set_defaults(func=cmd_slam_eval)
 
 
@@ -359,6 +362,12 @@ def _seed_range(text: str) -> range:
     if b <= a or a < 0:
         raise ConeracerError(f"--seeds {text!r}: needs 0 <= A < B")
     return range(a, b)
+
+
+def _slam_settings(args) -> dict:
+    from edge.fastslam import SlamConfig
+
+    return SlamConfig.parse_overrides(args.slam)  # checked here, before any run
 
 
 def cmd_slam_eval_seeds(args) -> int:
@@ -375,7 +384,7 @@ def cmd_slam_eval_seeds(args) -> int:
         path = args.track or getattr(args, "track_opt", None) or args.default_track
         profile, _ = _drivable(args)
     runs = run_seeds(path, args.generate, args.profile, seeds, laps=args.laps, particles=args.particles, jobs=args.jobs,
-                     slip_model=args.slip_model)
+                     slip_model=args.slip_model, slam=_slam_settings(args))
     summ = summarise(runs, profile.track.scale)
     if args.json:
         _emit({"summary": summ, "runs": runs})
@@ -403,7 +412,7 @@ def cmd_slam_eval(args) -> int:
         return cmd_slam_eval_seeds(args)
     profile, track = _drivable(args)
     res = run_slam_eval(track, profile, laps=args.laps, seed=args.seed, particles=args.particles, record=bool(args.plot),
-                        slip_model=args.slip_model)
+                        slip_model=args.slip_model, slam=_slam_settings(args))
     paths = res.pop("_paths", None)
     if args.plot and paths is not None:
         from hil.plot import plot_slam

@@ -28,32 +28,38 @@ from hil.world import World
 
 
 def odometry(profile: Profile, wheels: dict, gyro: GyroBias | None = None,
-             standstill: bool = False, slip_model: str = "kinematic") -> tuple[float, float, float]:
-    """(speed, yaw rate, side slip) from the wheel sensors, the IMU and the measured steering."""
+             standstill: bool = False, slip_model: str = "kinematic") -> tuple[float, float, float, bool]:
+    """(speed, yaw rate, side slip, whether the yaw rate is a gyro's with its bias learnt) from the
+    wheel sensors, the IMU and the measured steering."""
     veh = profile.vehicle
     v = float(np.mean(wheels["wheel_rpm"][0, 2:])) * 2 * math.pi / 60.0 * veh.wheel_radius_m
     steer = float(wheels["steer_rad"][0])
+    learnt = False
     if "yaw_rate_radps" in wheels:
         w = float(wheels["yaw_rate_radps"][0])
         if gyro is not None:
             gyro.update(w, standstill)
             w = gyro.correct(w)
+            learnt = gyro.learnt
     else:
         w = v * math.tan(steer) / veh.wheelbase_m
     beta = side_slip(profile, v, w, steer, slip_model)
-    return v, w, beta
+    return v, w, beta, learnt
 
 
 def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, particles: int = 100,
-                  record: bool = True, standstill_s: float = 5.0, slip_model: str = "kinematic") -> dict:
+                  record: bool = True, standstill_s: float = 5.0, slip_model: str = "kinematic",
+                  slam: dict | None = None) -> dict:
+    """slam: SlamConfig overrides (as CoreConfig.slam)."""
     check_slip_model(slip_model)
     world = World(track, profile, laps=laps, seed=seed, stereo=True)
     driver = TruthDriver(track, profile)
     start = world.state.pose()[0].copy()
-    slam = FastSlam(SlamConfig.for_profile(profile, particles=particles, seed=seed), start_pose=start)
+    slam = FastSlam(SlamConfig.for_profile(profile, particles=particles, seed=seed,
+                                           **SlamConfig.parse_overrides(slam or {})), start_pose=start)
     tri = StereoTriangulator(profile)
     slam.predict(0.0, 0.0, 0.0)
-    odo: list[tuple[float, float, float, float]] = []  # (t, v, yaw rate, slip) not yet given to SLAM
+    odo: list[tuple[float, float, float, float, bool]] = []  # (t, v, yaw rate, slip, gyro) not yet given to SLAM
     truth = {0: start.copy()}
     dr = start.copy()
     dr_err, errs, times, dr_at_frames = [], [], [], []
@@ -78,8 +84,8 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
         out = world.step(Command(steer_rad=steer, torque_nm=torque, brake=brake))
         k = world.steps
         truth[k] = world.state.pose()[0].copy()
-        v, w, beta = odometry(profile, out.wheels, gyro, standstill=still, slip_model=slip_model)
-        odo.append((out.t, v, w, beta))
+        v, w, beta, learnt = odometry(profile, out.wheels, gyro, standstill=still, slip_model=slip_model)
+        odo.append((out.t, v, w, beta, learnt))
         # dead reckoning with the same odometry
         dr[0] += v * world.dt * math.cos(dr[2] + 0.5 * w * world.dt + beta)
         dr[1] += v * world.dt * math.sin(dr[2] + 0.5 * w * world.dt + beta)
@@ -91,8 +97,8 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
         for _, frame in out.detections:
             t0 = time.perf_counter()
             while odo and odo[0][0] <= frame.stamp_s + 1e-9:
-                tt, vv, ww, bb = odo.pop(0)
-                slam.predict(vv, ww, tt, bb)
+                tt, vv, ww, bb, gg = odo.pop(0)
+                slam.predict(vv, ww, tt, bb, gyro=gg)
             obs = tri.observe(frame)
             slam.update(obs.xy, obs.cov, obs.colour, t=frame.stamp_s)
             slam_wall += time.perf_counter() - t0
@@ -195,22 +201,23 @@ def summarise(runs: list[dict], scale: float = 1.0) -> dict:
 
 def _one_seed(job: tuple) -> dict:
     """One seeded run in a worker process: (track file or None, generator or None, profile, laps, particles, seed,
-    slip model)."""
+    slip model, SLAM overrides)."""
     from edge.profile import load_profile
     from hil.generate import generate
     from hil.trackio import load_track
 
-    path, gen, profile_name, laps, particles, seed, slip_model = job
+    path, gen, profile_name, laps, particles, seed, slip_model, slam = job
     profile = load_profile(profile_name)
     track = (generate(gen, seed) if gen else load_track(path)).scaled(profile.track.scale)
-    return run_slam_eval(track, profile, laps=laps, seed=seed, particles=particles, record=False, slip_model=slip_model)
+    return run_slam_eval(track, profile, laps=laps, seed=seed, particles=particles, record=False, slip_model=slip_model,
+                         slam=slam)
 
 
 def run_seeds(path: str | None, generator: str | None, profile_name: str, seeds: range, laps: int = 2,
-              particles: int = 100, jobs: int = 1, slip_model: str = "kinematic") -> list[dict]:
+              particles: int = 100, jobs: int = 1, slip_model: str = "kinematic", slam: dict | None = None) -> list[dict]:
     """`run_slam_eval` for each seed (the generator's seed too, with `generator`), in order; with
     jobs > 1 in that many worker processes."""
-    work = [(path, generator, profile_name, laps, particles, s, slip_model) for s in seeds]
+    work = [(path, generator, profile_name, laps, particles, s, slip_model, slam or {}) for s in seeds]
     if jobs <= 1:
         return [_one_seed(w) for w in work]
     from concurrent.futures import ProcessPoolExecutor

@@ -133,3 +133,25 @@ def test_slam_eval_over_seeds_summarises_against_the_scaled_goals():
 def test_slam_eval_seeds_needs_a_range():
     p = run("edge", "slam", "eval", "--seeds", "5", check=2)
     assert "--seeds '5': use A:B" in p.stderr
+
+
+def test_slam_eval_takes_the_cars_slam_settings():
+    """`--slam KEY=VALUE` reaches the filter (the same run comes out different), and a setting that
+    does not exist is refused before any run, naming it."""
+    args = ("edge", "slam", "eval", "--profile", "rc-1-10", "--laps", "1", "--particles", "20", "--json")
+    base = json.loads(run(*args, check=None).stdout)
+    alt = json.loads(run(*args, "--slam", "odometry_trapezoid=true", "--slam", "smooth_yaw_noise_share=0.5",
+                         check=None).stdout)
+    assert base["frames"] == alt["frames"] > 100 and base["pose_rmse_m"] != alt["pose_rmse_m"]
+    p = run(*args, "--slam", "odometry=true", check=2)
+    assert "SLAM setting 'odometry' does not exist" in p.stderr and "odometry_trapezoid" in p.stderr
+
+
+def test_eval_drives_with_the_slam_settings_and_records_them():
+    p = run("training", "eval", "--model", "models/rc-1-10.onnx", "--tracks", "generated:tight:1", "--no-baseline",
+            "--jobs", "1", "--slam", "odometry_trapezoid=true", "--json")
+    res = json.loads(p.stdout)
+    assert res["slam"] == {"odometry_trapezoid": True} and res["tracks"] == 1
+    p = run("training", "eval", "--model", "models/rc-1-10.onnx", "--tracks", "generated:tight:1", "--slam", "x=1",
+            check=2)
+    assert "SLAM setting 'x' does not exist" in p.stderr

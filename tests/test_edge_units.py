@@ -34,6 +34,30 @@ def test_config_errors_name_the_key_and_the_file(tmp_path):
     assert cfg.laps == 3 and cfg.log_dir is None
 
 
+def test_the_slam_section_takes_any_slam_setting_and_the_car_gets_it(tmp_path):
+    from edge.daemon import EdgeDaemon
+
+    p = tmp_path / "e.toml"
+    p.write_text("[slam]\nparticles = 30\nodometry_trapezoid = true\nsmooth_yaw_noise_share = 0.5\n")
+    cfg = load_config(p)
+    assert cfg.particles == 30 and cfg.slam == {"odometry_trapezoid": True, "smooth_yaw_noise_share": 0.5}
+    assert cfg.as_dict()["slam"] == cfg.slam  # logged in /meta/drive, so a replay runs the same SLAM
+    assert load_config(None).slam == {}
+    for text, says in (("odometry = true", r"\[slam\] SLAM setting 'odometry' does not exist"),
+                       ("odometry_trapezoid = 'yes'", r"\[slam\] SLAM setting odometry_trapezoid='yes': want true or false")):
+        p.write_text(f"[slam]\n{text}\n")
+        with pytest.raises(ConeracerError, match=says):
+            load_config(p)
+    from dataclasses import replace
+
+    d = EdgeDaemon(replace(cfg, profile="rc-1-10", log_dir=None), can_spec="virtual:slam-settings")
+    try:
+        assert d.core.slam.cfg.odometry_trapezoid and d.core.slam.cfg.smooth_yaw_noise_share == 0.5
+        assert d.core.slam.cfg.particles == 30 and d.core.cfg.slam == cfg.slam
+    finally:
+        d.close()
+
+
 def test_the_speed_envelope_setting_is_model_off_or_an_aggressiveness(tmp_path):
     from edge.envelope import EnvelopeSpec, parse_setting
 

@@ -177,6 +177,61 @@ def test_a_cone_mapped_twice_is_merged_into_the_landmark_seen_more(use_numba):
     assert slam.health.merged_landmarks == 0 and slam.active[:, :3].all()
 
 
+def test_odometry_between_two_readings_can_be_integrated_with_their_mean():
+    """odometry_trapezoid: the readings as samples at their stamps. A yaw rate rising from 0 to 1
+    rad/s over 1 s turns the car 0.5 rad; holding each reading over the interval before it (the
+    default) turns it 0.505 rad, a heading r dt / 2 ahead. Speed the same: 0 -> 2 m/s covers 1 m."""
+    for trapezoid, turn, dist in ((True, 0.5, 1.0), (False, 0.505, 1.01)):
+        slam = FastSlam(SlamConfig(particles=4, smooth=False, odometry_trapezoid=trapezoid))
+        slam.predict(0.0, 0.0, 0.0)
+        slam.predict(0.0, 0.0, 0.0)  # a repeated stamp moves nothing
+        for k in range(1, 101):
+            slam.predict(0.02 * k, 0.01 * k, 0.01 * k)
+        np.testing.assert_allclose(slam.pose[:, 2], turn, atol=1e-9)
+        assert slam.odo_m == pytest.approx(dist, abs=1e-9)
+
+
+def test_the_back_end_can_take_a_share_of_the_filters_yaw_noise_for_a_learnt_gyro():
+    """smooth_yaw_noise_share applies to the graph's odometry only, and only for a gyro whose bias
+    was learnt (with an unlearnt bias it made the ring below worse than no back end: README, SLAM)."""
+    for gyro, share in ((True, 0.5), (False, 1.0)):
+        slam = FastSlam(SlamConfig(particles=2, yaw_rate_noise_radps=0.02, smooth_yaw_noise_share=0.5))
+        slam.predict(0.0, 0.0, 0.0)
+        for k in range(1, 11):
+            slam.predict(1.0, 0.1, 0.01 * k, gyro=gyro)
+        assert slam._odo_cov[2, 2] == pytest.approx(10 * (share * 0.02 * 0.01) ** 2, rel=1e-9)
+        assert slam.pose_cov[2, 2] == pytest.approx(10 * (0.02 * 0.01) ** 2, rel=1e-9)
+
+
+def test_slam_settings_are_checked_by_name_and_type():
+    from edge.errors import ConeracerError
+
+    got = SlamConfig.parse_overrides(["odometry_trapezoid=true", "smooth_yaw_noise_share=0.5", "particles=50",
+                                      "smooth_twin_radius_m = 0.3"])
+    assert got == {"odometry_trapezoid": True, "smooth_yaw_noise_share": 0.5, "particles": 50, "smooth_twin_radius_m": 0.3}
+    assert SlamConfig.parse_overrides({"odometry_trapezoid": False, "particles": 20.0}) == {"odometry_trapezoid": False,
+                                                                                          "particles": 20}
+    for bad, says in (("no_such=1", "does not exist"), ("odometry_trapezoid=maybe", "want true or false"),
+                      ("particles=2.5", "want a whole number"), ("smooth_yaw_noise_share=x", "want a number"),
+                      ("smooth_yaw_noise_share", "KEY=VALUE")):
+        with pytest.raises(ConeracerError, match=says):
+            SlamConfig.parse_overrides([bad])
+
+
+def test_the_cars_core_passes_its_slam_settings_on(rc):
+    from edge.core import CoreConfig, EdgeCore
+    from edge.errors import ConeracerError
+    from edge.policy import load_policy
+
+    pol = load_policy("pure-pursuit", rc, None, None)
+    core = EdgeCore(rc, pol, CoreConfig(slam={"odometry_trapezoid": True, "smooth_yaw_noise_share": 0.5}))
+    assert core.slam.cfg.odometry_trapezoid and core.slam.cfg.smooth_yaw_noise_share == 0.5
+    assert core.slam.cfg.max_range_m == rc.sensors.max_range_m  # the profile's settings stay
+    assert not EdgeCore(rc, pol, CoreConfig()).slam.cfg.odometry_trapezoid
+    with pytest.raises(ConeracerError, match="does not exist"):
+        EdgeCore(rc, pol, CoreConfig(slam={"odometry": True}))
+
+
 def test_colour_gates_association(ads_dv):
     slam = FastSlam(SlamConfig.for_profile(ads_dv, particles=10))
     slam.predict(0, 0, 0)

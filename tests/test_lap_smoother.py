@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from edge.detections import COLOUR_CODE
-from edge.lap_smoother import SmootherConfig, associate, smooth_frames, solve
+from edge.lap_smoother import SmootherConfig, associate, merge_twins, smooth_frames, solve
 
 BLUE, YELLOW, UNKNOWN = COLOUR_CODE["blue"], COLOUR_CODE["yellow"], COLOUR_CODE["unknown"]
 
@@ -133,6 +133,64 @@ def test_solve_with_no_observations_keeps_the_odometry_chain():
     assert res.associations == 0
 
 
+def test_twins_are_landmarks_that_no_frame_saw_together():
+    """merge_twins: compatible colours, within the radius, both observed, and never in one frame."""
+    lm = np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.2], [5.0, 0.0], [5.1, 0.0], [9.0, 0.0], [9.05, 0.0], [9.0, 0.5],
+                   [12.0, 0.0], [12.1, 0.0]])
+    col = np.array([BLUE, BLUE, UNKNOWN, BLUE, BLUE, BLUE, YELLOW, BLUE, BLUE, BLUE], np.int8)
+    # (frame, landmark): 0 in frames 0-5, its copy 1 in 6-8, an unknown-coloured copy 2 in 9;
+    # 3 and 4 seen together in frame 3 (two cones); 5 and 6 colours apart; 7 never observed;
+    # 8 took two observations in frame 1 (it stands for two cones), 9 is seen in frames 2-3
+    obs = [(f, 0) for f in range(6)] + [(f, 1) for f in (6, 7, 8)] + [(9, 2)] + [(3, 3), (3, 4), (4, 3), (5, 4)]
+    obs += [(1, 5), (2, 6), (1, 8), (1, 8), (2, 9), (3, 9)]
+    frame_of, assoc = (np.array(x, np.int64) for x in zip(*obs))
+    into = merge_twins(assoc, frame_of, lm, col, radius_m=0.5)
+    assert into.tolist() == [-1, 0, 0, -1, -1, -1, -1, -1, -1, -1]
+    assert (merge_twins(assoc, frame_of, lm, col, radius_m=0.0) == -1).all()
+    assert (merge_twins(assoc, frame_of, lm, col, radius_m=0.05) == -1).all()  # 0.1 m apart: out of reach
+    # the copy seen more keeps its place: with 1 seen in more frames than 0, 0 goes into 1
+    more = [(f, 1) for f in range(10, 20)]
+    fo2, a2 = (np.array(x, np.int64) for x in zip(*(obs + more)))
+    assert merge_twins(a2, fo2, lm, col, radius_m=0.5).tolist()[:3] == [1, -1, 1]
+    # an observation that -1 (no landmark) is ignored
+    assert merge_twins(np.r_[assoc, -1], np.r_[frame_of, 6], lm, col, radius_m=0.5).tolist()[:3] == [-1, 0, 0]
+
+
+def test_the_graph_gives_a_twin_observations_to_one_cone():
+    """A row of cones passed once, one of them mapped twice, 0.06 m either side of it: each
+    observation of it goes to the nearer copy. Merged, the cone is one landmark that all its observations place;
+    without the merge each copy keeps half of them and neither lies where the cone is."""
+    rng = np.random.default_rng(4)
+    k = 60
+    poses = np.column_stack([0.1 * np.arange(k), np.zeros(k), np.zeros(k)])
+    odo = np.tile([0.1, 0.0, 0.0], (k - 1, 1))
+    odo_cov = np.tile(np.diag([1e-4, 1e-4, 1e-6]), (k - 1, 1, 1))
+    cones = np.array([[4.0, 1.5], [6.0, 1.5], [8.0, -1.5]])
+    frame_of, z = [], []
+    for f in range(k):
+        for j, c in enumerate(cones):
+            rel = c - poses[f, :2]
+            if 0.5 < rel[0] < 6.0:
+                frame_of.append(f)
+                z.append(rel + rng.normal(0.0, 0.03, 2))
+    frame_of, z = np.array(frame_of), np.array(z)
+    n = len(z)
+    lm = np.vstack([cones, cones[1] + [0.0, 0.06]])  # landmark 3: cone 1 mapped again
+    lm[1] -= [0.0, 0.06]
+    args = (poses, odo, odo_cov, frame_of, z, np.tile(np.eye(2) * 0.03**2, (n, 1, 1)), np.full(n, BLUE, np.int8),
+            lm, np.tile(np.eye(2) * 0.05**2, (4, 1, 1)), np.full(4, BLUE, np.int8))
+    merged = solve(*args, SmootherConfig(twin_radius_m=0.5))
+    apart = solve(*args, SmootherConfig(twin_radius_m=0.0))
+    assert merged.merged_into.tolist() == [-1, -1, -1, 1] and (apart.merged_into == -1).all()
+    assert merged.observed.tolist() == [True, True, True, False] and apart.observed.all()
+    assert merged.associations == apart.associations == n  # every observation used, once
+    np.testing.assert_array_equal(merged.landmarks[3], merged.landmarks[1])
+    err = np.linalg.norm(merged.landmarks[1] - cones[1])
+    err_apart = [np.linalg.norm(apart.landmarks[j] - cones[1]) for j in (1, 3)]
+    assert err < 0.02 and max(err_apart) > 1.5 * err, (err, err_apart)  # measured 0.017 against 0.020 and 0.034 m
+    assert np.linalg.norm(apart.landmarks[1] - apart.landmarks[3]) > 0.03  # two landmarks for one cone
+
+
 # -- inside FastSLAM ------------------------------------------------------------------------
 
 def _circle(ads_dv, **config):
@@ -189,6 +247,41 @@ def test_a_failing_solve_is_counted_and_the_drive_goes_on(ads_dv, monkeypatch):
     slam, _, errs = _circle(ads_dv)
     assert slam.health.smoothings == 0 and slam.health.smoothings_refused > 0
     assert slam.health.healthy and np.isfinite(errs).all()
+
+
+def test_a_smoothing_that_merges_a_twin_drops_it_from_every_particle(ads_dv):
+    """_apply_smoothing with a result that gave one landmark's observations to another: the twin
+    leaves every particle's map, the landmark it joined takes its count and its last sighting, and
+    the particles still own their storage."""
+    from concurrent.futures import Future
+
+    from edge.lap_smoother import SmoothResult
+    from test_fastslam import drive_circle
+
+    slam, _, _, _ = drive_circle(ads_dv, 20.0, 8.0, particles=10, laps=0.2, smooth_every_m=0.0)
+    i = int(np.argmax(slam.logw))
+    slots = np.flatnonzero(slam.active[i])
+    assert len(slots) > 4 and slam.health.smoothings == 0 and len(slam._hist_obs) > 10
+    a, b = int(slots[1]), int(slots[3])
+    seen_a, seen_b = int(slam.lm_seen[i, a]), int(slam.lm_seen[i, b])
+    last = max(slam.lm_last[i, a], slam.lm_last[i, b])
+    n = len(slam._hist_obs)
+    lm = slam.lm[i, slots].copy()
+    into = np.full(len(slots), -1)
+    into[3] = 1
+    moved = lm.copy()
+    moved[3] = moved[1]
+    observed = into < 0
+    done = Future()
+    done.set_result((slam._hist_pose[:n].copy(), SmoothResult(
+        poses=slam._hist_pose[:n].copy(), landmarks=moved, observed=observed, merged_into=into, associations=1,
+        iterations=1, cost_before=2.0, cost_after=1.0)))
+    slam._apply_smoothing({"job": done, "frames": n, "est": slam._hist_pose[n - 1].copy(), "slots": slots, "lm": lm})
+    assert slam.health.smoothings == 1 and slam.health.merged_landmarks == 1
+    assert not slam.active[:, b].any() and slam.active[:, a].all()
+    assert (slam.lm_seen[:, a] == seen_a + seen_b).all() and (slam.lm_last[:, a] == last).all()
+    assert slam.active.sum() == 10 * (len(slots) - 1)
+    assert not np.shares_memory(slam.lm[0], slam.lm[1]) and not np.shares_memory(slam.active[0], slam.active[1])
 
 
 def test_the_history_is_bounded(ads_dv):

@@ -70,14 +70,16 @@ def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str], list[str
 
 
 def _drive(job) -> dict:
-    track, profile_name, kind, model, laps, seed, envelope = job
+    track, profile_name, kind, model, laps, seed, envelope, slam = job
+    from edge.core import CoreConfig
     from edge.policy import load_policy
     from hil.edge_loop import run_edge_direct
 
     profile = load_profile(profile_name)
     policy = load_policy(kind, profile, model, envelope)
     t0 = time.perf_counter()
-    r = run_edge_direct(track, profile, policy, laps=laps, seed=seed).result
+    r = run_edge_direct(track, profile, policy, laps=laps, seed=seed,
+                        core_cfg=CoreConfig(laps=laps, seed=seed, slam=slam)).result
     return {"track": track.name, "policy": kind, "laps_completed": r["laps_completed"], "lap_times_s": r["lap_times_s"],
             "off_track": r["off_track"], "cones_hit": r["cones_hit"], "dnf_reason": r["dnf_reason"],
             "final_state": r["final_state"], "edge_fault": r["edge_fault"], "wall_s": round(time.perf_counter() - t0, 1)}
@@ -105,15 +107,19 @@ def parse_envelope(text: str):
 
 
 def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, seed: int = 0, jobs: int = 1,
-             baseline: bool = True, progress=None, envelope="model") -> dict:
+             baseline: bool = True, progress=None, envelope="model", slam: dict | None = None) -> dict:
+    """slam: SlamConfig overrides for the car's SLAM in every drive (CoreConfig.slam)."""
+    from edge.fastslam import SlamConfig
     from edge.policy import OnnxPolicy
+
+    slam = SlamConfig.parse_overrides(slam or {})
 
     profile = load_profile(profile_name)
     pol = OnnxPolicy(model, profile, envelope)  # refuses a model that does not fit the car before any drive
     tracks, groups, skipped = resolve_tracks(specs, profile)
-    todo = [(t, profile_name, "onnx", model, laps, seed, envelope) for t in tracks]
+    todo = [(t, profile_name, "onnx", model, laps, seed, envelope, slam) for t in tracks]
     if baseline:
-        todo += [(t, profile_name, "pure-pursuit", None, laps, seed, None) for t in tracks]
+        todo += [(t, profile_name, "pure-pursuit", None, laps, seed, None, slam) for t in tracks]
     group_of = groups + (groups if baseline else [])
     t0 = time.perf_counter()
     if jobs > 1:
@@ -134,7 +140,7 @@ def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, 
     mine = [r for r in rows if r["policy"] == "onnx"]
     res = {"model": str(model), "model_sha256": pol.model_sha256, "encoder": pol.encoder.name, "profile": profile_name,
            "speed_envelope": pol.envelope.spec.to_json() if pol.envelope else None, "planner": pol.planner_id,
-           "laps": laps, "seed": seed, **summarise(mine, laps), "skipped": skipped,
+           "laps": laps, "seed": seed, **({"slam": slam} if slam else {}), **summarise(mine, laps), "skipped": skipped,
            "wall_s": round(time.perf_counter() - t0, 1)}
     if baseline:
         base = summarise([r for r in rows if r["policy"] == "pure-pursuit"], laps)
@@ -166,6 +172,8 @@ def register_eval(sub) -> None:
     p.add_argument("--envelope", default="model", type=parse_envelope,
                    help="speed envelope: model (the one the model was trained with, default), off, or an "
                         "aggressiveness such as 0.35 (an A/B under an envelope it was not trained with)")
+    p.add_argument("--slam", metavar="KEY=VALUE", action="append", default=[],
+                   help="a SlamConfig setting for the car's SLAM in every drive (as `coneracer slam eval --slam`)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--out", default=None, help="also write the JSON to this file")
     p.set_defaults(func=cmd_eval)
@@ -176,7 +184,7 @@ def cmd_eval(args) -> int:
         print(f"  {r['policy']:>12} {r['track']:<28} laps {r['laps_completed']} {r['lap_times_s']} off {r['off_track']} "
               f"cones {r['cones_hit']} {r['dnf_reason'] or ''}", file=sys.stderr, flush=True)
     res = evaluate(args.model, args.tracks, args.profile, laps=args.laps, seed=args.seed, jobs=args.jobs,
-                   baseline=not args.no_baseline, progress=tick, envelope=args.envelope)
+                   baseline=not args.no_baseline, progress=tick, envelope=args.envelope, slam=args.slam)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
