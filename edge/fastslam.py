@@ -345,10 +345,10 @@ class FastSlam:
             gl = np.array([[dt * cl, -dt * sl_, -0.5 * v * dt * dt * sl_],
                            [dt * sl_, dt * cl, 0.5 * v * dt * dt * cl],
                            [0.0, 0.0, dt]])
-            qs = q.copy()
-            if gyro:
-                qs[2, 2] *= c.smooth_yaw_noise_share ** 2
-            self._odo_cov += gl @ qs @ gl.T
+            if gyro and c.smooth_yaw_noise_share != 1.0:
+                q = q.copy()
+                q[2, 2] *= c.smooth_yaw_noise_share ** 2
+            self._odo_cov += gl @ q @ gl.T
 
     # -- observations ----------------------------------------------------------------------
     def update(self, xy: np.ndarray, cov: np.ndarray, colour: np.ndarray, t: float | None = None,
