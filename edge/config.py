@@ -80,6 +80,18 @@ _FLAT = {("vehicle", "profile"): "profile", ("policy", "kind"): "policy", ("poli
          ("log", "dir"): "log_dir", ("log", "segment_s"): "segment_s", ("loop", "clock"): "clock"}
 
 
+def parse_assignment(item: str, what: str, example: str) -> tuple[str, object]:
+    """`KEY=VALUE` with VALUE in TOML syntax (a bare word is taken as a string): `--set`, `--slam`."""
+    key, eq, raw = str(item).partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not eq or not key:
+        raise ConeracerError(f"{what} {item!r}: use KEY=VALUE, e.g. {example}")
+    try:
+        return key, tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key, raw
+
+
 def read_toml(path: str | Path, what: str) -> dict:
     """A TOML file as a dict, or one ConeracerError naming `what`, the file and the problem."""
     p = Path(path)

@@ -128,49 +128,32 @@ class SlamConfig:
 
     @classmethod
     def parse_overrides(cls, items) -> dict:
-        """KEY=VALUE strings (or a dict) as typed SlamConfig overrides; an unknown key or a value of
-        the wrong type is a ConeracerError naming it."""
+        """Typed SlamConfig overrides from a dict (a TOML [slam] section, CoreConfig.slam) or from
+        KEY=VALUE strings (VALUE in TOML syntax, as `--set`); an unknown key or a value of the wrong
+        type is a ConeracerError naming it."""
         from dataclasses import fields
 
+        from edge.config import parse_assignment
         from edge.errors import ConeracerError
 
         types = {f.name: type(f.default) for f in fields(cls)}
-        pairs = items.items() if isinstance(items, dict) else [_split_setting(x) for x in items]
+        pairs = items.items() if isinstance(items, dict) else [
+            parse_assignment(x, "SLAM setting", "smooth_yaw_noise_share=0.5") for x in items]
         out = {}
         for key, val in pairs:
             if key not in types:
                 raise ConeracerError(f"SLAM setting {key!r} does not exist; settings: {', '.join(sorted(types))}")
             want = types[key]
-            try:
-                if want is bool:
-                    if isinstance(val, str):
-                        if val.lower() not in ("true", "false", "1", "0"):
-                            raise ValueError(val)
-                        val = val.lower() in ("true", "1")
-                    elif not isinstance(val, bool):
-                        raise ValueError(val)
-                elif want is int:
-                    if isinstance(val, bool) or (isinstance(val, float) and not val.is_integer()):
-                        raise ValueError(val)
-                    val = int(val)
-                else:
-                    if isinstance(val, bool):
-                        raise ValueError(val)
-                    val = want(val)
-            except (TypeError, ValueError):
+            number = isinstance(val, (int, float)) and not isinstance(val, bool)
+            if want is int and number and float(val).is_integer():
+                val = int(val)
+            elif want is float and number:
+                val = float(val)
+            elif not (want is bool and isinstance(val, bool)):
                 kind = {bool: "true or false", int: "a whole number"}.get(want, "a number")
-                raise ConeracerError(f"SLAM setting {key}={val!r}: want {kind}") from None
+                raise ConeracerError(f"SLAM setting {key}={val!r}: want {kind}")
             out[key] = val
         return out
-
-
-def _split_setting(text: str) -> tuple[str, str]:
-    from edge.errors import ConeracerError
-
-    key, sep, val = str(text).partition("=")
-    if not sep or not key.strip():
-        raise ConeracerError(f"SLAM setting {text!r}: write KEY=VALUE, e.g. smooth_yaw_noise_share=0.5")
-    return key.strip(), val.strip()
 
 
 @dataclass
@@ -801,8 +784,7 @@ class FastSlam:
         new_lm[s] = res.landmarks[keep] + (self.lm[i, s] - old[keep])  # the smoothed place, plus any update since
         # a twin (one cone mapped twice, its observations given to the other in the graph) goes; the
         # landmark it joined takes its count and its last sighting
-        twin = same & (res.merged_into >= 0)
-        twin[same] &= same[res.merged_into[same].clip(0)]
+        twin = same & (res.merged_into >= 0) & same[res.merged_into.clip(0)]  # both still as the job saw them
         gone, into = slots[twin], slots[res.merged_into[twin]]
         seen, last, odo = self.lm_seen[i].copy(), self.lm_last[i].copy(), self.lm_odo[i].copy()
         np.add.at(seen, into, seen[gone])

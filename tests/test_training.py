@@ -650,3 +650,35 @@ def test_follow_check_measures_a_boundary_4_model_against_its_planner(tmp_path, 
     with pytest.raises(ConeracerError, match="carries no planner suggestion"):
         follow(str(plain), track, rc)
     assert run_edge_direct(track, rc, RoundedPlanner(rc), laps=1, seed=0).result["laps_completed"] == 1
+
+
+def test_set_takes_toml_values_and_bare_words():
+    """`--set KEY=VALUE` (training/cli.apply_overrides, through edge.config.parse_assignment)."""
+    from edge.errors import ConeracerError
+    from training.cli import apply_overrides
+
+    cfg = apply_overrides(DqnConfig(), ["lr=0.002", "env.encoder=bitmap", "env.tracks = 'hard+tight'"])
+    assert cfg.lr == 0.002 and cfg.env["encoder"] == "bitmap" and cfg.env["tracks"] == "hard+tight"
+    with pytest.raises(ConeracerError, match=r"--set 'lr': use KEY=VALUE, e.g. env.encoder=bitmap"):
+        apply_overrides(DqnConfig(), ["lr"])
+
+
+def test_eval_hands_its_slam_settings_to_every_drive(monkeypatch):
+    """evaluate._drive builds the car's core with the settings (not only the JSON that names them)."""
+    import hil.edge_loop
+    from training import evaluate
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake(track, profile, policy, **kw):
+        seen.append(kw["core_cfg"])
+        raise Stop
+
+    monkeypatch.setattr(hil.edge_loop, "run_edge_direct", fake)
+    track = circle_track().scaled(0.3)
+    with pytest.raises(Stop):
+        evaluate._drive((track, "rc-1-10", "pure-pursuit", None, 1, 3, None, {"odometry_trapezoid": True}))
+    assert seen[0].slam == {"odometry_trapezoid": True} and seen[0].seed == 3 and seen[0].laps == 1

@@ -36,19 +36,12 @@ def config_path(name_or_path: str) -> Path:
 
 def apply_overrides(cfg, items: list[str]):
     """`KEY=VALUE` pairs (VALUE in TOML syntax; a bare word is taken as a string) onto a config."""
-    import tomllib
-
+    from edge.config import parse_assignment
     from training.dqn import DqnConfig
 
     d = cfg.as_dict()
     for item in items:
-        key, eq, raw = item.partition("=")
-        if not eq or not key:
-            raise ConeracerError(f"--set {item!r}: use KEY=VALUE, e.g. env.encoder=bitmap")
-        try:
-            value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw
+        key, value = parse_assignment(item, "--set", "env.encoder=bitmap")
         *path, last = key.split(".")
         node = d
         for part in path:
