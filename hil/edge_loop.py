@@ -8,6 +8,11 @@ demo and the closed-loop tests go through the real bus and zenoh (hil/demo.py).
 `tamper(t, kind, payload)` sees every event before the core does (kind: "vcu2ai" with a
 can.Message, "detections"/"imu" with bytes, "ai2vcu" with the list of frames) and returns what
 to deliver: the same, a changed one, a list of several, or None to drop it.
+
+SLAM in the closed loop: at every step from the car's first motion on, the pose the core would
+drive on (`EdgeCore.current_pose`, SLAM advanced through the odometry received up to this step)
+is compared with the truth, before the core's tick; the result carries `slam_pose_rmse_m` and
+`slam_pose_max_m` (position), `slam_heading_rmse_rad` (None where the car never moved).
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from edge.can.ai_half import AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS
+from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS
 from edge.core import CoreConfig, EdgeCore
 from edge.imu import ImuSample
 from hil.lockstep import GO_DELAY_S
@@ -55,12 +60,20 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
     limit = world.race.max_time_s + 30.0
     wheels = world.read_wheels()
     trace, records = [], []
+    pose_err: list[tuple[float, float]] = []  # (position, heading) error of the pose the core drives on
+    moved = False
     while True:
         t = world.t
         out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
         for m in out.frames:
             for mm in _deliver(tamper, t, "vcu2ai", m):
                 core.on_can(t, mm)
+        moved = moved or (core.ai.as_state == AS_DRIVING and abs(float(world.state.vx[0])) > 1e-3)
+        if moved and core.slam.t is not None:
+            est, _ = core.current_pose()
+            truth = world.state.pose()[0]
+            pose_err.append((float(np.hypot(est[0] - truth[0], est[1] - truth[1])),
+                             float((est[2] - truth[2] + np.pi) % (2 * np.pi) - np.pi)))
         o = core.tick(t)
         if keep_records:
             records.extend(o.records)
@@ -94,5 +107,14 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
     res = world.race.result(0)
     res.update(final_state=AS_NAMES[vcu.state], state_log=[list(e) for e in vcu.log], faults=sorted(vcu.faults),
                sim_time_s=round(world.t, 3), edge_fault=core.sup.fault, edge_faults=list(core.sup.faults),
-               edge_laps=core.laps.laps, counters=core.count.as_dict())
+               edge_laps=core.laps.laps, counters=core.count.as_dict(), **_pose_error_summary(pose_err))
     return EdgeRun(res, core, world, vcu, np.array(trace).reshape(-1, 4), records)
+
+
+def _pose_error_summary(pose_err: list[tuple[float, float]]) -> dict:
+    if not pose_err:
+        return {"slam_pose_rmse_m": None, "slam_pose_max_m": None, "slam_heading_rmse_rad": None}
+    e = np.array(pose_err)
+    return {"slam_pose_rmse_m": round(float(np.sqrt(np.mean(e[:, 0] ** 2))), 4),
+            "slam_pose_max_m": round(float(e[:, 0].max()), 4),
+            "slam_heading_rmse_rad": round(float(np.sqrt(np.mean(e[:, 1] ** 2))), 5)}

@@ -207,3 +207,29 @@ def test_remote_estop_over_zenoh_payload(setup):
     assert run.core.sup.fault == "remote_estop"
     assert run.core.count.bad_estop == 1
     assert math.isclose(run.core.sup.fault_t, T_FAULT, abs_tol=0.011)
+
+
+def test_the_closed_loop_measures_how_far_the_pose_the_car_drives_on_is_from_the_truth(setup):
+    """hil.edge_loop compares EdgeCore.current_pose with the truth at every step once the car moves:
+    small on a clean drive, and larger when the gyro lies by 0.3 rad/s from T_FAULT on."""
+    from edge.imu import ImuSample, decode
+
+    clean, _ = drive(setup)
+    r = clean.result
+    assert 0.0 < r["slam_pose_rmse_m"] <= r["slam_pose_max_m"] < 0.15, r
+    assert 0.0 < r["slam_heading_rmse_rad"] < 0.05
+
+    def lying_gyro(t, kind, item):
+        if kind == "imu" and t >= T_FAULT:
+            s = decode(item)
+            return ImuSample(s.stamp_s, s.yaw_rate_radps + 0.3).encode()
+        return item
+
+    bad, _ = drive(setup, lying_gyro)
+    b = bad.result
+    assert b["slam_pose_rmse_m"] > 1.5 * r["slam_pose_rmse_m"], (b, r)
+    assert b["slam_heading_rmse_rad"] > 2.0 * r["slam_heading_rmse_rad"], (b, r)
+    # before the car moves nothing is counted
+    from hil.edge_loop import _pose_error_summary
+
+    assert _pose_error_summary([]) == {"slam_pose_rmse_m": None, "slam_pose_max_m": None, "slam_heading_rmse_rad": None}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import statistics
 import subprocess
 import sys
 
@@ -483,9 +484,13 @@ def test_eval_cli_prints_the_documented_json(exported, tmp_path):
     res = json.loads(out.stdout)
     for k in ("completion_rate", "mean_lap_time_s", "off_track", "cones_hit", "baseline", "per_track"):
         assert k in res
-    for k in ("completion_rate", "mean_lap_time_s", "off_track", "cones_hit"):
+    for k in ("completion_rate", "mean_lap_time_s", "off_track", "cones_hit", "median_slam_pose_rmse_m"):
         assert k in res["baseline"]
     assert res["baseline"]["completion_rate"] == 1.0, "pure pursuit laps the wide circle"
+    # SLAM in the closed loop: each drive's pose error against the truth, a median per policy
+    pp = [r for r in res["per_track"] if r["policy"] == "pure-pursuit"]
+    assert all(0.0 < r["slam_pose_rmse_m"] <= r["slam_pose_max_m"] for r in pp)
+    assert res["baseline"]["median_slam_pose_rmse_m"] == pytest.approx(statistics.median(r["slam_pose_rmse_m"] for r in pp), abs=1e-4)
     assert res["tracks"] == 2 and len(res["per_track"]) == 4
     # per --tracks spec, each row tagged with its spec
     assert list(res["groups"]) == [str(track), str(track2.parent)]

@@ -82,15 +82,21 @@ def _drive(job) -> dict:
                         core_cfg=CoreConfig(laps=laps, seed=seed, slam=slam)).result
     return {"track": track.name, "policy": kind, "laps_completed": r["laps_completed"], "lap_times_s": r["lap_times_s"],
             "off_track": r["off_track"], "cones_hit": r["cones_hit"], "dnf_reason": r["dnf_reason"],
-            "final_state": r["final_state"], "edge_fault": r["edge_fault"], "wall_s": round(time.perf_counter() - t0, 1)}
+            "final_state": r["final_state"], "edge_fault": r["edge_fault"], "slam_pose_rmse_m": r["slam_pose_rmse_m"],
+            "slam_pose_max_m": r["slam_pose_max_m"], "wall_s": round(time.perf_counter() - t0, 1)}
 
 
 def summarise(rows: list[dict], laps: int) -> dict:
     done = [r for r in rows if r["laps_completed"] >= laps]
     times = [t for r in rows for t in r["lap_times_s"]]
+    slam = [r["slam_pose_rmse_m"] for r in rows if r.get("slam_pose_rmse_m") is not None]
+    slam_max = [r["slam_pose_max_m"] for r in rows if r.get("slam_pose_max_m") is not None]
     return {"tracks": len(rows), "completed": len(done), "completion_rate": round(len(done) / max(len(rows), 1), 4),
             "mean_lap_time_s": round(float(np.mean(times)), 3) if times else None,
             "off_track": int(sum(r["off_track"] for r in rows)), "cones_hit": int(sum(r["cones_hit"] for r in rows)),
+            # SLAM in the closed loop: the pose each drive ran on against the truth (hil.edge_loop)
+            "median_slam_pose_rmse_m": round(float(np.median(slam)), 4) if slam else None,
+            "worst_slam_pose_max_m": round(float(max(slam_max)), 4) if slam_max else None,
             "failed": [f"{r['track']}: {r['dnf_reason'] or r['edge_fault'] or r['final_state']}" for r in rows if r not in done]}
 
 
@@ -182,7 +188,7 @@ def register_eval(sub) -> None:
 def cmd_eval(args) -> int:
     def tick(r):
         print(f"  {r['policy']:>12} {r['track']:<28} laps {r['laps_completed']} {r['lap_times_s']} off {r['off_track']} "
-              f"cones {r['cones_hit']} {r['dnf_reason'] or ''}", file=sys.stderr, flush=True)
+              f"cones {r['cones_hit']} SLAM {r['slam_pose_rmse_m']} m {r['dnf_reason'] or ''}", file=sys.stderr, flush=True)
     res = evaluate(args.model, args.tracks, args.profile, laps=args.laps, seed=args.seed, jobs=args.jobs,
                    baseline=not args.no_baseline, progress=tick, envelope=args.envelope, slam=args.slam)
     if args.out:
@@ -194,10 +200,12 @@ def cmd_eval(args) -> int:
     b = res.get("baseline", {})
     print(f"{res['model']} on {res['tracks']} tracks ({args.profile}, {args.laps} lap(s), SLAM in the loop)")
     print(f"  model:        completion {res['completion_rate']:.1%}, mean lap {res['mean_lap_time_s']} s, "
-          f"off-track {res['off_track']}, cones hit {res['cones_hit']}")
+          f"off-track {res['off_track']}, cones hit {res['cones_hit']}, "
+          f"SLAM pose RMSE median {res['median_slam_pose_rmse_m']} m")
     if b:
         print(f"  pure pursuit: completion {b['completion_rate']:.1%}, mean lap {b['mean_lap_time_s']} s, "
-              f"off-track {b['off_track']}, cones hit {b['cones_hit']}")
+              f"off-track {b['off_track']}, cones hit {b['cones_hit']}, "
+              f"SLAM pose RMSE median {b['median_slam_pose_rmse_m']} m")
     if len(res["groups"]) > 1:
         for spec, g in res["groups"].items():
             m, gb = g["model"], g.get("baseline")
