@@ -10,8 +10,8 @@ can.Message, "detections"/"imu" with bytes, "ai2vcu" with the list of frames) an
 to deliver: the same, a changed one, a list of several, or None to drop it.
 
 SLAM in the closed loop: at every step from the car's first motion on, the pose the core would
-drive on (`EdgeCore.current_pose`, SLAM advanced through the odometry received up to this step)
-is compared with the truth, before the core's tick; the result carries `slam_pose_rmse_m` and
+drive on (`EdgeCore.current_pose`, SLAM advanced through the odometry received up to this step, in the
+frame the car starts in) is compared with the truth in that frame, before the core's tick; the result carries `slam_pose_rmse_m` and
 `slam_pose_max_m` (position), `slam_heading_rmse_rad` (None where the car never moved).
 """
 
@@ -62,6 +62,8 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
     trace, records = [], []
     pose_err: list[tuple[float, float]] = []  # (position, heading) error of the pose the core drives on
     moved = False
+    x0, y0, th0 = (float(v) for v in world.state.pose()[0])  # SLAM's origin: where the car starts
+    c0, s0 = np.cos(th0), np.sin(th0)
     while True:
         t = world.t
         out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
@@ -71,9 +73,10 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
         moved = moved or (core.ai.as_state == AS_DRIVING and abs(float(world.state.vx[0])) > 1e-3)
         if moved and core.slam.t is not None:
             est, _ = core.current_pose()
-            truth = world.state.pose()[0]
-            pose_err.append((float(np.hypot(est[0] - truth[0], est[1] - truth[1])),
-                             float((est[2] - truth[2] + np.pi) % (2 * np.pi) - np.pi)))
+            x, y, th = world.state.pose()[0]
+            dx, dy = x - x0, y - y0  # the truth in the start frame
+            pose_err.append((float(np.hypot(est[0] - (c0 * dx + s0 * dy), est[1] - (-s0 * dx + c0 * dy))),
+                             float((est[2] - (th - th0) + np.pi) % (2 * np.pi) - np.pi)))
         o = core.tick(t)
         if keep_records:
             records.extend(o.records)

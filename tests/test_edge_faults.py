@@ -218,6 +218,16 @@ def test_the_closed_loop_measures_how_far_the_pose_the_car_drives_on_is_from_the
     r = clean.result
     assert 0.0 < r["slam_pose_rmse_m"] <= r["slam_pose_max_m"] < 0.15, r
     assert 0.0 < r["slam_heading_rmse_rad"] < 0.05
+    # SLAM's frame is the car's start: on a track that does not start at the origin facing +x too
+    from hil.generate import generate
+    from hil.world import World
+
+    prof, _ = setup
+    track = generate("hard", 2).scaled(prof.track.scale)
+    start = World(track, prof, laps=1, seed=0).state.pose()[0]
+    assert abs(start[2]) > 0.3 and np.hypot(*start[:2]) > 1.0, start
+    g = drive((prof, track))[0].result
+    assert 0.0 < g["slam_pose_rmse_m"] < 0.15 and g["slam_heading_rmse_rad"] < 0.05, g
 
     def lying_gyro(t, kind, item):
         if kind == "imu" and t >= T_FAULT:
