@@ -811,6 +811,20 @@ class FastSlam:
         self.health.merged_landmarks += int(len(gone))
 
     # -- outputs ---------------------------------------------------------------------------
+    def history(self) -> dict:
+        """The back end's record of the drive (copies): per applied frame its pose (as last smoothed),
+        the odometry since the frame before with its covariance (`odo[0]`: since the start), and the
+        observations it used (xy, cov, colour); `forgotten`: frames dropped off its front
+        (`smooth_max_frames`). Only kept with `smooth` on."""
+        if not self.cfg.smooth:
+            from edge.errors import ConeracerError
+
+            raise ConeracerError("FastSlam.history: the history is kept only with smooth=True")
+        n = len(self._hist_obs)
+        return {"poses": self._hist_pose[:n].copy(), "odo": self._hist_odo[:n].copy(), "odo_cov": self._hist_odo_cov[:n].copy(),
+                "obs": [(xy.copy(), cov.copy(), col.copy()) for xy, cov, col in self._hist_obs],
+                "forgotten": self._frames - n}
+
     def weights(self) -> np.ndarray:
         w = np.exp(self.logw - self.logw.max())
         return w / w.sum()

@@ -108,19 +108,27 @@ def associate(poses: np.ndarray, frame_of: np.ndarray, z: np.ndarray, z_cov: np.
 
 def solve(poses: np.ndarray, odo: np.ndarray, odo_cov: np.ndarray, frame_of: np.ndarray, z: np.ndarray,
           z_cov: np.ndarray, z_colour: np.ndarray, lm: np.ndarray, lm_cov: np.ndarray, lm_colour: np.ndarray,
-          cfg: SmootherConfig = SmootherConfig()) -> SmoothResult:
+          cfg: SmootherConfig = SmootherConfig(), assoc: np.ndarray | None = None) -> SmoothResult:
     """Smooth a path and its map.
 
     poses (K, 3): the filter's estimate at each frame (the initial guess; pose 0 is held).
     odo (K-1, 3), odo_cov (K-1, 3, 3): motion from frame k to k+1 in frame k's coordinates.
     frame_of (N,), z (N, 2), z_cov (N, 2, 2), z_colour (N,): every observation, car frame.
     lm (M, 2), lm_cov (M, 2, 2), lm_colour (M,): the map to smooth (the filter's best particle's).
+    assoc (N,): the landmark of each observation (-1: none), given instead of found (`slam eval
+    --oracle` gives the truth's); then no twins are merged.
     """
     kf, m = len(poses), len(lm)
     x = np.array(poses, float)
     l = np.array(lm, float)
-    a = associate(x, frame_of, z, z_cov, z_colour, l, lm_cov, lm_colour, cfg)
-    merged_into = merge_twins(a, frame_of, l, lm_colour, cfg.twin_radius_m)
+    if assoc is None:
+        a = associate(x, frame_of, z, z_cov, z_colour, l, lm_cov, lm_colour, cfg)
+        merged_into = merge_twins(a, frame_of, l, lm_colour, cfg.twin_radius_m)
+    else:
+        a = np.asarray(assoc, np.int64)
+        if a.shape != (len(z),) or (len(a) and (a.min() < -1 or a.max() >= m)):
+            raise ValueError(f"solve: assoc must hold one landmark index in [-1, {m}) per observation")
+        merged_into = np.full(m, -1)
     twin_of = merged_into[np.maximum(a, 0)]
     a = np.where((a >= 0) & (twin_of >= 0), twin_of, a)  # a twin's observations go to the landmark it joins
     use = a >= 0

@@ -42,6 +42,7 @@ class Observations:
     cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))  # (K, 2, 2)
     colour: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))  # codes into edge.detections.COLOURS
     confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # the frame's row each came from
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -111,4 +112,5 @@ class StereoTriangulator:
         obs.xy, obs.cov = xy, cov
         obs.colour = frame.colour[idx].astype(np.int8)
         obs.confidence = frame.confidence[idx]
+        obs.index = idx
         return obs

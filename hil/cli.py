@@ -351,6 +351,10 @@ def register_slam(sub) -> None:
     ev.add_argument("--slam", metavar="KEY=VALUE", action="append", default=[],
                     help="a SlamConfig setting (edge/fastslam.py), as the car's CoreConfig.slam takes it; repeat for "
                     "more, e.g. --slam odometry_trapezoid=true --slam smooth_yaw_noise_share=0.5")
+    ev.add_argument("--oracle", metavar="N", type=int, default=0,
+                    help="also bound what any estimator could do with these measurements: the pose graph given the "
+                    "true cone of every observation, solved over the drive so far at every N-th frame (and once over "
+                    "the whole drive for the map); slower (default 0: off)")
     ev.set_defaults(func=cmd_slam_eval)
 
 
@@ -384,7 +388,7 @@ def cmd_slam_eval_seeds(args) -> int:
         path = args.track or getattr(args, "track_opt", None) or args.default_track
         profile, _ = _drivable(args)
     runs = run_seeds(path, args.generate, args.profile, seeds, laps=args.laps, particles=args.particles, jobs=args.jobs,
-                     slip_model=args.slip_model, slam=_slam_settings(args))
+                     slip_model=args.slip_model, slam=_slam_settings(args), oracle_every=args.oracle)
     summ = summarise(runs, profile.track.scale)
     if args.json:
         _emit({"summary": summ, "runs": runs})
@@ -400,6 +404,11 @@ def cmd_slam_eval_seeds(args) -> int:
         print(f"pose RMSE <= {g['pose_rmse_m']} m: {summ['pose_goal_met']} / {n}; map RMSE <= {g['map_rmse_m']} m: "
               f"{summ['map_goal_met']} / {n}; final error {g['dead_reckoning_ratio']:g}x below dead reckoning: "
               f"{summ['final_goal_met']} / {n}; diverged: {summ['diverged']} / {n}")
+        if "oracle" in summ:
+            o = summ["oracle"]
+            print(f"oracle (true associations): median pose RMSE {o['median_pose_rmse_m']:.3f} m (worst "
+                  f"{o['worst_pose_rmse_m']:.3f}), median map RMSE {o['median_map_rmse_m']:.3f} m (worst "
+                  f"{o['worst_map_rmse_m']:.3f}); pose goal {o['pose_goal_met']} / {n}, map goal {o['map_goal_met']} / {n}")
     return 1 if summ["diverged"] else 0
 
 
@@ -408,11 +417,15 @@ def cmd_slam_eval(args) -> int:
 
     if args.particles < 1 or args.laps < 1:
         raise ConeracerError("--particles and --laps must be at least 1")
+    if args.oracle < 0:
+        raise ConeracerError("--oracle N: N is the frames between bound solves, at least 1 (0: off)")
+    if args.oracle and _slam_settings(args).get("smooth") is False:
+        raise ConeracerError("--oracle needs the back end's history: drop --slam smooth=false")
     if args.seeds:
         return cmd_slam_eval_seeds(args)
     profile, track = _drivable(args)
     res = run_slam_eval(track, profile, laps=args.laps, seed=args.seed, particles=args.particles, record=bool(args.plot),
-                        slip_model=args.slip_model, slam=_slam_settings(args))
+                        slip_model=args.slip_model, slam=_slam_settings(args), oracle_every=args.oracle)
     paths = res.pop("_paths", None)
     if args.plot and paths is not None:
         from hil.plot import plot_slam
@@ -423,6 +436,7 @@ def cmd_slam_eval(args) -> int:
         _emit(res)
     else:
         for k in ("pose_rmse_m", "final_pose_error_m", "dead_reckoning_rmse_m", "dead_reckoning_final_m", "map_rmse_m",
-                  "landmarks", "false_landmarks", "missed_cones", "association_error_rate", "diverged", "slam_ms_per_frame"):
+                  "landmarks", "false_landmarks", "missed_cones", "association_error_rate", "diverged", "slam_ms_per_frame",
+                  *[k for k in res if "oracle" in k]):
             print(f"{k:26s} {res[k]}")
     return 1 if res["diverged"] else 0

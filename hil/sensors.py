@@ -41,6 +41,9 @@ class StereoRig:
         self.size = cal.image_size
         self.seq = 0
         self.period_s = 1.0 / profile.sensors.camera_rate_hz
+        # set to a dict to have capture record the true cone index of each detection, keyed by the
+        # frame's seq (`slam eval --oracle`); the consumer pops what it has used
+        self.truth_ids: dict[int, np.ndarray] | None = None
 
     def _project(self, pts_car: np.ndarray):
         """Pixels in both images and left-camera depth for car-frame 3D points (M, 3)."""
@@ -103,6 +106,8 @@ class StereoRig:
         pl = pl + rng.normal(0.0, sigma, pl.shape)
         pr = pr + rng.normal(0.0, sigma, pr.shape)
         order = rng.permutation(len(col))  # detectors do not report cones in track order
+        if self.truth_ids is not None:  # which cone each detection is (-1: a false positive), by frame seq
+            self.truth_ids[self.seq] = np.concatenate([idx, np.full(len(col) - len(idx), -1)])[order]
         frame = DetectionFrame(seq=self.seq, stamp_s=stamp_s, image_size=self.size,
                                u_left=pl[order, 0], v_left=pl[order, 1], u_right=pr[order, 0],
                                v_right=pr[order, 1], colour=col[order], confidence=conf[order])

@@ -7,6 +7,16 @@ AS_READY; edge.imu.GyroBias, the car's own), or v tan(steer) / L without an IMU.
 measured from the moment the car moves. Camera frames arrive after their latency; SLAM is advanced through
 the odometry up to each frame's capture stamp before the frame is applied, so the filter never
 mixes a late frame with a newer pose. Dead reckoning integrates the same odometry alone.
+
+`oracle_every=N` (`--oracle N`) adds a bound on what any estimator could do with the same
+measurements: the back end's pose graph (`edge.lap_smoother.solve`: every frame's odometry with
+the filter's own covariance, every observation with the stereo covariance) given the true cone of
+each observation, solved over all frames up to t at every N-th frame t once the car moves. The
+error at t is what a smoother that never misassociates and re-solves the whole drive each time
+would make in real time (`oracle_pose_rmse_m`, `oracle_pose_max_m`; the filter's own error at the
+same frames beside it, `pose_rmse_at_oracle_frames_m`). The solve over the whole drive gives the
+map bound (`oracle_map_rmse_m`, every cone observed) and the smoothed path's error
+(`oracle_path_rmse_m`, which no car has while driving).
 """
 
 from __future__ import annotations
@@ -49,10 +59,13 @@ def odometry(profile: Profile, wheels: dict, gyro: GyroBias | None = None,
 
 def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, particles: int = 100,
                   record: bool = True, standstill_s: float = 5.0, slip_model: str = "kinematic",
-                  slam: dict | None = None) -> dict:
-    """slam: SlamConfig overrides (as CoreConfig.slam)."""
+                  slam: dict | None = None, oracle_every: int = 0) -> dict:
+    """slam: SlamConfig overrides (as CoreConfig.slam); oracle_every: see the module's doc (0: off)."""
     check_slip_model(slip_model)
     world = World(track, profile, laps=laps, seed=seed, stereo=True)
+    if oracle_every:
+        world.stereo[0].truth_ids = {}
+    oracle_ids, oracle_truth, oracle_moving = [], [], []  # per frame given to SLAM
     driver = TruthDriver(track, profile)
     start = world.state.pose()[0].copy()
     slam = FastSlam(SlamConfig.for_profile(profile, particles=particles, seed=seed,
@@ -102,6 +115,10 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
             obs = tri.observe(frame)
             slam.update(obs.xy, obs.cov, obs.colour, t=frame.stamp_s)
             slam_wall += time.perf_counter() - t0
+            if oracle_every:
+                oracle_ids.append(world.stereo[0].truth_ids.pop(frame.seq)[obs.index])
+                oracle_truth.append(truth[int(round(frame.stamp_s / world.dt))].copy())
+                oracle_moving.append(frame.stamp_s >= standstill_s)
             if frame.stamp_s < standstill_s:
                 continue  # errors count from the moment the car moves
             est, _ = slam.estimate()
@@ -164,10 +181,53 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
         "health": slam.health.as_dict(),
         "gyro_bias_radps": round(gyro.bias, 6), "gyro_bias_true_radps": round(float(world.wheels.bias[0]), 6),
     }
+    if oracle_every:
+        res.update(oracle_bound(slam.history(), oracle_ids, np.array(oracle_truth), np.array(oracle_moving), cones,
+                                int(oracle_every), errs_a))
     if record:
         res["_paths"] = {"slam": np.array(slam_path), "truth": np.array(true_path), "dead_reckoning": np.array(dr_path),
                          "times": np.array(times), "errors": errs_a, "map": m, "cones": cones}
     return res
+
+
+def oracle_bound(hist: dict, ids: list, truth: np.ndarray, moving: np.ndarray, cones: np.ndarray, every: int,
+                 slam_errors: np.ndarray) -> dict:
+    """The bound of `oracle_every` (module doc). hist: FastSlam.history(); ids: per frame, the true cone
+    of each observation SLAM was given (-1: false positive); truth (K, 3): the true pose per frame;
+    moving (K,): frames errors count at; slam_errors: SLAM's error at those frames, in order."""
+    from edge.lap_smoother import SmootherConfig, solve
+
+    k = len(hist["obs"])
+    if hist["forgotten"] or k != len(ids) or any(len(o[0]) != len(i) for o, i in zip(hist["obs"], ids)):
+        raise RuntimeError("oracle: SLAM's history does not hold every frame and observation of the drive "
+                           "(a longer drive than smooth_max_frames, or frames refused): no bound")
+    frame_of = np.concatenate([np.full(len(i), f) for f, i in enumerate(ids)]).astype(np.int64)
+    cone = np.concatenate(ids).astype(np.int64)
+    z = np.concatenate([o[0] for o in hist["obs"]]).reshape(-1, 2)
+    z_cov = np.concatenate([o[1] for o in hist["obs"]]).reshape(-1, 2, 2)
+    z_col = np.concatenate([o[2] for o in hist["obs"]]).astype(np.int8)
+    odo, odo_cov = hist["odo"], hist["odo_cov"] + np.diag([1e-10, 1e-10, 1e-12])
+    cfg = SmootherConfig()
+
+    def up_to(t: int):
+        use = (frame_of <= t) & (cone >= 0)
+        seen, a = np.unique(cone[use], return_inverse=True)
+        # start from the truth: the optimum does not depend on it, and Gauss-Newton gets there in its few steps
+        r = solve(truth[: t + 1], odo[1: t + 1], odo_cov[1: t + 1], frame_of[use], z[use], z_cov[use], z_col[use],
+                  cones[seen], np.tile(np.eye(2), (len(seen), 1, 1)), np.zeros(len(seen), np.int8), cfg, assoc=a)
+        return r.poses, r.landmarks, seen
+
+    first = int(np.argmax(moving)) if moving.any() else k
+    at = np.arange(first, k, max(1, every))
+    err = np.array([float(np.hypot(*(up_to(int(t))[0][t, :2] - truth[t, :2]))) for t in at])
+    poses, lms, seen = up_to(k - 1)
+    path = np.hypot(*(poses[first:, :2] - truth[first:, :2]).T)
+    slam_at = slam_errors[at - first] if len(at) else np.zeros(0)
+    rms = lambda e: round(float(np.sqrt(np.mean(np.square(e)))), 4) if len(e) else float("nan")  # noqa: E731
+    return {"oracle_every_frames": int(every), "oracle_pose_rmse_m": rms(err),
+            "oracle_pose_max_m": round(float(err.max()), 4) if len(err) else float("nan"),
+            "pose_rmse_at_oracle_frames_m": rms(slam_at), "oracle_path_rmse_m": rms(path),
+            "oracle_map_rmse_m": rms(np.hypot(*(lms - cones[seen]).T))}
 
 
 # -- many seeds ---------------------------------------------------------------------------------
@@ -184,6 +244,14 @@ def summarise(runs: list[dict], scale: float = 1.0) -> dict:
         raise ValueError("summarise: no runs")
     pose = np.array([r["pose_rmse_m"] for r in runs], float)
     mapr = np.array([r["map_rmse_m"] for r in runs], float)
+    extra = {}
+    if all("oracle_pose_rmse_m" in r for r in runs):
+        op = np.array([r["oracle_pose_rmse_m"] for r in runs], float)
+        om = np.array([r["oracle_map_rmse_m"] for r in runs], float)
+        extra["oracle"] = {"median_pose_rmse_m": round(float(np.median(op)), 4), "worst_pose_rmse_m": round(float(op.max()), 4),
+                           "median_map_rmse_m": round(float(np.median(om)), 4), "worst_map_rmse_m": round(float(om.max()), 4),
+                           "pose_goal_met": int((op <= GOAL_POSE_RMSE_M * scale).sum()),
+                           "map_goal_met": int((om <= GOAL_MAP_RMSE_M * scale).sum())}
     return {
         "runs": len(runs), "scale": scale,
         "goals": {"pose_rmse_m": round(GOAL_POSE_RMSE_M * scale, 4), "map_rmse_m": round(GOAL_MAP_RMSE_M * scale, 4),
@@ -196,28 +264,30 @@ def summarise(runs: list[dict], scale: float = 1.0) -> dict:
         "map_goal_met": int((mapr <= GOAL_MAP_RMSE_M * scale).sum()),  # NaN (nothing mapped) never meets it
         "final_goal_met": int(sum(r["final_pose_error_m"] * GOAL_DR_RATIO <= r["dead_reckoning_final_m"] for r in runs)),
         "diverged": int(sum(bool(r["diverged"]) for r in runs)),
+        **extra,
     }
 
 
 def _one_seed(job: tuple) -> dict:
     """One seeded run in a worker process: (track file or None, generator or None, profile, laps, particles, seed,
-    slip model, SLAM overrides)."""
+    slip model, SLAM overrides, oracle_every)."""
     from edge.profile import load_profile
     from hil.generate import generate
     from hil.trackio import load_track
 
-    path, gen, profile_name, laps, particles, seed, slip_model, slam = job
+    path, gen, profile_name, laps, particles, seed, slip_model, slam, oracle_every = job
     profile = load_profile(profile_name)
     track = (generate(gen, seed) if gen else load_track(path)).scaled(profile.track.scale)
     return run_slam_eval(track, profile, laps=laps, seed=seed, particles=particles, record=False, slip_model=slip_model,
-                         slam=slam)
+                         slam=slam, oracle_every=oracle_every)
 
 
 def run_seeds(path: str | None, generator: str | None, profile_name: str, seeds: range, laps: int = 2,
-              particles: int = 100, jobs: int = 1, slip_model: str = "kinematic", slam: dict | None = None) -> list[dict]:
+              particles: int = 100, jobs: int = 1, slip_model: str = "kinematic", slam: dict | None = None,
+              oracle_every: int = 0) -> list[dict]:
     """`run_slam_eval` for each seed (the generator's seed too, with `generator`), in order; with
     jobs > 1 in that many worker processes."""
-    work = [(path, generator, profile_name, laps, particles, s, slip_model, slam or {}) for s in seeds]
+    work = [(path, generator, profile_name, laps, particles, s, slip_model, slam or {}, oracle_every) for s in seeds]
     if jobs <= 1:
         return [_one_seed(w) for w in work]
     from concurrent.futures import ProcessPoolExecutor

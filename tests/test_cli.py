@@ -130,6 +130,29 @@ def test_slam_eval_over_seeds_summarises_against_the_scaled_goals():
     assert summ["diverged"] == sum(r["diverged"] for r in runs) and p.returncode == (1 if summ["diverged"] else 0)
 
 
+def test_slam_eval_oracle_bounds_the_filter_with_the_true_associations():
+    """`--oracle N`: the pose graph given every observation's true cone, solved over the drive so
+    far every N frames (a real-time bound) and over the whole drive (the map bound). The filter,
+    which must find its associations, is not better than the bound at the same frames."""
+    p = run("edge", "slam", "eval", "--generate", "hard", "--seeds", "3:5", "--jobs", "2", "--profile", "rc-1-10",
+            "--laps", "1", "--particles", "20", "--oracle", "30", "--json")
+    assert p.returncode in (0, 1), p.stderr
+    res = json.loads(p.stdout)
+    for r in res["runs"]:
+        assert r["oracle_every_frames"] == 30
+        assert 0.0 < r["oracle_pose_rmse_m"] <= r["pose_rmse_at_oracle_frames_m"], r
+        assert 0.0 < r["oracle_map_rmse_m"] < r["map_rmse_m"], r
+        assert r["oracle_path_rmse_m"] < r["oracle_pose_rmse_m"]  # hindsight beats real time
+        assert abs(r["pose_rmse_at_oracle_frames_m"] - r["pose_rmse_m"]) < 0.5 * r["pose_rmse_m"]
+    o = res["summary"]["oracle"]
+    assert o["pose_goal_met"] == sum(r["oracle_pose_rmse_m"] <= 0.06 for r in res["runs"])
+    assert o["worst_map_rmse_m"] == max(r["oracle_map_rmse_m"] for r in res["runs"])
+    p = run("edge", "slam", "eval", "--oracle", "-1", check=2)
+    assert "--oracle N" in p.stderr
+    p = run("edge", "slam", "eval", "--oracle", "30", "--slam", "smooth=false", check=2)
+    assert "--oracle needs the back end's history" in p.stderr
+
+
 def test_slam_eval_seeds_needs_a_range():
     p = run("edge", "slam", "eval", "--seeds", "5", check=2)
     assert "--seeds '5': use A:B" in p.stderr

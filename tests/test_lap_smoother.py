@@ -40,7 +40,7 @@ def drifted_loop(seed=0, laps=1.25, bias=0.004, radius=20.0, speed=8.0, dt=0.04)
     c, s = np.cos(drift), np.sin(drift)
     est[~closed, 0] = (c * truth[:, 0] - s * truth[:, 1])[~closed]
     est[~closed, 1] = (s * truth[:, 0] + c * truth[:, 1])[~closed]
-    frame_of, z, z_col = [], [], []
+    frame_of, z, z_col, cone_of = [], [], [], []
     first = {}
     for f in range(k):
         cf, sf = math.cos(truth[f, 2]), math.sin(truth[f, 2])
@@ -51,12 +51,14 @@ def drifted_loop(seed=0, laps=1.25, bias=0.004, radius=20.0, speed=8.0, dt=0.04)
             frame_of.append(f)
             z.append(zz)
             z_col.append(colour[j])
+            cone_of.append(j)
             if j not in first:
                 ce, se = math.cos(est[f, 2]), math.sin(est[f, 2])
                 first[j] = est[f, :2] + np.array([ce * zz[0] - se * zz[1], se * zz[0] + ce * zz[1]])
     ids = np.array(sorted(first))
     lm = np.array([first[j] for j in ids])
-    return dict(est=est, odo=odo, odo_cov=odo_cov, frame_of=np.array(frame_of), z=np.array(z),
+    slot = {j: i for i, j in enumerate(ids)}
+    return dict(truth_assoc=np.array([slot[j] for j in cone_of]), est=est, odo=odo, odo_cov=odo_cov, frame_of=np.array(frame_of), z=np.array(z),
                 z_cov=np.tile(np.eye(2) * 0.03**2, (len(z), 1, 1)), z_colour=np.array(z_col, np.int8), lm=lm,
                 lm_cov=np.tile(np.eye(2) * 0.03**2, (len(lm), 1, 1)), lm_colour=colour[ids]), truth, cones[ids]
 
@@ -122,6 +124,28 @@ def test_outlying_observations_are_held_by_the_huber_weights():
     bad["z"][pick] += rng.normal(0.0, 0.25, (40, 2))  # a quarter-metre outlier on 40 of the observations
     _, res = _smooth(bad)
     assert _rmse(res.landmarks, cones) < 1.5 * _rmse(good.landmarks, cones) + 0.01
+
+
+def test_given_associations_replace_the_search():
+    """`solve(..., assoc=)` (the oracle of `slam eval --oracle`): the graph takes the associations it
+    is given, every one of them, and wrong ones bend the map."""
+    inp, truth, cones = drifted_loop(seed=3)
+    args = [inp[k] for k in ("est", "odo", "odo_cov", "frame_of", "z", "z_cov", "z_colour", "lm", "lm_cov", "lm_colour")]
+    args[1], args[2] = inp["odo"][1:], inp["odo_cov"][1:] + np.diag([1e-10, 1e-10, 1e-12])
+    true_a = inp["truth_assoc"]
+    right = solve(*args, assoc=true_a)
+    assert right.associations == len(true_a)
+    assert _rmse(right.landmarks, cones) < 0.2 * _rmse(inp["lm"], cones)
+    wrong_a = true_a.copy()
+    pick = np.random.default_rng(0).choice(len(true_a), len(true_a) // 5, replace=False)
+    wrong_a[pick] = (wrong_a[pick] + 1) % len(cones)  # a fifth of them on the neighbouring landmark
+    wrong = solve(*args, assoc=wrong_a)
+    assert _rmse(wrong.landmarks, cones) > 2 * _rmse(right.landmarks, cones)
+    dropped = true_a.copy()
+    dropped[::2] = -1
+    assert solve(*args, assoc=dropped).associations == int((dropped >= 0).sum())
+    with pytest.raises(ValueError, match="assoc"):
+        solve(*args, assoc=true_a[:-1])
 
 
 def test_solve_with_no_observations_keeps_the_odometry_chain():
@@ -282,6 +306,22 @@ def test_a_smoothing_that_merges_a_twin_drops_it_from_every_particle(ads_dv):
     assert (slam.lm_seen[:, a] == seen_a + seen_b).all() and (slam.lm_last[:, a] == last).all()
     assert slam.active.sum() == 10 * (len(slots) - 1)
     assert not np.shares_memory(slam.lm[0], slam.lm[1]) and not np.shares_memory(slam.active[0], slam.active[1])
+
+
+def test_the_history_is_the_drive_frame_by_frame(circle_runs):
+    from edge.errors import ConeracerError
+    from edge.fastslam import FastSlam, SlamConfig
+
+    slam = circle_runs["on"][0]
+    h = slam.history()
+    assert h["forgotten"] == 0 and len(h["obs"]) == len(h["odo"]) == slam._frames
+    # the odometry rows add up to the distance driven
+    assert np.hypot(h["odo"][:, 0], h["odo"][:, 1]).sum() == pytest.approx(slam.odo_m, rel=1e-3)
+    assert sum(len(o[0]) for o in h["obs"]) > 3 * len(h["obs"])  # 7 a frame on this ring
+    h["odo"][:] = 0.0  # a copy
+    assert slam.history()["odo"].any()
+    with pytest.raises(ConeracerError, match="smooth=True"):
+        FastSlam(SlamConfig(smooth=False)).history()
 
 
 def test_the_history_is_bounded(ads_dv):

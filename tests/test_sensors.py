@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from edge.detections import COLOUR_CODE, DetectionFrame, PayloadError, decode
+from edge.stereo import StereoTriangulator
 from hil.sensors import BLUE, UNKNOWN, YELLOW, StereoRig, WheelSensors
 from hil.vehicle import CarState
 
@@ -118,6 +119,36 @@ def test_same_seed_same_frames(rc):
     a = StereoRig(rc, np.random.default_rng(9)).capture(np.zeros(3), cones, np.zeros(len(cones), np.int8), 1.0)
     b = StereoRig(rc, np.random.default_rng(9)).capture(np.zeros(3), cones, np.zeros(len(cones), np.int8), 1.0)
     assert a.encode() == b.encode()
+
+
+def test_the_rig_can_say_which_cone_each_detection_is_without_changing_the_frames(rc):
+    """`truth_ids` (for `slam eval --oracle`): per frame seq, the true cone of each detection in the
+    frame's own (shuffled) order, -1 for a false positive; the frames themselves stay the same."""
+    cones = _grid(rc)
+    p = replace(rc, sensors=replace(rc.sensors, false_positive_rate=3.0))
+    plain, told = StereoRig(p, np.random.default_rng(5)), StereoRig(p, np.random.default_rng(5))
+    told.truth_ids = {}
+    tri = StereoTriangulator(p)
+    fp, m2, m2_wrong = 0, [], []
+    for k in range(20):
+        a = plain.capture(np.zeros(3), cones, np.zeros(len(cones), np.int8), 0.1 * k)
+        b = told.capture(np.zeros(3), cones, np.zeros(len(cones), np.int8), 0.1 * k)
+        assert a.encode() == b.encode()
+        ids = told.truth_ids[b.seq]
+        assert len(ids) == len(b)
+        obs = tri.observe(b)
+        hit = ids[obs.index]
+        real = hit >= 0
+        # each detection triangulates where the cone it is said to be is, by its own covariance
+        inv = np.linalg.inv(obs.cov[real])
+        for other, out in ((hit[real], m2), ((hit[real] + 1) % len(cones), m2_wrong)):
+            d = obs.xy[real] - cones[other]
+            out.extend(np.einsum("ni,nij,nj->n", d, inv, d))
+        fp += int((ids < 0).sum())
+    assert np.mean(np.array(m2) < 9.21) > 0.97  # chi-square 2 dof, 99 %
+    assert np.mean(np.array(m2_wrong) < 9.21) < 0.1
+    assert fp > 20  # false positives were there, and were told apart
+    assert plain.truth_ids is None
 
 
 # -- the detection message ----------------------------------------------------------------------

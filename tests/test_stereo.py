@@ -48,6 +48,7 @@ def test_bad_detections_are_dropped_and_counted(ads_dv):
                        colour=np.zeros(5, np.int8), confidence=np.ones(5))
     o = tri.observe(f)
     assert len(o) == 1  # only the first: negative disparity, NaN, zero disparity, far too far
+    assert o.index.tolist() == [0]  # the frame's row it came from
     s = tri.stats
     assert s.non_finite == 1 and s.bad_disparity == 2 and s.too_far == 1 and s.triangulated == 1
     assert np.all(np.linalg.eigvalsh(o.cov[0]) > 0)
