@@ -253,8 +253,10 @@ class EdgeCore:
             lap_done = self.laps.update(t, pose[:2])
             if self.laps.laps >= self.cfg.laps and self.finish_travel is None:
                 self.finish_travel = self.laps.travel
-            if self.finish_travel is not None and self.laps.travel - self.finish_travel >= self.cfg.runout_m * self.profile.track.scale:
+            if (self.finish_travel is not None and not self.mission_done
+                    and self.laps.travel - self.finish_travel >= self.cfg.runout_m * self.profile.track.scale):
                 self.mission_done = True
+                self.slam.finish()  # the map the car ends with: the whole drive solved once more
         if driving and self.sup.fault is None and not self.mission_done:
             m = self.best_map()
             # plan on what SLAM has seen lately: the map as it is around the car now, not a stale

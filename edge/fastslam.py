@@ -247,6 +247,7 @@ class FastSlam:
         self._smooth_odo = 0.0  # odometer at the last smoothing submitted
         self._old_hits: deque = deque()  # (odometer, old landmarks matched) of recent frames
         self._pending: dict | None = None  # a submitted smoothing: its job and what to apply it against
+        self._finish_asked = False  # finish() came while a smoothing was in flight: submit once it is applied
 
     # -- storage ---------------------------------------------------------------------------
     def _alloc(self, m: int) -> None:
@@ -711,6 +712,10 @@ class FastSlam:
         if self._pending is not None and self._frames >= self._pending["apply_at"]:
             self._apply_smoothing(self._pending)
             self._pending = None
+        if self._finish_asked and self._pending is None:
+            self._finish_asked = False
+            self._submit_smoothing()
+            return
         if closed and self._smooth_trigger is None:
             self._smooth_trigger = self.odo_m
         if self._pending is not None:
@@ -722,6 +727,28 @@ class FastSlam:
             self._submit_smoothing()
         elif exploring and c.smooth_every_m > 0 and self.odo_m - self._smooth_odo >= c.smooth_every_m:
             self._submit_smoothing()
+
+    def finish(self, wait: bool = False) -> bool:
+        """The drive is over: one more solve of the whole history, so the map the car ends with (and
+        logs) has every observation of the drive behind it, not only those up to the last loop
+        closure. It is applied like any other (a later frame, or refused by the same tests); one in
+        flight is applied first. wait=True (offline tools) applies it now. Returns False where there
+        is nothing to smooth (smooth off, no frames)."""
+        if not self.cfg.smooth or not self._hist_obs:
+            return False
+        if not wait:
+            if self._pending is None:
+                self._submit_smoothing()
+            else:
+                self._finish_asked = True
+            return True
+        if self._pending is not None:
+            self._apply_smoothing(self._pending)
+        self._submit_smoothing()
+        self._apply_smoothing(self._pending)
+        self._pending = None
+        self._finish_asked = False
+        return True
 
     def _submit_smoothing(self) -> None:
         """Smooth the history (its first frame held where it is) in the worker."""

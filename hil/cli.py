@@ -402,7 +402,7 @@ def cmd_slam_eval_seeds(args) -> int:
         print(f"median pose RMSE {summ['median_pose_rmse_m']:.3f} m (worst {summ['worst_pose_rmse_m']:.3f}), "
               f"median map RMSE {summ['median_map_rmse_m']:.3f} m (worst {summ['worst_map_rmse_m']:.3f})")
         print(f"pose RMSE <= {g['pose_rmse_m']} m: {summ['pose_goal_met']} / {n}; map RMSE <= {g['map_rmse_m']} m: "
-              f"{summ['map_goal_met']} / {n}; final error {g['dead_reckoning_ratio']:g}x below dead reckoning: "
+              f"{summ['map_goal_met']} / {n} ({summ.get('map_goal_met_before_finish')} before the end-of-drive solve); final error {g['dead_reckoning_ratio']:g}x below dead reckoning: "
               f"{summ['final_goal_met']} / {n}; diverged: {summ['diverged']} / {n}")
         if "oracle" in summ:
             o = summ["oracle"]

@@ -144,8 +144,19 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
                     if np.argmin(np.linalg.norm(cones - lm, axis=1)) != np.argmin(np.linalg.norm(cones - obs_world[j], axis=1)):
                         assoc_wrong += 1
     wall = time.perf_counter() - wall
-    m = slam.best_map()
     tol = 1.0 * profile.track.scale
+
+    def map_error(m):
+        if not len(m["xy"]):
+            return float("nan")
+        near = np.linalg.norm(m["xy"][:, None, :] - cones[None, :, :], axis=-1).min(axis=1)
+        return round(float(np.sqrt(np.mean(near[near < tol] ** 2))), 4) if (near < tol).any() else float("nan")
+
+    # the drive is over: as the car does at the end of its mission, the whole drive solved once
+    # more (FastSlam.finish); the map before it is the one the car drove its last metres on
+    online_map = map_error(slam.best_map())
+    slam.finish(wait=True)
+    m = slam.best_map()
     d = np.linalg.norm(m["xy"][:, None, :] - cones[None, :, :], axis=-1) if len(m["xy"]) else np.zeros((0, len(cones)))
     nearest = d.argmin(axis=1) if len(d) else np.zeros(0, int)
     near_d = d.min(axis=1) if len(d) else np.zeros(0)
@@ -168,6 +179,7 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
         "dead_reckoning_rmse_m": round(float(np.sqrt(np.mean(np.square(dr_err)))), 4),
         "dead_reckoning_final_m": round(final_dr, 4),
         "map_rmse_m": round(float(np.sqrt(np.mean(near_d[good] ** 2))) if good.any() else float("nan"), 4),
+        "map_rmse_before_finish_m": online_map,
         "landmarks": int(len(m["xy"])),
         "false_landmarks": int((~good).sum()),
         "missed_cones": int((passed & ~mapped).sum()),
@@ -244,7 +256,11 @@ def summarise(runs: list[dict], scale: float = 1.0) -> dict:
         raise ValueError("summarise: no runs")
     pose = np.array([r["pose_rmse_m"] for r in runs], float)
     mapr = np.array([r["map_rmse_m"] for r in runs], float)
+    before = np.array([r.get("map_rmse_before_finish_m", np.nan) for r in runs], float)
     extra = {}
+    if np.isfinite(before).any():  # the map as the car drove its last metres on it, before FastSlam.finish
+        extra["median_map_rmse_before_finish_m"] = round(float(np.nanmedian(before)), 4)
+        extra["map_goal_met_before_finish"] = int((before <= GOAL_MAP_RMSE_M * scale).sum())
     if all("oracle_pose_rmse_m" in r for r in runs):
         op = np.array([r["oracle_pose_rmse_m"] for r in runs], float)
         om = np.array([r["oracle_map_rmse_m"] for r in runs], float)

@@ -127,6 +127,9 @@ def test_slam_eval_over_seeds_summarises_against_the_scaled_goals():
     assert summ["runs"] == 2 and summ["goals"]["pose_rmse_m"] == pytest.approx(0.06)
     assert summ["pose_goal_met"] == sum(r["pose_rmse_m"] <= 0.06 for r in runs)
     assert summ["worst_pose_rmse_m"] == max(r["pose_rmse_m"] for r in runs)
+    # the map after the end-of-drive solve (FastSlam.finish), and the one the car drove its last metres on
+    assert summ["map_goal_met"] == sum(r["map_rmse_m"] <= 0.045 for r in runs)
+    assert summ["map_goal_met_before_finish"] == sum(r["map_rmse_before_finish_m"] <= 0.045 for r in runs)
     assert summ["diverged"] == sum(r["diverged"] for r in runs) and p.returncode == (1 if summ["diverged"] else 0)
 
 

@@ -243,3 +243,24 @@ def test_the_closed_loop_measures_how_far_the_pose_the_car_drives_on_is_from_the
     from hil.edge_loop import _pose_error_summary
 
     assert _pose_error_summary([]) == {"slam_pose_rmse_m": None, "slam_pose_max_m": None, "slam_heading_rmse_rad": None}
+
+
+def test_the_end_of_the_mission_solves_the_whole_drive_once_more(setup, monkeypatch):
+    """When the mission is done (the laps and the run-out behind it), the core asks SLAM for one
+    more solve of the whole drive (FastSlam.finish) while the car brakes to a stop, and the
+    mission still ends in AS_FINISHED."""
+    from edge.fastslam import FastSlam
+
+    calls = []
+    orig = FastSlam.finish
+
+    def spy(self, wait=False):
+        calls.append((self.health.smoothings, wait))
+        return orig(self, wait)
+
+    monkeypatch.setattr(FastSlam, "finish", spy)
+    prof, track = setup
+    run = run_edge_direct(track, prof, PurePursuitPolicy(prof), laps=1, seed=0)
+    assert run.result["final_state"] == "AS_FINISHED" and run.result["edge_fault"] is None
+    assert len(calls) == 1 and calls[0][1] is False and run.core.mission_done
+    assert run.core.slam.health.smoothings == calls[0][0] + 1  # applied before the car stood at AS_FINISHED

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from edge.detections import COLOUR_CODE
+from edge.fastslam import FastSlam, SlamConfig
 from edge.lap_smoother import SmootherConfig, associate, merge_twins, smooth_frames, solve
 
 BLUE, YELLOW, UNKNOWN = COLOUR_CODE["blue"], COLOUR_CODE["yellow"], COLOUR_CODE["unknown"]
@@ -310,7 +311,6 @@ def test_a_smoothing_that_merges_a_twin_drops_it_from_every_particle(ads_dv):
 
 def test_the_history_is_the_drive_frame_by_frame(circle_runs):
     from edge.errors import ConeracerError
-    from edge.fastslam import FastSlam, SlamConfig
 
     slam = circle_runs["on"][0]
     h = slam.history()
@@ -322,6 +322,45 @@ def test_the_history_is_the_drive_frame_by_frame(circle_runs):
     assert slam.history()["odo"].any()
     with pytest.raises(ConeracerError, match="smooth=True"):
         FastSlam(SlamConfig(smooth=False)).history()
+
+
+def _map_error(slam):
+    from test_fastslam import ring
+
+    cones, _ = ring(20.0)
+    d = np.linalg.norm(slam.best_map()["xy"][:, None] - cones[None], axis=-1).min(axis=1)
+    return float(np.sqrt(np.mean(d[d < 0.5] ** 2)))
+
+
+def _stand(slam, frames):
+    """Frames with nothing in view while the car stands (the end of a drive)."""
+    t = slam.t
+    for _ in range(frames):
+        t += 0.04
+        slam.predict(0.0, 0.0, t)
+        slam.update(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0, np.int8), t=t)
+
+
+def test_finish_solves_the_whole_drive_once_more(ads_dv):
+    """FastSlam.finish at the end of a drive: the last half lap, driven after the loop's smoothing,
+    is solved in too (the ring: map 0.054 -> 0.019 m). Applied on a later frame like any
+    smoothing, or at once with wait=True; one already in flight goes first."""
+    now, _, _ = _circle(ads_dv, smooth_threaded=False)
+    later, _, _ = _circle(ads_dv, smooth_threaded=False)
+    before, n = _map_error(now), now.health.smoothings
+    assert now.finish(wait=True) and now.health.smoothings == n + 1
+    assert _map_error(now) < 0.6 * before, (before, _map_error(now))
+    assert later.finish() and later._pending is not None and later.health.smoothings == n
+    _stand(later, 60)
+    assert later.health.smoothings == n + 1 and later._pending is None
+    np.testing.assert_allclose(later.best_map()["xy"], now.best_map()["xy"], atol=1e-9)
+    # a smoothing in flight: it is applied first, then the drive is solved once more
+    busy, _, _ = _circle(ads_dv, smooth_threaded=False)
+    busy._submit_smoothing()
+    assert busy.finish() and busy._finish_asked
+    _stand(busy, 120)
+    assert busy.health.smoothings == n + 2 and busy._pending is None and not busy._finish_asked
+    assert not FastSlam(SlamConfig(smooth=False)).finish()
 
 
 def test_the_history_is_bounded(ads_dv):
