@@ -352,9 +352,9 @@ def register_slam(sub) -> None:
                     help="a SlamConfig setting (edge/fastslam.py), as the car's CoreConfig.slam takes it; repeat for "
                     "more, e.g. --slam odometry_trapezoid=true --slam smooth_yaw_noise_share=0.5")
     ev.add_argument("--oracle", metavar="N", type=int, default=0,
-                    help="also bound what any estimator could do with these measurements: the pose graph given the "
-                    "true cone of every observation, solved over the drive so far at every N-th frame (and once over "
-                    "the whole drive for the map); slower (default 0: off)")
+                    help="also a bound free of association errors: the back end's pose graph given the true cone of "
+                    "every observation, solved over the drive so far at every N-th frame (and once over the whole "
+                    "drive for the map); slower (default 0: off)")
     ev.set_defaults(func=cmd_slam_eval)
 
 

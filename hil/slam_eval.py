@@ -8,8 +8,8 @@ measured from the moment the car moves. Camera frames arrive after their latency
 the odometry up to each frame's capture stamp before the frame is applied, so the filter never
 mixes a late frame with a newer pose. Dead reckoning integrates the same odometry alone.
 
-`oracle_every=N` (`--oracle N`) adds a bound on what any estimator could do with the same
-measurements: the back end's pose graph (`edge.lap_smoother.solve`: every frame's odometry with
+`oracle_every=N` (`--oracle N`) adds a bound for the same measurements, odometry model and noise
+model, free of association errors: the back end's pose graph (`edge.lap_smoother.solve`: every frame's odometry with
 the filter's own covariance, every observation with the stereo covariance) given the true cone of
 each observation, solved over all frames up to t at every N-th frame t once the car moves. The
 error at t is what a smoother that never misassociates and re-solves the whole drive each time
@@ -178,7 +178,7 @@ def run_slam_eval(track: Track, profile: Profile, laps: int = 2, seed: int = 0, 
         "final_pose_error_m": round(final_err, 4),
         "dead_reckoning_rmse_m": round(float(np.sqrt(np.mean(np.square(dr_err)))), 4),
         "dead_reckoning_final_m": round(final_dr, 4),
-        "map_rmse_m": round(float(np.sqrt(np.mean(near_d[good] ** 2))) if good.any() else float("nan"), 4),
+        "map_rmse_m": map_error(m),
         "map_rmse_before_finish_m": online_map,
         "landmarks": int(len(m["xy"])),
         "false_landmarks": int((~good).sum()),
@@ -211,8 +211,10 @@ def oracle_bound(hist: dict, ids: list, truth: np.ndarray, moving: np.ndarray, c
 
     k = len(hist["obs"])
     if hist["forgotten"] or k != len(ids) or any(len(o[0]) != len(i) for o, i in zip(hist["obs"], ids)):
-        raise RuntimeError("oracle: SLAM's history does not hold every frame and observation of the drive "
-                           "(a longer drive than smooth_max_frames, or frames refused): no bound")
+        from edge.errors import ConeracerError
+
+        raise ConeracerError("--oracle: SLAM's history does not hold every frame of the drive (longer than "
+                             "smooth_max_frames, or frames refused): drive fewer laps or raise --slam smooth_max_frames")
     frame_of = np.concatenate([np.full(len(i), f) for f, i in enumerate(ids)]).astype(np.int64)
     cone = np.concatenate(ids).astype(np.int64)
     z = np.concatenate([o[0] for o in hist["obs"]]).reshape(-1, 2)

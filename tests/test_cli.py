@@ -154,6 +154,10 @@ def test_slam_eval_oracle_bounds_the_filter_with_the_true_associations():
     assert "--oracle N" in p.stderr
     p = run("edge", "slam", "eval", "--oracle", "30", "--slam", "smooth=false", check=2)
     assert "--oracle needs the back end's history" in p.stderr
+    # a drive longer than the history the back end keeps has no bound, and says so
+    p = run("edge", "slam", "eval", "--profile", "rc-1-10", "--laps", "1", "--particles", "20", "--oracle", "30",
+            "--slam", "smooth_max_frames=100", check=2)
+    assert "does not hold every frame" in p.stderr and "smooth_max_frames" in p.stderr
 
 
 def test_slam_eval_seeds_needs_a_range():
