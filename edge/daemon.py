@@ -321,6 +321,10 @@ class EdgeDaemon:
 
     def close(self) -> None:
         self.notifier.notify("STOPPING=1")
+        try:
+            self.core.slam.settle()  # the end-of-drive solve, if still in flight: not left to the next run
+        except Exception:  # noqa: BLE001 - a failed solve is refused when applied; nothing to save here
+            pass
         if self.log:
             self.log.close()
         if self.session is not None:

@@ -736,19 +736,24 @@ class FastSlam:
         is nothing to smooth (smooth off, no frames)."""
         if not self.cfg.smooth or not self._hist_obs:
             return False
-        if not wait:
-            if self._pending is None:
-                self._submit_smoothing()
-            else:
-                self._finish_asked = True
-            return True
-        if self._pending is not None:
-            self._apply_smoothing(self._pending)
-        self._submit_smoothing()
-        self._apply_smoothing(self._pending)
-        self._pending = None
-        self._finish_asked = False
+        if self._pending is None:
+            self._submit_smoothing()
+        else:
+            self._finish_asked = True
+        if wait:
+            self.settle()
         return True
+
+    def settle(self) -> None:
+        """Wait for the smoothing in flight (and a finish asked behind it) and apply it now: at the
+        end of a drive, so nothing is left running in the process's one worker for the next drive
+        to wait behind (a lock-step HIL would count that wait as the AI not answering)."""
+        while self._pending is not None:
+            p, self._pending = self._pending, None
+            self._apply_smoothing(p)
+            if self._finish_asked:
+                self._finish_asked = False
+                self._submit_smoothing()
 
     def _submit_smoothing(self) -> None:
         """Smooth the history (its first frame held where it is) in the worker."""

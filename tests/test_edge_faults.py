@@ -255,7 +255,7 @@ def test_the_end_of_the_mission_solves_the_whole_drive_once_more(setup, monkeypa
     orig = FastSlam.finish
 
     def spy(self, wait=False):
-        calls.append((self.health.smoothings, wait))
+        calls.append((self.health.smoothings, wait, self._pending is not None))
         return orig(self, wait)
 
     monkeypatch.setattr(FastSlam, "finish", spy)
@@ -263,4 +263,7 @@ def test_the_end_of_the_mission_solves_the_whole_drive_once_more(setup, monkeypa
     run = run_edge_direct(track, prof, PurePursuitPolicy(prof), laps=1, seed=0)
     assert run.result["final_state"] == "AS_FINISHED" and run.result["edge_fault"] is None
     assert len(calls) == 1 and calls[0][1] is False and run.core.mission_done
-    assert run.core.slam.health.smoothings == calls[0][0] + 1  # applied before the car stood at AS_FINISHED
+    # the solve applied (after the one in flight at the time, if any), and nothing left in the
+    # process's one SLAM worker for the next drive to wait behind
+    assert run.core.slam.health.smoothings == calls[0][0] + 1 + calls[0][2]
+    assert run.core.slam._pending is None and not run.core.slam._finish_asked
