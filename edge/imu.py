@@ -76,7 +76,7 @@ class GyroBias:
 
     @property
     def bias(self) -> float:
-        return self.total / len(self.samples) if len(self.samples) >= self.min_samples else 0.0
+        return self.total / len(self.samples) if self.learnt else 0.0
 
     @property
     def learnt(self) -> bool:

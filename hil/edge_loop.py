@@ -11,7 +11,7 @@ to deliver: the same, a changed one, a list of several, or None to drop it.
 
 SLAM in the closed loop: at every step from the car's first motion on, the pose the core would
 drive on (`EdgeCore.current_pose`, SLAM advanced through the odometry received up to this step, in the
-frame the car starts in) is compared with the truth in that frame, before the core's tick; the result carries `slam_pose_rmse_m` and
+frame the car starts in: the pose the tick drove on) is compared with the truth in that frame; the result carries `slam_pose_rmse_m` and
 `slam_pose_max_m` (position), `slam_heading_rmse_rad` (None where the car never moved).
 """
 
@@ -71,13 +71,13 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
             for mm in _deliver(tamper, t, "vcu2ai", m):
                 core.on_can(t, mm)
         moved = moved or (core.ai.as_state == AS_DRIVING and abs(float(world.state.vx[0])) > 1e-3)
+        o = core.tick(t)
         if moved and core.slam.t is not None:
-            est, _ = core.current_pose()
+            est = core.pose  # what the tick drove on: EdgeCore.current_pose at t
             x, y, th = world.state.pose()[0]
             dx, dy = x - x0, y - y0  # the truth in the start frame
             pose_err.append((float(np.hypot(est[0] - (c0 * dx + s0 * dy), est[1] - (-s0 * dx + c0 * dy))),
                              float((est[2] - (th - th0) + np.pi) % (2 * np.pi) - np.pi)))
-        o = core.tick(t)
         if keep_records:
             records.extend(o.records)
         frames = o.frames

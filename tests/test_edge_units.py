@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from edge.config import load_config
+from edge.config import EdgeConfig, load_config
 from edge.encoder import make_encoder
 from edge.errors import ConeracerError
 from edge.laps import LapCounter
@@ -56,6 +56,22 @@ def test_the_slam_section_takes_any_slam_setting_and_the_car_gets_it(tmp_path):
         assert d.core.slam.cfg.particles == 30 and d.core.cfg.slam == cfg.slam
     finally:
         d.close()
+
+
+def test_closing_the_daemon_leaves_no_slam_solve_in_flight():
+    """The process has one SLAM worker: an end-of-drive solve still running when the daemon closes
+    is waited for (FastSlam.settle), not left for the next drive in the process to wait behind."""
+    from edge.daemon import EdgeDaemon
+
+    d = EdgeDaemon(EdgeConfig(profile="rc-1-10", log_dir=None), can_spec="virtual:settle")
+    slam = d.core.slam
+    for k in range(30):
+        slam.predict(1.0, 0.0, 0.04 * k)
+        slam.update(np.array([[2.0, 0.5], [2.5, -0.5]]) - [0.04 * k, 0.0], np.tile(np.eye(2) * 1e-3, (2, 1, 1)),
+                    np.zeros(2, np.int8), t=0.04 * k)
+    assert slam.finish() and slam._pending is not None
+    d.close()
+    assert slam._pending is None and slam.health.smoothings + slam.health.smoothings_refused >= 1
 
 
 def test_the_speed_envelope_setting_is_model_off_or_an_aggressiveness(tmp_path):
