@@ -33,7 +33,7 @@ from edge.can.codec import Codec
 from edge.detections import COLOUR_CODE, PayloadError
 from edge.detections import decode as decode_detections
 from edge.fastslam import FastSlam, SlamConfig
-from edge.imu import GyroBias
+from edge.imu import GyroBias, ImuLimits
 from edge.imu import decode as decode_imu
 from edge.odometry import check_slip_model, side_slip
 from edge.laps import LapCounter
@@ -42,7 +42,6 @@ from edge.policy import PolicyFault, PolicyView
 from edge.stereo import StereoTriangulator
 from edge.supervisor import Supervisor, SupervisorConfig
 from edge.zenoh_io import decode_estop
-from edge.errors import ConeracerError
 
 STANDSTILL_RPM = 10.0  # the VCU's own standstill threshold (ADS-DV)
 
@@ -83,6 +82,7 @@ class Counters:
     imu: int = 0
     bad_imu: int = 0
     bad_estop: int = 0
+    bad_can: int = 0
     overruns: int = 0
     ticks: int = 0
     policy_runs: int = 0
@@ -102,6 +102,7 @@ class EdgeCore:
         self.slam = FastSlam(SlamConfig.for_profile(profile, particles=cfg.particles, seed=cfg.seed,
                                                     **SlamConfig.parse_overrides(cfg.slam)))
         self.tri = StereoTriangulator(profile)
+        self.imu_limits = ImuLimits.for_profile(profile)
         self.sup = Supervisor(SupervisorConfig.for_profile(profile, **cfg.supervisor))
         self.laps = LapCounter(np.zeros(3), profile.track.scale)
         self.count = Counters()
@@ -126,17 +127,20 @@ class EdgeCore:
     # -- inputs ----------------------------------------------------------------------------
     def on_can(self, t: float, msg: can.Message) -> Out:
         self.count.can_rx += 1
-        f = self.codec.decode(msg)
-        if f is None or not f.name.startswith("VCU2AI"):
-            self.count.can_unknown += 1
-            return Out()
-        self.ai.on_frame(f, t)
-        self.last_vcu_t = t
-        v = f.values
-        if f.name == "VCU2AI_Steer":
-            self.steer_meas = float(v["angle_rad"])
-        elif f.name == "VCU2AI_Speeds":
-            self._odometry(t, v)
+        try:
+            f = self.codec.decode(msg)
+            if f is None or not f.name.startswith("VCU2AI"):
+                self.count.can_unknown += 1
+                return Out()
+            self.ai.on_frame(f, t)
+            self.last_vcu_t = t
+            v = f.values
+            if f.name == "VCU2AI_Steer":
+                self.steer_meas = float(v["angle_rad"])
+            elif f.name == "VCU2AI_Speeds":
+                self._odometry(t, v)
+        except Exception as e:  # noqa: BLE001 - no frame may stop the car's loop: counted, noted, dropped
+            return self._bad_payload(t, "can", e)
         return Out()
 
     def _odometry(self, t: float, v: dict) -> None:
@@ -168,14 +172,16 @@ class EdgeCore:
             self.slam.predict(vv, ww, tt, bb, gyro=gg)
 
     def _bad_payload(self, t: float, source: str, e: Exception) -> Out:
-        """A payload that does not parse: counted, noted in the log, dropped."""
+        """An input that does not parse, or that its handler could not take: counted, noted in the
+        log (`/health/bad_payload`), dropped. Anything but a PayloadError is a handler error, named."""
         setattr(self.count, f"bad_{source}", getattr(self.count, f"bad_{source}") + 1)
-        return Out(records=[("health/bad_payload", {"t": t, "source": source, "error": str(e)[:200]})])
+        err = str(e) if isinstance(e, PayloadError) else f"{type(e).__name__} in the {source} handler: {e}"
+        return Out(records=[("health/bad_payload", {"t": t, "source": source, "error": err[:200]})])
 
     def on_imu(self, t: float, payload: bytes) -> Out:
         try:
-            s = decode_imu(payload)
-        except PayloadError as e:
+            s = decode_imu(payload, self.imu_limits)
+        except Exception as e:  # noqa: BLE001 - counted and dropped, never fatal
             return self._bad_payload(t, "imu", e)
         self.count.imu += 1
         self.imu = (t, s.yaw_rate_radps)
@@ -184,9 +190,15 @@ class EdgeCore:
 
     def on_detections(self, t: float, payload: bytes) -> Out:
         try:
-            frame = decode_detections(payload)
-        except PayloadError as e:
+            return self._detections(t, payload)
+        except Exception as e:  # noqa: BLE001 - counted and dropped, never fatal
             return self._bad_payload(t, "detections", e)
+
+    def _detections(self, t: float, payload: bytes) -> Out:
+        frame = decode_detections(payload)
+        if tuple(frame.image_size) != tuple(self.profile.stereo.image_size):
+            raise PayloadError(f"detections: image_size {list(frame.image_size)} is not the rig's calibrated "
+                               f"{list(self.profile.stereo.image_size)} (profile {self.profile.name})")
         self.count.detections += 1
         self.last_detection_t = t
         # capture time: the message's stamp when it is plausible on our clock, else receive - latency
@@ -204,7 +216,7 @@ class EdgeCore:
     def on_estop(self, t: float, payload: bytes) -> Out:
         try:
             pressed = decode_estop(payload)
-        except ConeracerError as e:
+        except Exception as e:  # noqa: BLE001 - counted and dropped, never fatal
             return self._bad_payload(t, "estop", e)
         if pressed:
             self.sup.trip(t, "remote_estop")
@@ -269,7 +281,7 @@ class EdgeCore:
                 self.count.policy_runs += 1
                 if not (math.isfinite(decision.steer_rad) and math.isfinite(decision.accel_mps2)):
                     raise PolicyFault(f"non-finite action ({decision.steer_rad}, {decision.accel_mps2})")
-            except PolicyFault as e:
+            except Exception as e:  # noqa: BLE001 - PolicyFault, or anything the runtime raised: a safe stop
                 self.sup.trip(t, "policy_fault")
                 out.records.append(("health/policy_fault", {"t": t, "error": str(e)[:200]}))
                 decision = None

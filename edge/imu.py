@@ -6,7 +6,8 @@ UTF-8 JSON on `car/<name>/sensors/imu`, one sample per message (100 Hz in the HI
      "yaw_rate_radps": 0.12, "accel_x_mps2": 0.5, "accel_y_mps2": 1.2}
 
 `stamp_s` is on the car's clock (the same clock as detection stamps). `decode` raises
-`PayloadError` naming the problem; callers count and drop.
+`PayloadError` naming the problem; callers count and drop. With the profile's `ImuLimits`, a
+yaw rate or an acceleration that no car of the profile can have is a bad sample too.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import json
 import math
 from dataclasses import dataclass
 
-from edge.detections import PayloadError
+from edge.payload import PayloadError, exact_int, load, number
 
 SCHEMA = "coneracer/imu"
 VERSION = 1
@@ -34,20 +35,36 @@ class ImuSample:
                            "accel_y_mps2": round(self.accel_y_mps2, 5)}).encode()
 
 
-def decode(payload: bytes) -> ImuSample:
-    try:
-        d = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError, TypeError) as e:
-        raise PayloadError(f"imu: not JSON ({e})") from None
-    if not isinstance(d, dict) or d.get("schema") != SCHEMA or d.get("version") != VERSION:
+MAX_BYTES = 1024
+MAX_STAMP_S = 1e9
+G = 9.81
+
+
+@dataclass(frozen=True)
+class ImuLimits:
+    """What a sample may read on this car: beyond it no car of the profile can be, so the sample is bad."""
+    yaw_rate_radps: float
+    accel_mps2: float
+
+    @classmethod
+    def for_profile(cls, profile) -> "ImuLimits":
+        veh, st = profile.vehicle, profile.steering
+        # three times the kinematic yaw rate at full lock and top speed (a spin), at least one turn a second
+        kin = profile.max_speed_mps * math.tan(st.max_rad) / veh.wheelbase_m
+        return cls(yaw_rate_radps=max(2.0 * math.pi, 3.0 * kin), accel_mps2=4.0 * G)  # 4 g: past any tyre's grip
+
+
+def decode(payload: bytes, limits: ImuLimits | None = None) -> ImuSample:
+    """Parse and check one sample; with `limits`, a rate or an acceleration beyond them is refused."""
+    d = load(payload, "imu", MAX_BYTES)
+    if not isinstance(d, dict) or d.get("schema") != SCHEMA or not exact_int(d.get("version"), VERSION):
         raise PayloadError(f"imu: expected schema {SCHEMA!r} version {VERSION}")
-    vals = []
-    for k in ("stamp_s", "yaw_rate_radps", "accel_x_mps2", "accel_y_mps2"):
-        v = d.get(k, 0.0 if k.startswith("accel") else None)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise PayloadError(f"imu: {k} must be a finite number (got {v!r})")
-        vals.append(float(v))
-    return ImuSample(*vals)
+    yaw_hi = limits.yaw_rate_radps if limits else math.inf
+    acc_hi = limits.accel_mps2 if limits else math.inf
+    return ImuSample(number(d, "stamp_s", "imu", lo=-MAX_STAMP_S, hi=MAX_STAMP_S),
+                     number(d, "yaw_rate_radps", "imu", lo=-yaw_hi, hi=yaw_hi),
+                     number(d, "accel_x_mps2", "imu", lo=-acc_hi, hi=acc_hi, default=0.0),
+                     number(d, "accel_y_mps2", "imu", lo=-acc_hi, hi=acc_hi, default=0.0))
 
 
 class GyroBias:
@@ -67,8 +84,8 @@ class GyroBias:
         self.total = 0.0
 
     def update(self, yaw_rate_radps: float, standstill: bool) -> None:
-        if not standstill or not math.isfinite(yaw_rate_radps):
-            return
+        if not standstill or not math.isfinite(yaw_rate_radps) or abs(yaw_rate_radps) > 100.0:
+            return  # (decode's limits keep implausible rates out; this bound keeps the sum finite regardless)
         self.samples.append(yaw_rate_radps)
         self.total += yaw_rate_radps
         if len(self.samples) > self.window:

@@ -21,6 +21,7 @@ import json
 from dataclasses import dataclass
 
 from edge.errors import ConeracerError
+from edge.payload import PayloadError, exact_int, load
 
 ESTOP_SCHEMA = "coneracer/estop"
 ESTOP_VERSION = 1
@@ -78,14 +79,14 @@ def encode_estop(pressed: bool = True, source: str = "cli") -> bytes:
     return json.dumps({"schema": ESTOP_SCHEMA, "version": ESTOP_VERSION, "pressed": bool(pressed), "source": source}).encode()
 
 
+ESTOP_MAX_BYTES = 1024
+
+
 def decode_estop(payload: bytes) -> bool:
-    """True when the payload presses the e-stop; raises ConeracerError when it is malformed."""
-    try:
-        doc = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ConeracerError(f"estop: not JSON ({e})") from None
-    if not isinstance(doc, dict) or doc.get("schema") != ESTOP_SCHEMA or doc.get("version") != ESTOP_VERSION:
-        raise ConeracerError(f"estop: expected schema {ESTOP_SCHEMA!r} version {ESTOP_VERSION}")
+    """True when the payload presses the e-stop; raises PayloadError (a ConeracerError) when it is malformed."""
+    doc = load(payload, "estop", ESTOP_MAX_BYTES)
+    if not isinstance(doc, dict) or doc.get("schema") != ESTOP_SCHEMA or not exact_int(doc.get("version"), ESTOP_VERSION):
+        raise PayloadError(f"estop: expected schema {ESTOP_SCHEMA!r} version {ESTOP_VERSION}")
     if not isinstance(doc.get("pressed"), bool):
-        raise ConeracerError("estop: 'pressed' must be true or false")
+        raise PayloadError("estop: 'pressed' must be true or false")
     return doc["pressed"]

@@ -1,0 +1,74 @@
+"""Fuzz the edge core's input handlers: malformed CAN frames and zenoh payloads, counted.
+
+An `EdgeCore` (rc-1-10, pure pursuit, 100 particles) takes --can-frames fuzzed CAN frames and
+--payloads fuzzed detection, IMU and e-stop payloads (hil/attack.py: mutations of valid
+messages, extreme values, deep nesting, huge arrays, random bytes), interleaved with valid
+driving periods and ticks. A handler that raises is an escape; an AI2VCU output outside the safety
+limits (steering past its maximum, torque with brake, a non-finite signal or pose) is a violation.
+Beside it, as the in-process baseline, the same number of valid driving periods alone.
+
+    python bench/fuzz.py [--can-frames 1000000] [--payloads 100000] [--seed 0] [--json]
+
+--json prints {can_frames, payloads, escaped, limit_violations, slowest_handler_ms,
+slowest_handler, bad_counted, ticks, baseline_tick_p99_ms, by_handler_max_ms, first_escape,
+first_violation, wall_s}. Exit 1 when anything escaped or a limit broke.
+"""
+
+from __future__ import annotations
+
+import _path  # noqa: F401  (first: import path and one-core pinning)
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from edge.core import CoreConfig, EdgeCore
+from edge.policy import PurePursuitPolicy
+from edge.profile import load_profile
+from hil.attack import hammer
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--can-frames", type=int, default=1_000_000)
+    ap.add_argument("--payloads", type=int, default=100_000)
+    ap.add_argument("--profile", default="rc-1-10")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    prof = load_profile(a.profile)
+    pol = PurePursuitPolicy(prof)
+    # warm the compiled kernels and first-call costs outside the timed handlers
+    hammer(EdgeCore(prof, pol, CoreConfig()), np.random.default_rng(99), 200, 200)
+    # baseline: valid driving periods alone, their tick time
+    base = EdgeCore(prof, pol, CoreConfig())
+    ticks = []
+    c = base.codec
+    for i in range(2000):
+        t = i * 0.01
+        base.on_can(t, c.encode("VCU2AI_Status", {"handshake": i % 2, "as_state": 3, "ami_state": 4}, t))
+        t0 = time.perf_counter()
+        base.tick(t)
+        ticks.append(time.perf_counter() - t0)
+    wall0 = time.perf_counter()
+    rep = hammer(EdgeCore(prof, pol, CoreConfig(seed=a.seed)), np.random.default_rng(a.seed), a.can_frames, a.payloads)
+    res = rep.as_dict()
+    res.update(baseline_tick_p99_ms=round(float(np.percentile(ticks, 99)) * 1e3, 3),
+               wall_s=round(time.perf_counter() - wall0, 1), profile=a.profile, seed=a.seed)
+    if a.json:
+        print(json.dumps(res))
+    else:
+        print(f"fuzz: {rep.can_frames} CAN frames, {rep.payloads} payloads into the core ({a.profile}), {res['wall_s']} s")
+        print(f"escaped {rep.escaped}, limit violations {rep.limit_violations}, counted as bad {rep.bad_counted}")
+        print(f"slowest handler call {rep.slowest_handler_ms} ms ({rep.slowest_handler}; goal <= 20 ms); "
+              f"a valid tick's p99 {res['baseline_tick_p99_ms']} ms")
+        for k in ("first_escape", "first_violation"):
+            if res[k]:
+                print(f"{k}: {res[k]}")
+    return 1 if rep.escaped or rep.limit_violations else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
