@@ -41,10 +41,12 @@ from edge.envelope import parse_setting
 from edge.policy import load_policy, model_info
 from edge.profile import load_profile
 from edge.sdnotify import Notifier
-from edge.zenoh_io import Keys, make_config
+from edge.payload import PayloadError
+from edge.zenoh_io import Keys, decode_clock, make_config
 
 TELEMETRY_CHANNELS = {"state/pose": "pose", "state/map": "map", "state/health": "health", "control/action": "action"}
 OVERRUN_S = 0.05
+CLOCK_FALLBACK_S = 2.0
 
 
 @dataclass
@@ -61,9 +63,13 @@ class EdgeDaemon:
         self.cfg = config
         self.profile = load_profile(config.profile)
         # refuses a mismatch, warms up; the envelope setting is in the log's config, so replay applies it too
-        self.policy = load_policy(config.policy, self.profile, config.model, parse_setting(config.envelope))
+        self.policy = load_policy(config.policy, self.profile, config.model, parse_setting(config.envelope),
+                                  sha256=config.model_sha256, budget_ms=config.budget_ms)
+        # on the wall clock the back end's solve is applied at the first frame after it is ready (the car's
+        # step never waits on it); in lock-step at its fixed frame, the world waiting for it
+        slam = {**config.slam, "smooth_apply": "ready" if config.clock == "wall" else "frames"}
         self.core = EdgeCore(self.profile, self.policy, CoreConfig(laps=config.laps, particles=config.particles,
-                                                                   seed=config.seed, slam=dict(config.slam)))
+                                                                   seed=config.seed, slam=slam))
         c = config.can
         self.bus = bus or open_bus(can_spec, interface=c.interface, channel=c.channel, bitrate=c.bitrate)
         self.keys = Keys(config.zenoh.car)
@@ -75,7 +81,8 @@ class EdgeDaemon:
         self.stop_event = threading.Event()
         self.frames_sent = 0
         self.vcu_periods = 0
-        self.sensor_wait_timeouts = 0
+        self.bad_clock = 0  # malformed lock-step clock messages (counted, dropped)
+        self.clock_fallback = False  # lock-step kept by CAN bursts: the HIL on zenoh sent no clock
         self.log = None
         if config.log_dir:
             meta = {"config": config.as_dict(), "profile": self.profile.name, **model_info(self.policy),
@@ -86,7 +93,6 @@ class EdgeDaemon:
         self.ready = False
         self.warm_up()
         self._open_zenoh()  # before run(): opening a session takes a while, the loop must not wait on it
-        self.expect_imu = self.profile.sensors.imu and self.session is not None
 
     def warm_up(self, ticks: int = 30) -> None:
         """Run a scratch core through a few driving periods with synthetic detections so that every
@@ -128,7 +134,7 @@ class EdgeDaemon:
         # on its own, so samples on two keys (a camera frame, then the IMU sample after it) can reach
         # the inbox swapped; through one callback they arrive in the order they were published.
         channels = {self.keys.cones: "/perception/cones", self.keys.imu: "/sensors/imu",
-                    self.keys.estop: "/control/estop"}
+                    self.keys.estop: "/control/estop", self.keys.clock: "/sim/clock"}
 
         def on_sample(sample) -> None:
             ch = channels.get(str(sample.key_expr))
@@ -190,113 +196,44 @@ class EdgeDaemon:
         return out
 
     def _handle(self, channel: str, payload: bytes) -> None:
+        if channel == "/sim/clock":
+            return  # a lock-step HIL's clock, taken by _run_lockstep only
         t = self._now()
+        if self.cfg.clock == "vcu" and channel == "/perception/cones":
+            self.core.wait_due()  # lock-step: the world waits for a back-end solve this frame applies
         self._input(channel, {"t": t, "payload": payload.decode("utf-8", "replace")}, t)
         what = "detections" if channel == "/perception/cones" else channel.rsplit("/", 1)[-1]
         self._emit(self._timed(what, getattr(self.core, PAYLOAD_INPUTS[channel]), t, payload), t)
 
-    def _ordered(self) -> bool:
-        """Lock-step with a car that has an IMU: zenoh inputs are taken only at the start of each
-        VCU period, up to that period's IMU sample (see `_await_sensors`)."""
-        return self.cfg.clock == "vcu" and self.expect_imu
-
-    def _await_sensors(self, t: float, wait_s: float = 0.15) -> None:
-        """Lock-step: the HIL publishes a period's camera frames and then its IMU sample before it
-        sends that period's VCU frames, but zenoh delivers them on its own threads, possibly after
-        the CAN frames. At the start of each period, take the inbox in order up to and including
-        this period's IMU sample (waiting for it, bounded), and nothing after it: then every input
-        is handed to the core in the order the simulation made it and stamped with the period it
-        belongs to, the same on every run, so a lock-step drive repeats exactly. If the sample
-        does not come in time (a fault), whatever is queued is taken and the wait is counted in
-        `sensor_wait_timeouts`; a HIL that never sends one is stopped being waited for. The bound,
-        0.15 s of wall time, is below the lock-step HIL's wait for the car's answer (0.2 s,
-        hil/lockstep.py); at 0.05 s a sample delivered late on a loaded 2-core machine (two
-        trainings beside the tests) was counted as missing now and then."""
-        if not self.expect_imu or t <= 0.0:
-            return  # no IMU on this car, or the first period (the world has not stepped yet)
-        waited = 0.0  # only time spent waiting for the inbox counts: not the core's own work on
-        # what it took (a detection frame may wait for SLAM's back end to finish a solve)
-        while self.core.imu_stamp < t - 1e-9:
-            left = wait_s - waited
-            if left <= 0:
-                self.sensor_wait_timeouts += 1
-                if self.core.count.imu == 0 and self.sensor_wait_timeouts >= 20:
-                    self.expect_imu = False  # this HIL publishes no IMU: take inputs as they come
-                self._drain_zenoh()
-                return
-            t0 = time.monotonic()
-            try:
-                item = self.inbox.get(timeout=left)
-            except queue.Empty:
-                waited += time.monotonic() - t0
-                continue
-            waited += time.monotonic() - t0
-            self._handle(*item)
+    def _can(self, t: float, msg: can.Message) -> None:
+        self._input("/can/rx", can_doc(t, msg), t)
+        self._emit(self.core.on_can(t, msg), t)
 
     def _tick(self, t: float) -> None:
         self._input("/loop/tick", {"t": t}, t)
         self._emit(self._timed("tick", self.core.tick, t), t)
+
+    def _report_slam(self, t: float) -> None:
+        """Wall clock: a back-end solve that has finished is an input like any other (logged, so replay
+        applies it at the same frame); the core applies it at its next detection frame, never waiting."""
+        job = self.core.slam.poll_ready()
+        if job is not None:
+            self._input("/slam/ready", {"t": t, "job": job}, t)
+            self._emit(self.core.on_slam_ready(t, job), t)
 
     def run(self, duration_s: float | None = None, until=None) -> DaemonResult:
         """Loop until stopped (`stop()`, `until()` true, or `duration_s` of wall time)."""
         self.ready = True
         self.notifier.notify("READY=1")
         self.notifier.notify(f"STATUS=policy {self.policy.name}, profile {self.profile.name}")
-        wd = Notifier.watchdog_interval()
         wall0 = time.monotonic()
-        next_wd = wall0
-        next_tick = time.monotonic()
-        status_id = self.core.codec.frame_id("VCU2AI_Status")
-        last_id = self.core.codec.frame_id("VCU2AI_Wheel_counts")
-        ticked = 0
-        late = 0.0
+
+        def stopped() -> bool:
+            return (self.stop_event.is_set() or (duration_s is not None and time.monotonic() - wall0 > duration_s)
+                    or (until is not None and until()))
+
         try:
-            while not self.stop_event.is_set():
-                if duration_s is not None and time.monotonic() - wall0 > duration_s:
-                    break
-                if until is not None and until():
-                    break
-                if self.cfg.clock == "vcu":
-                    # lock-step: a period is the VCU's burst of frames, status first, wheel counts
-                    # last; the core ticks once it has them all (or when the next burst begins)
-                    msg = self.bus.recv(timeout=0.05)
-                    if not self._ordered():
-                        self._drain_zenoh()
-                    if msg is not None:
-                        if msg.arbitration_id == status_id:
-                            if ticked < self.vcu_periods:
-                                self._tick(self._now())
-                                ticked = self.vcu_periods
-                            self.vcu_periods += 1
-                            self._await_sensors(self._now())
-                        t = self._now()
-                        self._input("/can/rx", can_doc(t, msg), t)
-                        self._emit(self.core.on_can(t, msg), t)
-                        if msg.arbitration_id == last_id and ticked < self.vcu_periods:
-                            if not self._ordered():
-                                self._drain_zenoh()
-                            self._tick(t)
-                            ticked = self.vcu_periods
-                else:
-                    msg = self.bus.recv(timeout=max(0.0, min(next_tick - time.monotonic(), 0.002)))
-                    self._drain_zenoh()
-                    if msg is not None:
-                        t = self._now()
-                        self._input("/can/rx", can_doc(t, msg), t)
-                        self._emit(self.core.on_can(t, msg), t)
-                    now = time.monotonic()
-                    if now >= next_tick:
-                        late = now - next_tick
-                        if late > OVERRUN_S:
-                            self._input("/loop/overrun", {"t": now, "seconds": round(late, 4)}, now)
-                            self._emit(self.core.on_overrun(now, late), now)
-                            next_tick = now
-                        self._tick(now)
-                        next_tick += PERIOD_S
-                if wd is not None and time.monotonic() >= next_wd:
-                    next_wd = time.monotonic() + wd
-                    if self.core.sup.fault is None and late <= OVERRUN_S:
-                        self.notifier.notify("WATCHDOG=1")
+            (self._run_lockstep if self.cfg.clock == "vcu" else self._run_wall)(stopped)
         except Exception:
             self._safe_frames()
             raise
@@ -304,6 +241,105 @@ class EdgeDaemon:
             self.close()
         return DaemonResult(self.core.count.ticks, self.frames_sent, str(self.log.dir) if self.log else None,
                             self.core.health(self._now()))
+
+    def _watchdog(self, healthy: bool) -> None:
+        if self._wd is not None and time.monotonic() >= self._next_wd:
+            self._next_wd = time.monotonic() + self._wd
+            if healthy and self.core.sup.fault is None:
+                self.notifier.notify("WATCHDOG=1")
+
+    def _run_wall(self, stopped) -> None:
+        """The car: a tick every 10 ms of time.monotonic(); inputs stamped as they arrive."""
+        self._wd, self._next_wd = Notifier.watchdog_interval(), time.monotonic()
+        next_tick = time.monotonic()
+        late = 0.0
+        while not stopped():
+            msg = self.bus.recv(timeout=max(0.0, min(next_tick - time.monotonic(), 0.002)))
+            self._drain_zenoh()
+            if msg is not None:
+                self._can(self._now(), msg)
+            now = time.monotonic()
+            self._report_slam(now)
+            if now >= next_tick:
+                late = now - next_tick
+                if late > OVERRUN_S:
+                    self._input("/loop/overrun", {"t": now, "seconds": round(late, 4)}, now)
+                    self._emit(self.core.on_overrun(now, late), now)
+                    next_tick = now
+                self._tick(now)
+                next_tick += PERIOD_S
+            self._watchdog(late <= OVERRUN_S)
+
+    def _run_lockstep(self, stopped) -> None:
+        """Lock-step with a HIL: time is the VCU's period count, never the wall clock. With zenoh the
+        HIL's clock message (`car/<name>/sim/clock`, after each period's sensor data and VCU frames)
+        closes a period: the zenoh inputs before it, then the CAN frames on the bus, then the tick,
+        all stamped with that period, the same on every run at any machine load. Without zenoh a
+        period is the VCU's burst of frames: a VCU2AI_Status opens it (a byte-identical copy of the
+        period's status does not: a duplicated frame), VCU2AI_Wheel_counts (or the next status)
+        closes it. A HIL on zenoh that sends no clock messages (an older one) is kept in time by the
+        bursts once CAN frames have come for `CLOCK_FALLBACK_S` with no clock message."""
+        self._wd, self._next_wd = Notifier.watchdog_interval(), time.monotonic()
+        status_id = self.core.codec.frame_id("VCU2AI_Status")
+        last_id = self.core.codec.frame_id("VCU2AI_Wheel_counts")
+        sim_clock = self.session is not None
+        clock_seen, first_can = False, None
+        waiting: list = []  # zenoh inputs of the period its clock message has not closed yet
+        ticked = 0
+        status_data = None  # this period's VCU2AI_Status bytes, until it ticks
+        while not stopped():
+            self._watchdog(True)
+            if sim_clock:
+                try:
+                    ch, payload = self.inbox.get(timeout=0.05)
+                except queue.Empty:
+                    if not clock_seen:
+                        if first_can is None and (m := self.bus.recv(timeout=0.0)) is not None:
+                            first_can = (time.monotonic(), m)
+                        if first_can is not None and time.monotonic() - first_can[0] > CLOCK_FALLBACK_S:
+                            sim_clock = False  # this HIL keeps no sim clock: bursts from here on
+                            self.clock_fallback = True
+                    continue
+                if ch != "/sim/clock":
+                    waiting.append((ch, payload))
+                    continue
+                try:
+                    k = decode_clock(payload)
+                except PayloadError:
+                    self.bad_clock += 1
+                    continue
+                clock_seen = True
+                self.vcu_periods = k + 1
+                t = self._now()
+                for item in waiting:
+                    self._handle(*item)
+                waiting.clear()
+                if first_can is not None:
+                    self._can(t, first_can[1])
+                    first_can = None
+                while (msg := self.bus.recv(timeout=0.0)) is not None:
+                    self._can(t, msg)
+                self._tick(t)
+                continue
+            msg = first_can[1] if first_can is not None else self.bus.recv(timeout=0.05)
+            first_can = None
+            for item in waiting:
+                self._handle(*item)
+            waiting.clear()
+            self._drain_zenoh()
+            if msg is None:
+                continue
+            if msg.arbitration_id == status_id and not (ticked < self.vcu_periods and bytes(msg.data) == status_data):
+                if ticked < self.vcu_periods:
+                    self._tick(self._now())
+                    ticked = self.vcu_periods
+                self.vcu_periods += 1
+                status_data = bytes(msg.data)
+            self._can(self._now(), msg)
+            if msg.arbitration_id == last_id and ticked < self.vcu_periods:
+                self._drain_zenoh()
+                self._tick(self._now())
+                ticked = self.vcu_periods
 
     def _safe_frames(self, periods: int = 20) -> None:
         """After a crash in the loop: brake, zero torque, steering held, for a few periods."""

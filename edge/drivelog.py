@@ -16,6 +16,7 @@ Channels (message encoding `json`, schema encoding `jsonschema`; `t` is the core
 | `/sensors/imu` | input | `t`, `payload` (coneracer/imu) |
 | `/control/estop` | input | `t`, `payload` (coneracer/estop) |
 | `/loop/overrun` | input | `t`, `seconds` |
+| `/slam/ready` | input | `t`, `job`: the adapter saw SLAM's back-end solve `job` finish (wall clock; it is applied at the next detection frame) |
 | `/loop/tick` | input | `t` |
 | `/can/tx` | output | `t`, `id`, `data`, `dlc` |
 | `/control/action` | output | `t`, `steer_rad`, `accel_mps2`, `action`, `torque_front_nm`, `torque_rear_nm`, `brake_pct`, `estop`, `safe_stop`, `mission_done` |
@@ -40,7 +41,8 @@ from mcap.writer import CompressionType, Writer
 
 from edge import foxglove
 
-INPUT_CHANNELS = ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop", "/loop/overrun", "/loop/tick")
+INPUT_CHANNELS = ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop", "/loop/overrun", "/slam/ready",
+                  "/loop/tick")
 # the payload inputs (logged as received) and the core method each goes to
 PAYLOAD_INPUTS = {"/perception/cones": "on_detections", "/sensors/imu": "on_imu", "/control/estop": "on_estop"}
 LOG_VERSION = 1

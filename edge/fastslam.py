@@ -105,6 +105,11 @@ class SlamConfig:
     # is a gyro's with its bias learnt (the filter's is widened for the bias and for particle diversity)
     smooth_yaw_noise_share: float = 1.0
     smooth_threaded: bool = True  # False: solved inline when submitted (the same result, applied at the same frame)
+    # when a solve is applied: "frames" (smooth_apply_frames after it was submitted, whatever its speed:
+    # for harnesses whose world waits; they call wait_due() first so the wait is theirs, see
+    # docs/edge-daemon.md) or "ready" (on the car: at the first frame after the adapter reported it
+    # finished with mark_ready(); the report is a logged input, so replay applies it at the same frame)
+    smooth_apply: str = "frames"
     seed: int = 0
     use_numba: bool = True  # the compiled association (edge/fastslam_kernel.py); False: the numpy reference
 
@@ -149,6 +154,8 @@ class SlamConfig:
                 val = int(val)
             elif want is float and number:
                 val = float(val)
+            elif want is str and isinstance(val, str):
+                pass
             elif not (want is bool and isinstance(val, bool)):
                 kind = {bool: "true or false", int: "a whole number"}.get(want, "a number")
                 raise ConeracerError(f"SLAM setting {key}={val!r}: want {kind}")
@@ -247,6 +254,11 @@ class FastSlam:
         self._smooth_odo = 0.0  # odometer at the last smoothing submitted
         self._old_hits: deque = deque()  # (odometer, old landmarks matched) of recent frames
         self._pending: dict | None = None  # a submitted smoothing: its job and what to apply it against
+        self._jobs = 0  # smoothings submitted so far (the id of the last one)
+        if config.smooth_apply not in ("frames", "ready"):
+            from edge.errors import ConeracerError
+
+            raise ConeracerError(f"SLAM setting smooth_apply={config.smooth_apply!r}: use frames or ready")
         self._finish_asked = False  # finish() came while a smoothing was in flight: submit once it is applied
 
     # -- storage ---------------------------------------------------------------------------
@@ -709,7 +721,7 @@ class FastSlam:
         self._hist_obs.append((xy, cov, colour))
         self._odo, self._odo_cov = [0.0, 0.0, 0.0], np.zeros((3, 3))
         self._frames += 1
-        if self._pending is not None and self._frames >= self._pending["apply_at"]:
+        if self._pending is not None and self._due(self._pending):
             self._apply_smoothing(self._pending)
             self._pending = None
         if self._finish_asked and self._pending is None:
@@ -755,6 +767,49 @@ class FastSlam:
                 self._finish_asked = False
                 self._submit_smoothing()
 
+    def _due(self, p: dict) -> bool:
+        """The pending solve is to be applied at this frame."""
+        if self.cfg.smooth_apply == "ready":
+            return p["ready"] and self._frames > p["submitted_at"]
+        return self._frames >= p["apply_at"]
+
+    def pending_job(self) -> int | None:
+        """The id of the solve in flight, or None."""
+        return None if self._pending is None else self._pending["id"]
+
+    def poll_ready(self) -> int | None:
+        """The adapter's question, never blocking: the id of a solve in flight that has finished and is
+        not yet reported (then report it with mark_ready), else None."""
+        p = self._pending
+        if p is None or p["ready"] or not p["job"].done():
+            return None
+        return p["id"]
+
+    def mark_ready(self, job: int) -> bool:
+        """The adapter saw solve `job` finish: in "ready" mode it is applied at the next frame. False
+        when no such solve is in flight (a stale report, counted by the caller)."""
+        p = self._pending
+        if p is None or p["id"] != job:
+            return False
+        p["ready"] = True
+        return True
+
+    def wait_due(self) -> None:
+        """For a harness whose world waits (lock-step, replay, the deterministic loop): before handing
+        the next frame, wait until a solve that frame will apply has finished, so that the wait is the
+        harness's and the frame's own step does not block."""
+        p = self._pending
+        if p is None:
+            return
+        if self.cfg.smooth_apply == "ready" and not p["ready"]:
+            return
+        if self.cfg.smooth_apply == "frames" and self._frames + 1 < p["apply_at"]:
+            return
+        try:
+            p["job"].result()
+        except Exception:  # noqa: BLE001 - a failed solve is refused when applied
+            pass
+
     def _submit_smoothing(self) -> None:
         """Smooth the history (its first frame held where it is) in the worker."""
         from edge.lap_smoother import SmootherConfig
@@ -781,8 +836,9 @@ class FastSlam:
             except Exception as e:  # noqa: BLE001 - as a worker's failure: refused when applied
                 job.set_exception(e)
         delay = c.smooth_apply_frames + int(c.smooth_apply_per_frame * n)
-        self._pending = {"job": job, "apply_at": self._frames + delay, "frames": n,
-                         "est": args[0][-1], "slots": slots, "lm": lm}
+        self._jobs += 1
+        self._pending = {"job": job, "apply_at": self._frames + delay, "frames": n, "id": self._jobs,
+                         "submitted_at": self._frames, "ready": False, "est": args[0][-1], "slots": slots, "lm": lm}
 
     def _apply_smoothing(self, p: dict) -> None:
         """Move the map and the particles onto the smoothed solution. The car has driven on since

@@ -189,9 +189,12 @@ def replay(path: str | Path, tolerance: float = 1e-9, overrides: dict | None = N
             if ch == "/can/rx":
                 out = core.on_can(t, doc_message(d))
             elif ch in PAYLOAD_INPUTS:
+                core.wait_due()  # a back-end solve this frame applies: replay waits for it, the core does not
                 out = getattr(core, PAYLOAD_INPUTS[ch])(t, d["payload"].encode())
             elif ch == "/loop/overrun":
                 out = core.on_overrun(t, d["seconds"])
+            elif ch == "/slam/ready":
+                out = core.on_slam_ready(t, d["job"])
             else:
                 out = core.tick(t)
             produced = [("/can/tx", can_doc(t, m)) for m in out.frames] + [("/" + c, doc) for c, doc in out.records]
@@ -204,3 +207,22 @@ def replay(path: str | Path, tolerance: float = 1e-9, overrides: dict | None = N
     report.x_realtime = round(report.log_duration_s / max(report.wall_s, 1e-9), 1)
     report.differences = dict(sorted(diff_counts.items(), key=lambda kv: -kv[1])[:20])
     return report
+
+
+# adapter measurements and per-run identity: not part of what a drive did
+NOT_DIGESTED = ("/meta/drive", "/loop/latency")
+
+
+def digest(path: str | Path) -> str:
+    """SHA-256 over every record of a drive log in order (channel and JSON), except the adapter's own
+    timing (`/loop/latency`) and the per-run header (`/meta/drive`: its log folder and start time):
+    two logs of the same drive have the same digest, at any machine load."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for rec in read_log(path).records:
+        if rec.channel in NOT_DIGESTED:
+            continue
+        h.update(rec.channel.encode())
+        h.update(json.dumps(rec.doc, sort_keys=True, separators=(",", ":")).encode())
+    return h.hexdigest()

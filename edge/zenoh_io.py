@@ -9,10 +9,12 @@ Key expressions live under `car/<name>/`:
 | `car/<name>/state/pose` | JSON `{t, x, y, yaw, speed_mps, cov_xy}` (map frame, 10 Hz) | the edge daemon |
 | `car/<name>/state/map` | JSON `{t, x[], y[], colour[], seen[]}` (1 Hz) | the edge daemon |
 | `car/<name>/health` | JSON `{t, ok, fault, as_state, laps, slam, counters}` (10 Hz) | the edge daemon |
+| `car/<name>/sim/clock` | `coneracer/clock` v1: `{"schema": "coneracer/clock", "version": 1, "period": 17, "t": 0.17}` | a lock-step HIL, after each period's sensor data and VCU frames (edge daemon `--clock vcu` keeps time by it) |
 | `car/<name>/control/estop` | `coneracer/estop` v1: `{"schema": "coneracer/estop", "version": 1, "pressed": true}` | a remote e-stop (`coneracer hil estop`) |
 
-Every session has multicast scouting disabled and talks over TCP on 127.0.0.1 unless told
-otherwise: one side listens (`tcp/127.0.0.1:PORT`), the others connect to it.
+Every session has multicast and gossip scouting disabled and talks over TCP on loopback only:
+one side listens (`tcp/127.0.0.1:PORT`), the others connect to it. Endpoints are parsed, never
+prefix-matched: the host must be an IP literal in 127.0.0.0/8 or [::1].
 """
 
 from __future__ import annotations
@@ -44,6 +46,10 @@ class Keys:
         return f"car/{self.car}/sensors/imu"
 
     @property
+    def clock(self) -> str:
+        return f"car/{self.car}/sim/clock"
+
+    @property
     def pose(self) -> str:
         return f"car/{self.car}/state/pose"
 
@@ -60,16 +66,41 @@ class Keys:
         return f"car/{self.car}/health"
 
 
+def check_endpoint(ep: str) -> tuple[str, str, int]:
+    """(protocol, host, port) of a loopback endpoint `tcp/HOST:PORT`, parsed, not prefix-matched: HOST
+    an IP literal in 127.0.0.0/8 or [::1]; anything else is a ConeracerError naming it."""
+    import ipaddress
+
+    if not isinstance(ep, str):
+        raise ConeracerError(f"zenoh endpoint {ep!r}: want a string such as tcp/127.0.0.1:7447")
+    proto, slash, rest = ep.partition("/")
+    host, colon, port = rest.rpartition(":")
+    if proto != "tcp" or not slash or not colon or "#" in rest or "?" in rest:
+        raise ConeracerError(f"zenoh endpoint {ep!r}: use tcp/127.0.0.1:PORT (this project talks on loopback)")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    try:
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        raise ConeracerError(f"zenoh endpoint {ep!r}: {host!r} is not an IP address; use tcp/127.0.0.1:PORT "
+                             "(a name could resolve anywhere)") from None
+    if not addr.is_loopback:
+        raise ConeracerError(f"zenoh endpoint {ep!r}: {addr} is not a loopback address (127.0.0.0/8 or ::1)")
+    if not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConeracerError(f"zenoh endpoint {ep!r}: port {port!r} is not 1..65535")
+    return proto, str(addr), int(port)
+
+
 def make_config(listen: list[str] | None = None, connect: list[str] | None = None):
-    """A zenoh 1.x config: peer mode, multicast scouting off, explicit endpoints only."""
+    """A zenoh 1.x config: peer mode, multicast and gossip scouting off, explicit loopback endpoints only."""
     import zenoh
 
     for ep in (listen or []) + (connect or []):
-        if not ep.startswith(("tcp/127.", "tcp/localhost:", "tcp/[::1]:")):
-            raise ConeracerError(f"zenoh endpoint {ep!r}: use tcp/127.0.0.1:PORT (this project talks on loopback)")
+        check_endpoint(ep)
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")  # peers learn of no one beyond the endpoints given
     c.insert_json5("listen/endpoints", json.dumps(listen or []))
     c.insert_json5("connect/endpoints", json.dumps(connect or []))
     return c
@@ -80,6 +111,23 @@ def encode_estop(pressed: bool = True, source: str = "cli") -> bytes:
 
 
 ESTOP_MAX_BYTES = 1024
+CLOCK_SCHEMA = "coneracer/clock"
+CLOCK_VERSION = 1
+
+
+def encode_clock(period: int, t: float) -> bytes:
+    return json.dumps({"schema": CLOCK_SCHEMA, "version": CLOCK_VERSION, "period": int(period), "t": round(t, 6)}).encode()
+
+
+def decode_clock(payload: bytes) -> int:
+    """The period a lock-step HIL's clock message closes; PayloadError when it is malformed."""
+    doc = load(payload, "clock", ESTOP_MAX_BYTES)
+    if not isinstance(doc, dict) or doc.get("schema") != CLOCK_SCHEMA or not exact_int(doc.get("version"), CLOCK_VERSION):
+        raise PayloadError(f"clock: expected schema {CLOCK_SCHEMA!r} version {CLOCK_VERSION}")
+    k = doc.get("period")
+    if not isinstance(k, int) or isinstance(k, bool) or not 0 <= k < 2**40:
+        raise PayloadError(f"clock: period must be a non-negative integer, got {k!r}")
+    return k
 
 
 def decode_estop(payload: bytes) -> bool:

@@ -15,10 +15,10 @@ from edge.can.codec import Codec
 
 
 def run_ai_peer(bus, duration_s: float | None = None, brake_pct: float = 0.0, announce=None,
-                max_answers: int | None = None) -> dict:
+                max_answers: int | None = None, stop=None) -> dict:
     """Answer the VCU until `duration_s` (wall) passes or it has answered `max_answers` periods (a
     silence that falls at the same simulated time however fast a lock-step world runs);
-    `announce(state_name)` on each AS_STATE change."""
+    `announce(state_name)` on each AS_STATE change; `stop` (a threading.Event) ends it early."""
     from edge.can.ai_half import AS_NAMES
 
     last_state = None
@@ -27,7 +27,8 @@ def run_ai_peer(bus, duration_s: float | None = None, brake_pct: float = 0.0, an
     start = time.monotonic()
     answered = 0
     status_id = ai.codec.frame_id("VCU2AI_Status")
-    while (duration_s is None or time.monotonic() - start < duration_s) and (max_answers is None or answered < max_answers):
+    while ((duration_s is None or time.monotonic() - start < duration_s) and (max_answers is None or answered < max_answers)
+           and not (stop is not None and stop.is_set())):
         m = bus.recv(timeout=0.1)
         if m is None:
             continue

@@ -25,6 +25,7 @@ from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MI
 from edge.core import CoreConfig, EdgeCore
 from edge.imu import ImuSample
 from hil.lockstep import GO_DELAY_S
+from hil.race import outcome
 from hil.vcu import Vcu
 from hil.world import World
 
@@ -89,8 +90,8 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
                 vcu.on_frame(f, t)
         if vcu.ready_since is not None and t >= vcu.ready_since + GO_DELAY_S:
             op.go = True
-        if res_at_s is not None and t >= res_at_s:
-            op.res_pressed = True
+        if (res_at_s is not None and t >= res_at_s) or world.race.race.dnf[0]:
+            op.res_pressed = True  # (race control stops a DNF with the remote emergency stop)
         if out.state == AS_FINISHED or (out.state == AS_EMERGENCY and world.state.vx[0] <= 0.0):
             break
         if t > limit or (stop_when is not None and stop_when(world, core, vcu)):
@@ -103,6 +104,7 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
                 core.on_imu(tn, p)
         for _, frame in step.detections:
             for p in _deliver(tamper, tn, "detections", frame.encode()):
+                core.wait_due()  # the world waits for a back-end solve this frame applies, not the core
                 o = core.on_detections(tn, p)
                 if keep_records:
                     records.extend(o.records)
@@ -112,6 +114,7 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
     res.update(final_state=AS_NAMES[vcu.state], state_log=[list(e) for e in vcu.log], faults=sorted(vcu.faults),
                sim_time_s=round(world.t, 3), edge_fault=core.sup.fault, edge_faults=list(core.sup.faults),
                edge_laps=core.laps.laps, counters=core.count.as_dict(), **_pose_error_summary(pose_err))
+    res = outcome(res, laps, float(world.state.vx[0]))
     return EdgeRun(res, core, world, vcu, np.array(trace).reshape(-1, 4), records)
 
 

@@ -26,18 +26,20 @@ import numpy as np
 from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS, AiHalf, Request
 from edge.can.codec import AI2VCU, Codec
 from hil.bus import open_bus  # noqa: F401  (re-exported: hil.lockstep.open_bus)
-from edge.errors import ConeracerError
+from edge.errors import ConeracerError, HarnessError
 from edge.imu import ImuSample
 from edge.longitudinal import PROTOCOL_TRQ_MAX_NM
 from edge.profile import Profile
-from edge.zenoh_io import Keys, decode_estop, make_config
+from edge.zenoh_io import Keys, decode_estop, encode_clock, make_config
 from hil.faults import CanFaults, FaultPlan
+from hil.race import outcome
 from hil.sim import TruthDriver
 from hil.track import Track
 from hil.vcu import Vcu
 from hil.world import World
 
 GO_DELAY_S = 5.2  # after entering READY (the VCU needs >= 5 s)
+LIVENESS_S = 30.0  # lock-step: an external AI silent this long (wall time) ends the run as a harness error
 REALTIME_SLIP_S = 0.02  # a real-time HIL this far behind the wall clock slips instead of catching up
 ZENOH_MATCH_TIMEOUT_S = 5.0  # an external AI's zenoh subscriber must show up within this (else go on)
 
@@ -56,8 +58,7 @@ class TruthAi:
     def step(self, t: float) -> Request:
         w = self.world
         st = w.state
-        done = bool(w.race.race.finished[0] or w.race.race.dnf[0])
-        if done:
+        if w.race.race.finished[0]:  # a DNF is not a finish: race control's RES stops the car
             return Request(brake_pct=60.0, mission_done=True, lap_counter=int(w.race.race.laps[0]))
         vx = float(st.vx[0])
         steer, accel = self.driver((st.x[0], st.y[0], st.yaw[0]), vx)
@@ -69,29 +70,38 @@ class TruthAi:
                        lap_counter=int(w.race.race.laps[0]), speed_actual_mps=float(st.vx[0]))
 
 
-def _drain(bus: can.BusABC, vcu: Vcu, t: float, until: float | None = None) -> int:
-    """Feed the VCU what is on the bus. With `until`, keep waiting (wall clock) for the AI's full
-    answer to this period: every AI2VCU message once, the status carrying the current handshake."""
+def _drain(bus: can.BusABC, vcu: Vcu, t: float) -> int:
+    """Feed the VCU what is on the bus now, no waiting (the built-in AI has answered already)."""
     n = 0
     decode, on_frame = vcu.codec.decode, vcu.on_frame
-    if until is None:  # what has arrived, no waiting
-        while (m := bus.recv(timeout=0.0)) is not None:
-            n += 1
-            if (f := decode(m)) is not None:
-                on_frame(f, t)
-        return n
-    seen: set[str] = set()
-    while True:
-        m = bus.recv(timeout=max(until - time.monotonic(), 0.0))
-        if m is None:
-            return n
+    while (m := bus.recv(timeout=0.0)) is not None:
         n += 1
-        f = decode(m)
-        if f is not None:
+        if (f := decode(m)) is not None:
             on_frame(f, t)
+    return n
+
+
+def _await_answer(bus: can.BusABC, codec: Codec, t: float, liveness_s: float, alive=None) -> list[can.Message]:
+    """Lock-step with an external AI: wait for its whole answer to this period (every AI2VCU message
+    once), as long as it takes. Wall time never makes a period pass unanswered; past `liveness_s`
+    without an answer, or once `alive()` says the AI is gone, the run ends as a HarnessError."""
+    got: list[can.Message] = []
+    seen: set[str] = set()
+    deadline = time.monotonic() + liveness_s
+    while len(seen) < len(AI2VCU):
+        m = bus.recv(timeout=min(max(deadline - time.monotonic(), 0.0), 0.5))
+        if m is None:
+            if alive is not None and not alive():
+                raise HarnessError(f"the AI process ended without answering period t={t:.2f} s")
+            if time.monotonic() >= deadline:
+                raise HarnessError(f"the AI did not answer period t={t:.2f} s within {liveness_s:g} s of wall time "
+                                   f"(the lock-step liveness limit, --liveness; got {sorted(seen) or 'nothing'})")
+            continue
+        got.append(m)
+        f = codec.decode(m)
+        if f is not None:
             seen.add(f.name)
-        if len(seen) == len(AI2VCU):
-            return n
+    return got
 
 
 class ZenohLink:
@@ -120,13 +130,15 @@ class ZenohLink:
 
         self.imu_pub = self.session.declare_publisher(self.keys.imu)
         self.imu_published = 0
+        self.clock_pub = self.session.declare_publisher(self.keys.clock)
 
     def wait_matched(self, timeout_s: float) -> bool:
         """Wait (bounded) until a subscriber takes both the detections and the IMU: samples put
         before the route to the AI is up are lost, and in lock-step which ones would depend on
         the wall clock."""
         deadline = time.monotonic() + timeout_s
-        while not (self.pub.matching_status.matching and self.imu_pub.matching_status.matching):
+        while not (self.pub.matching_status.matching and self.imu_pub.matching_status.matching
+                   and self.clock_pub.matching_status.matching):
             if time.monotonic() >= deadline:
                 return False
             time.sleep(0.002)
@@ -140,6 +152,10 @@ class ZenohLink:
         if "yaw_rate_radps" in wheels:
             self.imu_pub.put(ImuSample(t, float(wheels["yaw_rate_radps"][0])).encode())
             self.imu_published += 1
+
+    def publish_clock(self, period: int, t: float) -> None:
+        """Lock-step: this period's sensor data and VCU frames are all out; an AI on the sim clock answers now."""
+        self.clock_pub.put(encode_clock(period, t))
 
     def stats(self) -> dict:
         return {"detections_published": self.published, "imu_published": self.imu_published, "estop_received": self.estop.is_set(),
@@ -160,12 +176,15 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                  mission: str = "trackdrive", seed: int = 0, max_time_s: float | None = None,
                  res_at_s: float | None = None, ai_stop_at_s: float | None = None, stereo: bool = False,
                  faults: FaultPlan | None = None, zenoh_listen: str | None = None, car: str = "sim",
-                 driver: str = "truth", clock: str = "lockstep", answer_timeout_s: float = 0.2,
-                 on_ready=None) -> HilResult:
+                 driver: str = "truth", clock: str = "lockstep", liveness_s: float = LIVENESS_S,
+                 on_ready=None, ai_alive=None) -> HilResult:
     """Run a mission. `driver`: `truth` (the built-in AI, in this process) or `external` (an AI
     process on the bus, e.g. the edge daemon or `coneracer hil ai`). `clock`: `lockstep` (the world
-    waits for the AI's answer each period; with an external AI up to `answer_timeout_s` of wall
-    time, after which the period passes unanswered) or `realtime` (10 ms periods on the wall clock)."""
+    waits for the AI's answer each period as long as it takes: an AI silent for `liveness_s` of wall
+    time, or one `ai_alive()` reports gone, ends the run as a HarnessError, never as a protocol
+    event) or `realtime` (10 ms periods on the wall clock: an AI that does not answer in time is
+    missing, as on the car). CAN faults in the AI2VCU direction act on the external AI's frames
+    between the bus and the VCU."""
     if mission not in MISSIONS:
         raise ConeracerError(f"unknown mission {mission!r}: use one of {', '.join(MISSIONS)}")
     if driver not in ("truth", "external") or clock not in ("lockstep", "realtime"):
@@ -194,6 +213,9 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
     wall0 = time.monotonic()
     last_wheels = None
     slips = 0
+    period = 0
+    dnf_at = None  # when race control declared the DNF (it then presses the RES)
+    status_id = vcu.codec.frame_id("VCU2AI_Status")
     try:
         while True:
             t = world.t
@@ -208,7 +230,8 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                     slips += 1
             wheels = last_wheels if last_wheels is not None else world.read_wheels()
             out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
-            for m in can_faults.pass_frames(t, "vcu2ai", out.frames):
+            passed = can_faults.pass_frames(t, "vcu2ai", out.frames)
+            for m in passed:
                 vcu_bus.send(m)
                 sent += 1
             if ai is not None:
@@ -233,14 +256,32 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                     sent += 1
                 received += _drain(vcu_bus, vcu, t)
             else:
-                # an external AI: in lock-step wait (bounded) for its answer to this period
-                deadline = time.monotonic() + (answer_timeout_s if clock == "lockstep" else 0.0)
-                received += _drain(vcu_bus, vcu, t, until=deadline if clock == "lockstep" else None)
+                if link is not None:
+                    link.publish_clock(period, t)  # the period's inputs are all out: an AI on the sim clock answers
+                # lock-step: wait for the answer, unless a fault kept this period's status (which a
+                # frame-clocked AI answers) from it; an AI on the sim clock answers every period
+                if clock == "lockstep" and (link is not None or status_id in {m.arbitration_id for m in passed}):
+                    answer = _await_answer(vcu_bus, vcu.codec, t, liveness_s, ai_alive)
+                else:
+                    answer = []
+                    while (m := vcu_bus.recv(timeout=0.0)) is not None:
+                        answer.append(m)
+                received += len(answer)
+                stuck = can_faults.stuck_handshake(t)
+                for m in can_faults.pass_frames(t, "ai2vcu", answer):
+                    f = vcu.codec.decode(m)
+                    if f is not None:
+                        if stuck is not None and f.name == "AI2VCU_Status":
+                            f.values["handshake"] = stuck  # the AI's echo frozen (the frame's own copy of its values)
+                        vcu.on_frame(f, t)
+            period += 1
             # the operator: GO once READY has lasted long enough; the remote e-stop if asked
             if vcu.ready_since is not None and t >= vcu.ready_since + GO_DELAY_S:
                 op.go = True
             if (res_at_s is not None and t >= res_at_s) or (link is not None and link.estop.is_set()):
                 op.res_pressed = True
+            if world.race.race.dnf[0]:
+                op.res_pressed = True  # race control stops a DNF with the remote emergency stop
             if out.state in (AS_FINISHED,) or (out.state == AS_EMERGENCY and world.state.vx[0] <= 0.0):
                 break
             if t > limit:
@@ -252,6 +293,8 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                     link.publish(frame)
                 link.publish_imu(world.t, step.wheels)  # last: an AI in lock-step waits for it
             trace.append((world.t, world.state.x[0], world.state.y[0], world.state.vx[0]))
+            if dnf_at is None and world.race.race.dnf[0]:
+                dnf_at = round(world.t, 3)
     finally:
         vcu_bus.shutdown()
         if ai_bus is not None:
@@ -262,6 +305,7 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
     res = world.race.result(0)
     res.update(
         track=track.name, profile=profile.name, mission=mission, can=can_spec, laps_target=laps,
+        dnf_at_s=dnf_at,
         final_state=AS_NAMES[vcu.state], state_log=[list(e) for e in vcu.log], faults=sorted(vcu.faults),
         sim_time_s=round(world.t, 3), x_realtime=round(world.t / max(wall, 1e-9), 1),
         frames_sent=sent, frames_received=received,
@@ -271,4 +315,5 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
         injected=plan.describe(), injected_counts=can_faults.counts,
         zenoh={**link.stats(), "subscriber_matched": matched} if link is not None else None,
     )
+    res = outcome(res, laps, float(world.state.vx[0]))
     return HilResult(result=res, path=np.array(trace).reshape(-1, 4), world=world)

@@ -386,3 +386,22 @@ def _warm_up() -> None:
                   np.zeros((1, 2)), 1.0, 10.0, 1.0, math.inf, 1, CONE_PENALTY_S, f(1), f(1), b(1), f(1), i(1), b(1),
                   i(1), f(1), f(1), i(1), i(1), f(1), f(1), b(1), b(1), b(1, 1), b(1, 1), b(1), f(1), f(1), b(1),
                   i(1), b(1, 1), i(1))
+
+
+def outcome(res: dict, laps_target: int, final_speed_mps: float, protocol: bool = True) -> dict:
+    """The mission's verdict from a drive's result: `completed` only when the car did all its laps,
+    never left the track (an excursion counts), and (over the protocol) reached AS_FINISHED; else a
+    DNF with the first reason that applies. Adds `dnf`, `dnf_reason`, `completed`, `final_speed_mps`."""
+    laps = int(res.get("laps_completed", 0))
+    state = res.get("final_state")
+    reason = res.get("dnf_reason")
+    if reason is None:
+        if protocol and state != "AS_FINISHED":
+            cause = next((s for _, s in reversed(res.get("state_log", [])) if str(s).startswith(str(state))), state)
+            reason = f"stopped in {cause}"
+        elif laps < laps_target:
+            reason = f"{laps} of {laps_target} laps"
+        elif res.get("off_track", 0):
+            reason = f"off the track {res['off_track']} time(s)"
+    return {**res, "dnf": reason is not None, "dnf_reason": reason, "completed": reason is None,
+            "final_speed_mps": round(float(final_speed_mps), 3)}

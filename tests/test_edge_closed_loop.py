@@ -67,11 +67,11 @@ def test_fsg_scaled_rc_1_10_full_mission_on_the_slam_map_deterministic(rc_fsg_di
 def test_fsg_scaled_rc_1_10_mission_through_the_bus_and_zenoh(tmp_path, rc_fsg_direct):
     """The same mission through the real adapters: python-can virtual bus, zenoh on loopback, the
     daemon in its own thread, the drive log on disk. In lock-step the daemon takes each period's
-    zenoh inputs in publication order, up to that period's IMU sample, so the drive is the
+    zenoh inputs in publication order, up to the HIL's clock message that closes it, so the drive is the
     deterministic loop's, lap for lap, whatever the scheduling."""
     res = mission(DEFAULT_TRACK, "rc-1-10", tmp_path)
     assert_mission_done(res)
-    assert res["zenoh"]["subscriber_matched"] and res["sensor_wait_timeouts"] == 0
+    assert res["zenoh"]["subscriber_matched"]
     assert res["lap_times_s"] == rc_fsg_direct["lap_times_s"], (res["lap_times_s"], rc_fsg_direct["lap_times_s"])
     assert (res["off_track"], res["cones_hit"]) == (rc_fsg_direct["off_track"], rc_fsg_direct["cones_hit"])
     assert res["zenoh"]["detections_published"] > 1000 and res["zenoh"]["imu_published"] > 4000
@@ -242,10 +242,53 @@ def test_telemetry_over_zenoh_pose_action_health_map():
         station.close()
     assert res.result["reached_driving"], res.result["state_log"]
     sim_s = res.result["sim_time_s"]
-    for k, hz in ((keys.pose, 10), (keys.action, 10), (keys.health, 10), (keys.map, 1)):
-        assert 0.7 * hz * sim_s <= len(got[k]) <= 1.2 * hz * sim_s + 2, (k, len(got[k]), sim_s)
+    drive_s = sim_s - next(t for t, s in res.result["state_log"] if s == "AS_DRIVING")  # actions come while driving
+    for k, hz, span in ((keys.pose, 10, sim_s), (keys.action, 10, drive_s), (keys.health, 10, sim_s), (keys.map, 1, sim_s)):
+        assert 0.7 * hz * span <= len(got[k]) <= 1.2 * hz * span + 2, (k, len(got[k]), span)
     assert {"t", "x", "y", "yaw", "speed_mps", "cov_xy"} <= set(got[keys.pose][-1])
     act = got[keys.action][-1]
     assert {"t", "steer_rad", "accel_mps2", "torque_front_nm", "brake_pct", "safe_stop"} <= set(act)
     assert max(a["torque_front_nm"] + a["torque_rear_nm"] for a in got[keys.action]) > 0.0  # it drove
     assert got[keys.health][-1]["as_state"] and len(got[keys.map][-1]["x"]) > 10
+
+
+def _busy(stop_at: float) -> None:
+    while time.monotonic() < stop_at:
+        pass
+
+
+@pytest.mark.slow
+def test_a_lock_step_demo_drive_is_the_same_on_an_idle_and_a_saturated_machine(tmp_path):
+    """Wall time never becomes a protocol event in lock-step: the same demo drive (the shipped model,
+    through the bus and zenoh, SLAM's back end in its worker) on an idle machine and with every core
+    kept busy by other processes gives the same result and the same drive log (digest over every
+    record but the adapter's own timing). The wall-clock figure x_realtime is the only field left out."""
+    import multiprocessing as mp
+
+    from edge.replay import digest
+    from hil.demo import default_policy
+
+    prof = load_profile("rc-1-10")
+    track = load_track(DEFAULT_TRACK).scaled(prof.track.scale)
+    policy, model = default_policy("rc-1-10")
+
+    def drive(tag):
+        res = run_demo(track, prof, "rc-1-10", laps=1, policy=policy, model=model, log_dir=str(tmp_path / tag))
+        res.pop("_plot")
+        log = res.pop("log")
+        res.pop("x_realtime")
+        return res, digest(log)
+
+    quiet, quiet_digest = drive("idle")
+    stop_at = time.monotonic() + 600
+    hogs = [mp.get_context("fork").Process(target=_busy, args=(stop_at,), daemon=True) for _ in range(2 * (os.cpu_count() or 2))]
+    for h in hogs:
+        h.start()
+    try:
+        loaded, loaded_digest = drive("loaded")
+    finally:
+        for h in hogs:
+            h.terminate()
+    assert quiet["completed"] and quiet["edge"]["slam"]["smoothings"] >= 1  # the back end ran during the drive
+    assert json.dumps(quiet, sort_keys=True, default=str) == json.dumps(loaded, sort_keys=True, default=str)
+    assert quiet_digest == loaded_digest

@@ -27,7 +27,7 @@ def test_config_errors_name_the_key_and_the_file(tmp_path):
     with pytest.raises(ConeracerError, match="not valid TOML"):
         load_config(p)
     p.write_text("[loop]\nclock = 'sundial'\n")
-    with pytest.raises(ConeracerError, match="clock must be wall or vcu"):
+    with pytest.raises(ConeracerError, match=r"\[loop\] clock: want wall or vcu, got 'sundial'"):
         load_config(p)
     p.write_text("[mission]\nlaps = 3\n[log]\ndir = ''\n")
     cfg = load_config(p)
@@ -53,7 +53,8 @@ def test_the_slam_section_takes_any_slam_setting_and_the_car_gets_it(tmp_path):
     d = EdgeDaemon(replace(cfg, profile="rc-1-10", log_dir=None), can_spec="virtual:slam-settings")
     try:
         assert d.core.slam.cfg.odometry_trapezoid and d.core.slam.cfg.smooth_yaw_noise_share == 0.5
-        assert d.core.slam.cfg.particles == 30 and d.core.cfg.slam == cfg.slam
+        # on the wall clock the car applies the back end's solves when they are ready (never waiting)
+        assert d.core.slam.cfg.particles == 30 and d.core.cfg.slam == {**cfg.slam, "smooth_apply": "ready"}
     finally:
         d.close()
 
@@ -193,34 +194,39 @@ def test_boundary_4_carries_the_planners_hint_after_version_3s_features():
         v4.encode(*args)
 
 
-def test_the_lock_step_sensor_wait_counts_waiting_not_the_cores_own_work():
-    """In lock-step the daemon takes zenoh inputs up to this period's IMU sample, waiting at most
-    wait_s for them. Time the core spends on what it took (a camera frame that waits for SLAM's
-    back end) is not the HIL being late: no timeout. A HIL that sends nothing still times out."""
-    import queue
+def test_lock_step_without_zenoh_counts_vcu_periods_not_status_frames():
+    """A duplicated VCU2AI_Status (a bus fault) is not a second period: one period, one tick, one
+    answer; the next status (new bytes) opens the next period."""
+    import threading
     import time
-    from types import SimpleNamespace
 
+    from edge.config import EdgeConfig
     from edge.daemon import EdgeDaemon
+    from hil.bus import open_bus
 
-    def stub(items):
-        core = SimpleNamespace(imu_stamp=0.0, count=SimpleNamespace(imu=1))
-        s = SimpleNamespace(expect_imu=True, core=core, sensor_wait_timeouts=0, inbox=queue.Queue(), drained=0)
-        for it in items:
-            s.inbox.put(it)
-
-        def handle(kind, stamp):
-            time.sleep(0.03)  # the core's work on one input
-            if kind == "imu":
-                core.imu_stamp = stamp
-
-        s._handle = handle
-        s._drain_zenoh = lambda: setattr(s, "drained", s.drained + 1)
-        return s
-
-    busy = stub([("cones", 0.1), ("cones", 0.1), ("cones", 0.1), ("imu", 0.1)])  # 0.12 s of work
-    EdgeDaemon._await_sensors(busy, 0.1, wait_s=0.05)
-    assert busy.sensor_wait_timeouts == 0 and busy.core.imu_stamp == 0.1 and busy.drained == 0
-    silent = stub([])
-    EdgeDaemon._await_sensors(silent, 0.1, wait_s=0.05)
-    assert silent.sensor_wait_timeouts == 1 and silent.drained == 1
+    d = EdgeDaemon(EdgeConfig(profile="rc-1-10", log_dir=None, clock="vcu"), can_spec="virtual:dup-status")
+    vcu = open_bus("virtual:dup-status")
+    th = threading.Thread(target=d.run, daemon=True)
+    th.start()
+    c = d.core.codec
+    answers = []
+    try:
+        for k in range(3):
+            t = k * 0.01
+            status = c.encode("VCU2AI_Status", {"handshake": k % 2, "as_state": 1, "ami_state": 4}, t)
+            for m in (status, status, c.encode("VCU2AI_Speeds", {}, t), c.encode("VCU2AI_Wheel_counts", {}, t)):
+                vcu.send(m)
+            got = []
+            deadline = time.monotonic() + 10
+            while len(got) < 5 and time.monotonic() < deadline:
+                m = vcu.recv(timeout=0.1)
+                if m is not None:
+                    got.append(m)
+            answers.append(len(got))
+        time.sleep(0.2)
+        assert vcu.recv(timeout=0.2) is None  # nothing more than one answer per period
+    finally:
+        d.stop()
+        th.join(5)
+        vcu.shutdown()
+    assert answers == [5, 5, 5] and d.core.count.ticks == 3 and d.vcu_periods == 3

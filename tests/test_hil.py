@@ -67,31 +67,56 @@ def test_socketcan_without_the_kernel_is_a_clear_error():
         open_bus("socketcan:vcan0")
 
 
-def test_external_ai_in_lockstep_drives_then_brakes_when_it_stops(ads_dv):
-    """The AI as a separate peer on the bus (a thread here; a process on vcan0): the VCU reaches
-    AS_DRIVING with it and brakes when it goes silent. The peer falls silent after 800 answered
-    periods (8 s simulated: 5 s of AS_READY, then AS_DRIVING), not after a wall-clock time, which
-    a fast enough lock-step world could outrun to its time limit."""
+def _with_peer(channel, fn, **peer):
     import threading
 
     from hil.ai_peer import run_ai_peer
 
-    bus = open_bus("virtual:external1")
+    bus = open_bus(f"virtual:{channel}")
     result = {}
-    peer = threading.Thread(target=lambda: result.update(run_ai_peer(bus, duration_s=60.0, max_answers=800)))
-    peer.start()
+    stop = threading.Event()
+    th = threading.Thread(target=lambda: result.update(run_ai_peer(bus, stop=stop, **peer)), daemon=True)
+    th.start()
     try:
-        res = run_lockstep(hard_track(2), ads_dv, laps=1, can_spec="virtual:external1", driver="external",
-                           max_time_s=60.0, answer_timeout_s=0.5).result
+        out = fn()
     finally:
-        peer.join()
+        stop.set()
+        th.join(10)
         bus.shutdown()
+    return out, result
+
+
+def test_external_ai_in_lockstep_loses_comms_only_through_a_fault(ads_dv):
+    """The AI as a separate peer on the bus (a thread here; a process on vcan0): the VCU reaches
+    AS_DRIVING with it; when a fault drops its frames from 8 s of simulated time the VCU declares
+    AI_COMMS_LOST at the same simulated time on every run, however slowly the peer answers."""
+    from hil.faults import FaultPlan, parse_spec
+
+    plan = FaultPlan([parse_spec("drop:direction=ai2vcu:start=8:duration=60")])
+    res, peer = _with_peer("external1", lambda: run_lockstep(
+        hard_track(2), ads_dv, laps=1, can_spec="virtual:external1", driver="external", max_time_s=60.0,
+        faults=plan).result, duration_s=60.0)
     states = [s for _, s in res["state_log"]]
     assert states[:3] == ["AS_OFF", "AS_READY", "AS_DRIVING"]
     assert states[-1].startswith("AS_EMERGENCY_BRAKE") and any(f.startswith("AI_COMMS_LOST") for f in res["faults"])
-    assert result["answered"] == 800 and result["codec"]["decoded"] > 0
+    assert peer["answered"] > 800 and peer["codec"]["decoded"] > 0 and res["injected_counts"]["drop"] > 0
     lost = [t for t, st in res["state_log"] if st.startswith("AS_EMERGENCY_BRAKE")][0]
-    assert 8.0 < lost < 8.5  # 10 missing periods after the last answer, at the same simulated time every run
+    assert 8.0 < lost < 8.5  # 10 missing periods after the last frame let through
+
+
+def test_a_silent_external_ai_in_lockstep_is_a_harness_error_not_a_protocol_event(ads_dv):
+    """Wall time never becomes a protocol event in lock-step: an AI that stops answering ends the run as
+    a HarnessError naming the period and the liveness limit."""
+    from edge.errors import HarnessError
+
+    def run():
+        with pytest.raises(HarnessError, match="did not answer period t=8.00 s within 1 s"):
+            run_lockstep(hard_track(2), ads_dv, laps=1, can_spec="virtual:external2", driver="external",
+                         max_time_s=60.0, liveness_s=1.0)
+        return True
+
+    ok, peer = _with_peer("external2", run, duration_s=30.0, max_answers=800)
+    assert ok and peer["answered"] == 800
 
 
 @pytest.mark.slow

@@ -61,8 +61,10 @@ def two_processes() -> dict:
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     ai = subprocess.Popen([str(BIN), "hil", "ai", "--can", f"socketcan:{CHANNEL}"], stdout=subprocess.PIPE,
                           text=True, env=env)
+    # real time: a killed AI misses its periods on the wall clock, as on the car (in lock-step the
+    # world would wait for it and end the run as a harness error)
     hil = subprocess.Popen([str(BIN), "hil", "run", "--driver", "external", "--can", f"socketcan:{CHANNEL}",
-                            "--profile", "rc-1-10", "--laps", "1", "--max-time", "60", "--json"],
+                            "--clock", "realtime", "--profile", "rc-1-10", "--laps", "1", "--max-time", "60", "--json"],
                            stdout=subprocess.PIPE, text=True, env=env)
     seen = []
     t0 = time.monotonic()
