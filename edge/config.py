@@ -13,6 +13,8 @@
     [policy]
     kind = "pure-pursuit"                    # or "onnx"
     model = ""                               # the ONNX file for kind = "onnx"
+    sha256 = ""                              # pin: the only model file (its SHA-256) the car may run
+    budget_ms = 5.0                          # the model's inference p99 at warm-up must fit this
     envelope = "model"                       # the model's speed envelope, "off", or an aggressiveness (0, 1]
     [mission]
     laps = 2
@@ -26,13 +28,19 @@
     [loop]
     clock = "wall"                           # wall (the car) | vcu (lock-step with a HIL: one tick per VCU status)
 
-Every key is optional; unknown sections or keys are an error naming them.
+Every key is optional. `SCHEMA` below is the one place each key is typed and ranged: a file is
+checked against it when it loads, and flags (`coneracer edge run --particles ...`) are checked
+against the same entries (`check`), so a wrong type, a value out of range, an unknown section or
+key is one `ConeracerError` naming the key (or flag) and what it takes.
 """
 
 from __future__ import annotations
 
+import math
+import os
+import re
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from edge.envelope import parse_setting
@@ -60,6 +68,8 @@ class EdgeConfig:
     profile: str = "ads-dv"
     policy: str = "pure-pursuit"
     model: str | None = None
+    model_sha256: str | None = None  # pin: the only model file the car may run
+    budget_ms: float = 5.0  # the model's inference p99 at warm-up must fit this (edge/policy.py)
     envelope: str = "model"  # edge/envelope.py parse_setting: model | off | an aggressiveness such as "0.3"
     laps: int = 2
     particles: int = 100
@@ -71,13 +81,134 @@ class EdgeConfig:
 
     def as_dict(self) -> dict:
         return {"can": dict(self.can.__dict__), "zenoh": {k: list(v) if isinstance(v, tuple) else v for k, v in self.zenoh.__dict__.items()},
-                **{k: getattr(self, k) for k in ("profile", "policy", "model", "envelope", "laps", "particles", "seed", "log_dir", "segment_s", "clock")},
+                **{k: getattr(self, k) for k in ("profile", "policy", "model", "model_sha256", "budget_ms", "envelope", "laps",
+                                                 "particles", "seed", "log_dir", "segment_s", "clock")},
                 "slam": dict(self.slam)}
 
 
-_FLAT = {("vehicle", "profile"): "profile", ("policy", "kind"): "policy", ("policy", "model"): "model", ("policy", "envelope"): "envelope",
-         ("mission", "laps"): "laps", ("slam", "particles"): "particles", ("slam", "seed"): "seed",
-         ("log", "dir"): "log_dir", ("log", "segment_s"): "segment_s", ("loop", "clock"): "clock"}
+@dataclass(frozen=True)
+class Key:
+    """One configuration key: where it lives in the file, the field it sets, its flag, what it takes."""
+    section: str
+    name: str
+    attr: str  # EdgeConfig field, or "can.X" / "zenoh.X"
+    kind: type  # str, int, float, list (of str), or object (checked by its own parser in check())
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple = ()
+    empty_is_none: bool = False  # "" means "not set"
+    flag: str | None = None
+
+    def where(self) -> str:
+        return f"[{self.section}] {self.name}"
+
+
+CAR_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+SHA256 = re.compile(r"^[0-9a-fA-F]{64}$")
+SCHEMA = (
+    Key("can", "interface", "can.interface", str, empty_is_none=True),
+    Key("can", "channel", "can.channel", str, empty_is_none=True),
+    Key("can", "bitrate", "can.bitrate", int, 10_000, 1_000_000),
+    Key("zenoh", "car", "zenoh.car", str, flag="--car"),
+    Key("zenoh", "connect", "zenoh.connect", list, flag="--zenoh-connect"),
+    Key("zenoh", "listen", "zenoh.listen", list, flag="--zenoh-listen"),
+    Key("vehicle", "profile", "profile", str, flag="--profile"),
+    Key("policy", "kind", "policy", str, choices=("pure-pursuit", "onnx"), flag="--policy"),
+    Key("policy", "model", "model", str, empty_is_none=True, flag="--model"),
+    Key("policy", "sha256", "model_sha256", str, empty_is_none=True),
+    Key("policy", "budget_ms", "budget_ms", float, 0.05, 100.0),
+    Key("policy", "envelope", "envelope", object, flag="--envelope"),  # edge/envelope.py parse_setting checks it
+    Key("mission", "laps", "laps", int, 1, 100, flag="--laps"),
+    Key("slam", "particles", "particles", int, 1, 5000, flag="--particles"),
+    Key("slam", "seed", "seed", int, 0, 2**32 - 1, flag="--seed"),
+    Key("log", "dir", "log_dir", str, empty_is_none=True, flag="--log-dir"),
+    Key("log", "segment_s", "segment_s", float, 1.0, 3600.0),
+    Key("loop", "clock", "clock", str, choices=("wall", "vcu"), flag="--clock"),
+)
+BY_PLACE = {(k.section, k.name): k for k in SCHEMA}
+BY_ATTR = {k.attr: k for k in SCHEMA}
+
+
+def _typed(key: Key, v, where: str):
+    """`v` as the key's type, or a ConeracerError naming `where` and what the key takes."""
+    def bad(want: str):
+        return ConeracerError(f"{where}: want {want}, got {v!r}")
+
+    if key.kind is object:
+        return v
+    if key.kind is str:
+        if not isinstance(v, str):
+            raise bad("a string")
+        if key.empty_is_none and v == "":
+            return None
+        if key.choices and v not in key.choices:
+            raise bad(" or ".join(key.choices))
+        return v
+    if key.kind is list:
+        if not isinstance(v, (list, tuple)) or not all(isinstance(x, str) for x in v):
+            raise bad('a list of strings, e.g. ["tcp/127.0.0.1:7447"]')
+        return tuple(v)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise bad("a whole number" if key.kind is int else "a number")
+    if key.kind is int:
+        if isinstance(v, float) and not v.is_integer():
+            raise bad("a whole number")
+        v = int(v)
+    else:
+        v = float(v)
+        if not math.isfinite(v):
+            raise bad("a finite number")
+    if (key.lo is not None and v < key.lo) or (key.hi is not None and v > key.hi):
+        lo, hi = (int(key.lo), int(key.hi)) if key.kind is int else (key.lo, key.hi)
+        raise ConeracerError(f"{where}: {v!r} is outside {lo}..{hi}")
+    return v
+
+
+def check(cfg: EdgeConfig, where=None) -> EdgeConfig:
+    """Every field of `cfg` typed and ranged by SCHEMA (and the checks that need more than a range:
+    the car's name, endpoints, the envelope, the pin, the log folder). `where(key)` names a field for
+    the message (a file's `[section] key`, a flag); returns the config with its values normalised."""
+    where = where or (lambda k: k.where())
+    over, can, zen = {}, {}, {}
+    for key in SCHEMA:
+        obj = cfg.can if key.attr.startswith("can.") else cfg.zenoh if key.attr.startswith("zenoh.") else cfg
+        name = key.attr.split(".")[-1]
+        v = getattr(obj, name)
+        if v is None and (key.empty_is_none or key.attr in ("can.bitrate",)):
+            continue
+        v = _typed(key, v, where(key))
+        (can if obj is cfg.can else zen if obj is cfg.zenoh else over)[name] = v
+    if not CAR_NAME.match(zen["car"]):
+        raise ConeracerError(f"{where(BY_ATTR['zenoh.car'])}: {zen['car']!r} is not a car name "
+                             "(letters, digits, - and _, up to 64: it becomes the key prefix car/<name>/)")
+    from edge.zenoh_io import check_endpoint
+
+    for attr in ("zenoh.connect", "zenoh.listen"):
+        for ep in zen[attr.split(".")[1]]:
+            try:
+                check_endpoint(ep)
+            except ConeracerError as e:
+                raise ConeracerError(f"{where(BY_ATTR[attr])}: {e}") from None
+    try:
+        parse_setting(cfg.envelope)
+    except ConeracerError as e:
+        raise ConeracerError(f"{where(BY_ATTR['envelope'])}: {e}") from None
+    if cfg.model_sha256 is not None and not SHA256.match(cfg.model_sha256):
+        raise ConeracerError(f"{where(BY_ATTR['model_sha256'])}: want the model's SHA-256 as 64 hex digits "
+                             "(sha256sum MODEL.onnx), got {cfg.model_sha256!r}")
+    if cfg.log_dir is not None:
+        check_log_dir(cfg.log_dir, where(BY_ATTR["log_dir"]))
+    return replace(cfg, can=replace(cfg.can, **can), zenoh=replace(cfg.zenoh, **zen), **over)
+
+
+def check_log_dir(path: str, where: str) -> None:
+    """A folder the drive log can be written to (made if missing), or a ConeracerError naming it."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ConeracerError(f"{where}: {p} exists and is not a folder")
+    probe = p if p.exists() else next((q for q in p.parents if q.exists()), Path("."))
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ConeracerError(f"{where}: {probe} is not writable (the drive log goes under {p})")
 
 
 def parse_assignment(item: str, what: str, example: str) -> tuple[str, object]:
@@ -99,6 +230,12 @@ def read_toml(path: str | Path, what: str) -> dict:
         return tomllib.loads(p.read_text())
     except FileNotFoundError:
         raise ConeracerError(f"{what} {p}: no such file") from None
+    except IsADirectoryError:
+        raise ConeracerError(f"{what} {p}: is a folder, give the TOML file in it") from None
+    except PermissionError:
+        raise ConeracerError(f"{what} {p}: not readable (permission denied)") from None
+    except UnicodeDecodeError:
+        raise ConeracerError(f"{what} {p}: not a text file") from None
     except tomllib.TOMLDecodeError as e:
         raise ConeracerError(f"{what} {p}: not valid TOML ({e})") from None
 
@@ -109,21 +246,16 @@ def load_config(path: str | Path | None) -> EdgeConfig:
     p = Path(path)
     raw = read_toml(p, "edge config")
     over: dict = {}
+    can, zen = {}, {}
     for section, body in raw.items():
         if not isinstance(body, dict):
             raise ConeracerError(f"edge config {p}: {section!r} must be a [section]")
-        if section in ("can", "zenoh"):
-            cls = CanConfig if section == "can" else ZenohConfig
-            names = {f.name for f in fields(cls)}
-            bad = set(body) - names
-            if bad:
-                raise ConeracerError(f"edge config {p}: unknown key [{section}] {sorted(bad)[0]} (known: {', '.join(sorted(names))})")
-            vals = {k: tuple(v) if isinstance(v, list) else v for k, v in body.items()}
-            over[section] = cls(**vals)
-            continue
         for k, v in body.items():
-            if (section, k) in _FLAT:
-                over[_FLAT[(section, k)]] = v
+            key = BY_PLACE.get((section, k))
+            if key is not None:
+                v = _typed(key, v, f"edge config {p}: {key.where()}")
+                name = key.attr.split(".")[-1]
+                (can if key.attr.startswith("can.") else zen if key.attr.startswith("zenoh.") else over)[name] = v
             elif section == "slam":
                 from edge.fastslam import SlamConfig
 
@@ -132,17 +264,10 @@ def load_config(path: str | Path | None) -> EdgeConfig:
                 except ConeracerError as e:
                     raise ConeracerError(f"edge config {p}: [slam] {e}") from None
             else:
-                raise ConeracerError(f"edge config {p}: unknown key [{section}] {k}")
-    cfg = replace(EdgeConfig(), **over)
-    if cfg.clock not in ("wall", "vcu"):
-        raise ConeracerError(f"edge config {p}: [loop] clock must be wall or vcu, not {cfg.clock!r}")
-    try:
-        parse_setting(cfg.envelope)
-    except ConeracerError as e:
-        raise ConeracerError(f"edge config {p}: [policy] envelope: {e}") from None
-    cfg = replace(cfg, envelope=str(cfg.envelope))
-    if cfg.log_dir == "":
-        cfg = replace(cfg, log_dir=None)
-    if cfg.model == "":
-        cfg = replace(cfg, model=None)
-    return cfg
+                known = sorted(n for s_, n in BY_PLACE if s_ == section)
+                hint = f" (known: {', '.join(known)})" if known else (
+                    f" (sections: {', '.join(sorted({s_ for s_, _ in BY_PLACE}))})")
+                raise ConeracerError(f"edge config {p}: unknown key [{section}] {k}{hint}")
+    cfg = replace(EdgeConfig(), can=replace(CanConfig(), **can), zenoh=replace(ZenohConfig(), **zen), **over)
+    cfg = check(cfg, lambda key: f"edge config {p}: {key.where()}")
+    return replace(cfg, envelope=str(cfg.envelope))

@@ -6,7 +6,8 @@ import json
 import signal
 from dataclasses import replace
 
-from edge.config import CanConfig, ZenohConfig, load_config
+from edge.cli import int_flag, seconds
+from edge.config import CanConfig, ZenohConfig, check, load_config
 
 
 def register_edge(sub) -> None:
@@ -24,12 +25,12 @@ def register_edge(sub) -> None:
     run.add_argument("--model", metavar="ONNX")
     run.add_argument("--envelope", metavar="SETTING",
                      help="speed envelope: model (the model's own, default), off, or an aggressiveness in (0, 1]")
-    run.add_argument("--laps", type=int)
-    run.add_argument("--particles", type=int)
-    run.add_argument("--seed", type=int)
+    run.add_argument("--laps", type=int_flag)
+    run.add_argument("--particles", type=int_flag)
+    run.add_argument("--seed", type=int_flag)
     run.add_argument("--log-dir", metavar="DIR", help="drive log folder ('' to disable)")
     run.add_argument("--clock", choices=("wall", "vcu"))
-    run.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds of wall time")
+    run.add_argument("--duration", type=seconds(0.0, 1e7), metavar="S", help="stop after this many seconds of wall time")
     run.add_argument("--json", action="store_true", help="print a JSON summary on exit")
     run.set_defaults(func=cmd_edge_run)
 
@@ -50,7 +51,11 @@ def config_from_args(args):
     cfg = replace(cfg, **over)
     if args.can:
         cfg = replace(cfg, can=CanConfig(interface=None, channel=None, bitrate=cfg.can.bitrate))
-    return cfg
+    # the flags are held to the same schema as the file: a value out of range names its flag
+    flags = {"laps", "particles", "seed", "clock", "profile", "policy", "model", "envelope", "log_dir"}
+    return check(cfg, lambda key: key.flag if (key.flag and (
+        (key.attr in flags and over.get(key.attr) is not None) or (key.attr.startswith("zenoh.") and "zenoh" in over)))
+        else (f"edge config {args.config}: {key.where()}" if args.config else key.where()))
 
 
 def cmd_edge_run(args) -> int:

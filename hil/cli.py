@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from edge.cli import count, seconds
 from edge.errors import ConeracerError
 
 GENERATORS = ("seed", "seed-simple", "hard", "tight", "twisty")
@@ -20,7 +21,7 @@ def _add_track_source(p: argparse.ArgumentParser, required: bool = True) -> None
     src.add_argument("track", nargs="?", metavar="FILE", help="track file: EUFS .csv or fssim .yaml")
     src.add_argument("--track", dest="track_opt", metavar="FILE", help="track file (same as the positional FILE)")
     src.add_argument("--generate", choices=GENERATORS, help="a random track from a generator instead of a file")
-    p.add_argument("--seed", type=int, default=0, help="generator seed, and the simulation's noise seed (default 0)")
+    p.add_argument("--seed", type=count(0, 2**32 - 1), default=0, help="generator seed, and the simulation's noise seed (default 0)")
 
 
 def _load_source(args) -> "Track":  # noqa: F821
@@ -73,10 +74,10 @@ def register_sim(sub) -> None:
     )
     _add_track_source(p, required=False)
     p.add_argument("--profile", default="ads-dv", help="vehicle profile name or .toml path (default ads-dv)")
-    p.add_argument("--laps", type=int, default=2, help="laps to drive (default 2)")
+    p.add_argument("--laps", type=count(1, 100), default=2, help="laps to drive (default 2)")
     p.add_argument("--model", choices=("dynamic", "kinematic"), default="dynamic", help="vehicle model (default dynamic)")
     p.add_argument("--no-stereo", action="store_true", help="skip the stereo camera model (faster)")
-    p.add_argument("--max-time", type=float, default=None, help="DNF after this many simulated seconds")
+    p.add_argument("--max-time", type=seconds(0.01, 1e6), default=None, help="DNF after this many simulated seconds")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--plot", metavar="PNG", help="draw cones, boundaries and the driven path to this file")
     p.set_defaults(func=cmd_sim)
@@ -104,10 +105,10 @@ def cmd_sim(args) -> int:
         for i, t in enumerate(res["lap_times_s"], 1):
             pen = res["lap_penalties_s"][i - 1]
             print(f"  lap {i}: {t:8.3f} s" + (f"  (+{pen:.0f} s cones)" if pen else ""))
-        status = "finished" if res["finished"] else f"DNF ({res['dnf_reason']})"
+        status = "completed" if res["completed"] else f"DNF ({res['dnf_reason']})"
         print(f"{status}: {res['laps_completed']}/{args.laps} laps, off-track {res['off_track']}, "
               f"cones hit {res['cones_hit']}, {res['sim_steps_per_s']:.0f} steps/s ({res['x_realtime']}x real time)")
-    return 0 if res["finished"] else 1
+    return 0 if res["completed"] else 1
 
 
 # -- coneracer track ----------------------------------------------------------------------------
@@ -128,7 +129,7 @@ def register_track(sub) -> None:
     gen = tsub.add_parser("generate", help="write a generated track as EUFS CSV",
                           description="Write a generated track (full size) as EUFS CSV.")
     gen.add_argument("kind", choices=GENERATORS)
-    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--seed", type=count(0, 2**32 - 1), default=0)
     gen.add_argument("--out", required=True, metavar="CSV", help="output file")
     gen.set_defaults(func=cmd_track_generate)
 
@@ -225,15 +226,15 @@ def register_hil(sub) -> None:
                      help="virtual:NAME (in-process, default) or socketcan:CHANNEL (vcan0, can0)")
     run.add_argument("--profile", default="ads-dv", help="vehicle profile (default ads-dv)")
     run.add_argument("--mission", default="trackdrive", help="mission selected by the operator (default trackdrive)")
-    run.add_argument("--laps", type=int, default=2, help="laps of the mission (default 2)")
+    run.add_argument("--laps", type=count(1, 100), default=2, help="laps of the mission (default 2)")
     run.add_argument("--driver", choices=("truth", "external"), default="truth",
                      help="the AI on the bus: truth = pure pursuit on ground truth through the AI half of the protocol, "
                      "in this process; external = another process on the bus (the edge daemon, coneracer hil ai)")
     run.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                      help="lockstep: the world waits for the AI's answer each 10 ms period (deterministic, fast); "
                      "realtime: 10 ms periods on the wall clock")
-    run.add_argument("--res-at", type=float, default=None, metavar="S", help="press the remote emergency stop at S seconds")
-    run.add_argument("--ai-stop-at", type=float, default=None, metavar="S", help="stop the AI at S seconds (comms loss)")
+    run.add_argument("--res-at", type=seconds(0.0, 1e6), default=None, metavar="S", help="press the remote emergency stop at S seconds")
+    run.add_argument("--ai-stop-at", type=seconds(0.0, 1e6), default=None, metavar="S", help="stop the AI at S seconds (comms loss)")
     run.add_argument("--faults", metavar="FILE", help="fault plan: TOML [[fault]] tables or a JSON list (see hil/faults.py)")
     run.add_argument("--fault", action="append", default=[], metavar="SPEC",
                      help="one fault, KIND:key=value:..., e.g. drop:ids=0x513:start=10:duration=0.2 (repeatable)")
@@ -242,14 +243,14 @@ def register_hil(sub) -> None:
                      help="listen on this zenoh endpoint (tcp/127.0.0.1:PORT): publish detections at the camera rate "
                      "on car/<car>/perception/cones, take a remote e-stop on car/<car>/control/estop")
     run.add_argument("--car", default="sim", help="car name in the zenoh keys (default sim)")
-    run.add_argument("--max-time", type=float, default=None, help="DNF after this many simulated seconds")
+    run.add_argument("--max-time", type=seconds(0.01, 1e6), default=None, help="DNF after this many simulated seconds")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.set_defaults(func=cmd_hil_run)
     peer = hsub.add_parser("ai", help="a minimal AI peer on the bus (holds the car still), for bench tests",
                            description="Run the AI half of the protocol as its own process: answers every VCU period "
                            "with the five AI2VCU frames, zero requests. Killing it must make the VCU brake.")
     peer.add_argument("--can", default="socketcan:vcan0", metavar="SPEC", help="socketcan:CHANNEL (default vcan0)")
-    peer.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (default: run until killed)")
+    peer.add_argument("--duration", type=seconds(0.0, 1e7), default=None, metavar="S", help="stop after S seconds (default: run until killed)")
     peer.add_argument("--json", action="store_true", help="print a JSON summary on exit")
     peer.set_defaults(func=cmd_hil_ai)
     est = hsub.add_parser("estop", help="press the remote emergency stop of a running HIL over zenoh",
@@ -319,9 +320,10 @@ def cmd_hil_run(args) -> int:
             print(f"  {t:8.2f} s  {state}")
         for i, t in enumerate(res["lap_times_s"], 1):
             print(f"  lap {i}: {t:8.3f} s")
-        print(f"{res['final_state']}: {res['laps_completed']}/{args.laps} laps, off-track {res['off_track']}, "
+        verdict = "completed" if res["completed"] else f"DNF ({res['dnf_reason']})"
+        print(f"{res['final_state']}, {verdict}: {res['laps_completed']}/{args.laps} laps, off-track {res['off_track']}, "
               f"cones hit {res['cones_hit']}, faults {res['faults'] or 'none'}, {res['x_realtime']}x real time")
-    return 0 if res["final_state"] == "AS_FINISHED" else 1
+    return 0 if res["completed"] else 1
 
 
 # -- coneracer slam eval ------------------------------------------------------------------------
@@ -337,8 +339,8 @@ def register_slam(sub) -> None:
                          "print pose and map errors. Without a track: the built-in FSG layout.")
     _add_track_source(ev, required=False)
     ev.add_argument("--profile", default="ads-dv")
-    ev.add_argument("--laps", type=int, default=2)
-    ev.add_argument("--particles", type=int, default=100)
+    ev.add_argument("--laps", type=count(1, 100), default=2)
+    ev.add_argument("--particles", type=count(1, 5000), default=100)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--plot", metavar="PNG", help="true path, SLAM path, dead reckoning, cones, the map, error over time")
     ev.add_argument("--seeds", metavar="A:B", help="run seeds A..B-1 (each its own generated track with --generate) "

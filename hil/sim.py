@@ -15,6 +15,7 @@ import numpy as np
 from edge.profile import Profile
 from edge.pure_pursuit import PurePursuit, PursuitParams
 from edge.racing_line import racing_line
+from hil.race import outcome
 from hil.track import Track
 from hil.vehicle import Command
 from hil.world import World
@@ -73,4 +74,5 @@ def run_sim(track: Track, profile: Profile, laps: int = 2, seed: int = 0, model:
         detection_frames=frames,
         max_speed_mps=round(float(max((p[3] for p in trace), default=0.0)), 2),
     )
+    res = outcome(res, laps, float(world.state.vx[0]), protocol=False)
     return SimRun(result=res, path=np.array(trace).reshape(-1, 4), world=world)

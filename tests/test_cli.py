@@ -60,9 +60,19 @@ def test_sim_json_contract():
 
 def test_sim_plot(tmp_path):
     out = tmp_path / "drive.png"
-    run("edge", "sim", "--generate", "seed", "--seed", "2", "--profile", "rc-1-10", "--laps", "1", "--no-stereo",
+    run("edge", "sim", "--generate", "seed", "--seed", "3", "--profile", "rc-1-10", "--laps", "1", "--no-stereo",
         "--plot", str(out), check=0)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_lap_with_a_wheel_off_is_a_dnf_and_exits_1():
+    """Off the track counts: the lap is done, the mission is not completed cleanly."""
+    p = run("edge", "sim", "--generate", "seed", "--seed", "2", "--profile", "rc-1-10", "--laps", "1", "--no-stereo",
+            "--json", check=1)
+    res = json.loads(p.stdout)
+    assert res["laps_completed"] == 1 and res["off_track"] >= 1
+    assert res["dnf"] and not res["completed"] and res["dnf_reason"].startswith("off the track")
+    assert res["final_speed_mps"] > 0
 
 
 def test_track_show_json_contract(tmp_path):
@@ -185,3 +195,72 @@ def test_eval_drives_with_the_slam_settings_and_records_them():
     p = run("training", "eval", "--model", "models/rc-1-10.onnx", "--tracks", "generated:tight:1", "--slam", "x=1",
             check=2)
     assert "SLAM setting 'x' does not exist" in p.stderr
+
+
+# -- bad input: one line naming the key or flag, exit 2 ------------------------------------------
+
+BAD_CONFIGS = [
+    ("[slam]\nparticles = 'many'\n", r"\[slam\] particles: want a whole number"),
+    ("[log]\nsegment_s = '60'\n", r"\[log\] segment_s: want a number"),
+    ("[zenoh]\nconnect = 7447\n", r"\[zenoh\] connect: want a list of strings"),
+    ("[zenoh]\ncar = 'a/**'\n", r"\[zenoh\] car: 'a/\*\*' is not a car name"),
+    ("[mission]\nlaps = 'two'\n", r"\[mission\] laps: want a whole number"),
+    ("[slam]\nparticles = 100000000\n", r"\[slam\] particles: 100000000 is outside 1..5000"),
+    ("[zenoh]\nconnect = ['tcp/127.evil.example.com:7447']\n", r"\[zenoh\] connect: .* is not an IP address"),
+    ("[policy]\nsha256 = 'abc'\n", r"\[policy\] sha256: want the model's SHA-256"),
+]
+
+
+@pytest.mark.parametrize("text, says", BAD_CONFIGS, ids=[c[0].split("\n")[1] for c in BAD_CONFIGS])
+def test_a_bad_config_key_is_one_line_and_exit_2(tmp_path, capsys, text, says):
+    import re
+
+    from edge.cli import main
+
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(text)
+    assert main(["edge", "run", "--config", str(cfg), "--can", "virtual:badcfg"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(says, err), err
+    assert str(cfg) in err
+
+
+BAD_FLAGS = [
+    (["edge", "run", "--particles", "0"], "--particles: 0 is outside 1..5000"),
+    (["edge", "run", "--particles", "-5"], "--particles: -5 is outside 1..5000"),
+    (["edge", "run", "--particles", "100000000"], "--particles: 100000000 is outside"),
+    (["edge", "run", "--particles", "many"], "argument --particles: want a whole number"),
+    (["edge", "run", "--seed", "-1"], "--seed: -1 is outside 0..4294967295"),
+    (["edge", "run", "--laps", "0"], "--laps: 0 is outside 1..100"),
+    (["edge", "run", "--laps", "-1"], "--laps: -1 is outside 1..100"),
+    (["edge", "run", "--duration", "-1"], "argument --duration: -1 is outside"),
+    (["edge", "run", "--config", "{tmp}"], "is a folder"),
+    (["edge", "run", "--log-dir", "{tmp}/afile"], "--log-dir: {tmp}/afile exists and is not a folder"),
+    (["edge", "run", "--log-dir", "{tmp}/afile/logs"], "is not writable"),
+    (["edge", "run", "--car", "a/**"], "--car: 'a/**' is not a car name"),
+    (["edge", "run", "--zenoh-connect", "tcp/127.evil.example.com:7447"], "--zenoh-connect: zenoh endpoint"),
+    (["hil", "run", "--laps", "-1"], "argument --laps: -1 is outside 1..100"),
+    (["hil", "run", "--max-time", "-5"], "argument --max-time: -5 is outside"),
+    (["sim", "--laps", "0"], "argument --laps: 0 is outside 1..100"),
+    (["sim", "--max-time", "-5"], "argument --max-time: -5 is outside"),
+    (["demo", "--laps", "0"], "argument --laps: 0 is outside 1..100"),
+    (["demo", "--log-dir", "{tmp}/afile"], "--log-dir: {tmp}/afile exists and is not a folder"),
+    (["sim", "--seed", "-1"], "argument --seed: -1 is outside"),
+]
+
+
+@pytest.mark.parametrize("argv, says", BAD_FLAGS, ids=[" ".join(a) for a, _ in BAD_FLAGS])
+def test_a_bad_flag_is_one_line_and_exit_2(tmp_path, capsys, argv, says):
+    from edge.cli import main
+
+    (tmp_path / "afile").write_text("not a folder")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    if argv[:2] == ["edge", "run"]:
+        argv += ["--can", "virtual:badflag"]
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own type errors
+        rc = e.code
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert says.replace("{tmp}", str(tmp_path)) in err, err
