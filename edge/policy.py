@@ -3,8 +3,10 @@
 - `OnnxPolicy`: the exported Q-network through onnxruntime (CPU, one intra-op thread). At load it
   checks the model against what the car would feed it and refuses a mismatch with an error naming
   both sides: the input name, shape and dtype; the output shape (one Q-value per action); and the
-  metadata `encoder` (id/version), `action_table` (JSON) and `profile`. It runs a warm-up inference
-  before it reports ready. A non-finite Q-value is a `PolicyFault`. A model whose metadata has
+  metadata `encoder` (id/version), `action_table` (JSON) and `profile`; with a pinned SHA-256 it
+  refuses any other file. Before it reports ready it warms up: the Q-values must be finite and the
+  inference's p99 within the decision budget (default 5 ms). While driving, a non-finite Q-value or
+  anything onnxruntime raises is a `PolicyFault` (the supervisor's safe stop). A model whose metadata has
   `decision_period_s` (the trainer's: each action held that long) holds each action that long on
   the car too, so it drives at the rate it was trained at. A model whose metadata names a
   `speed_envelope` (edge/envelope.py) gets its acceleration capped by that envelope, as in training.
@@ -30,6 +32,7 @@ from edge.errors import ConeracerError
 from edge.map_pursuit import MapPursuit, MapPursuitParams
 
 INPUT_NAME = "obs"
+DECISION_BUDGET_MS = 5.0  # the inference's p99 at warm-up must fit this (a 10 ms loop has other work)
 OUTPUT_NAME = "q"
 
 
@@ -90,9 +93,12 @@ class PurePursuitPolicy:
 class OnnxPolicy:
     name = "onnx"
 
-    def __init__(self, path: str | Path, profile, envelope: str | EnvelopeSpec | None = "model"):
+    def __init__(self, path: str | Path, profile, envelope: str | EnvelopeSpec | None = "model",
+                 sha256: str | None = None, budget_ms: float = DECISION_BUDGET_MS):
         """`envelope`: "model" (the one the model's metadata names, none if it names none), None
-        (none), or an `EnvelopeSpec` (an A/B of a model under an envelope it was not trained with)."""
+        (none), or an `EnvelopeSpec` (an A/B of a model under an envelope it was not trained with).
+        `sha256`: the only model file this car may run (its SHA-256, hex), or None for any.
+        `budget_ms`: the inference's p99 at warm-up must fit it, or the model is refused."""
         import onnxruntime as ort
 
         path = Path(path)
@@ -100,6 +106,9 @@ class OnnxPolicy:
             raise PolicyError(f"model {path}: no such file")
         self.path = path
         self.model_sha256 = file_sha256(path)
+        if sha256 is not None and self.model_sha256 != sha256.strip().lower():
+            raise PolicyError(f"model {path} has SHA-256 {self.model_sha256[:16]}..., the car is pinned to "
+                              f"{sha256.strip().lower()[:16]}... ([policy] sha256): install the pinned model or update the pin")
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = 1
         opts.inter_op_num_threads = 1
@@ -170,8 +179,41 @@ class OnnxPolicy:
         # boundary/4 carries the suggestion of the model's planner (whatever envelope the team drives
         # it under); where the envelope is that planner they share one call a decision
         self.hinter = hint_planner(profile, self.envelope, self.planner_id) if self.encoder.needs_hint else None
-        self.q(np.zeros(self.encoder.shape, np.float32))  # warm-up before the car reports ready
+        self.warm_up(budget_ms)  # before the car reports ready
         self.reset()
+
+    def warm_up(self, budget_ms: float, runs: int = 100, rounds: int = 3) -> None:
+        """Inference on a zero and on seeded random observations: every Q-value finite, and the p99 of
+        `runs` inferences' CPU time (this thread's: onnxruntime runs on it with one intra-op thread, so
+        other processes' load does not count) within `budget_ms`, the best of `rounds`.
+        `self.inference_p99_ms` keeps the figure."""
+        import time
+
+        rng = np.random.default_rng(0)
+        obs = [np.zeros(self.encoder.shape, np.float32)] + [
+            rng.uniform(-1.0, 1.0, self.encoder.shape).astype(np.float32) for _ in range(7)]
+        for o in obs:
+            try:
+                q = self.q(o)
+            except PolicyFault as e:
+                raise PolicyError(f"model {self.path}: warm-up inference failed ({e})") from None
+            if not np.all(np.isfinite(q)):
+                raise PolicyError(f"model {self.path}: warm-up gives non-finite Q-values "
+                                  f"({int((~np.isfinite(q)).sum())} of {len(q)}): refusing a model that cannot drive")
+        best = np.inf
+        for _ in range(rounds):
+            times = []
+            for i in range(runs):
+                t0 = time.thread_time()
+                self.q(obs[i % len(obs)])
+                times.append(time.thread_time() - t0)
+            best = min(best, float(np.percentile(times, 99)) * 1e3)
+            if best <= budget_ms:
+                break
+        self.inference_p99_ms = round(best, 4)
+        if best > budget_ms:
+            raise PolicyError(f"model {self.path}: inference p99 {best:.1f} ms is over the decision budget of "
+                              f"{budget_ms:g} ms ([policy] budget_ms): a smaller model, or a larger budget if the loop allows")
 
     def reset(self) -> None:
         self._held: tuple[float, Decision] | None = None
@@ -181,7 +223,11 @@ class OnnxPolicy:
             self.hinter.reset()
 
     def q(self, obs: np.ndarray) -> np.ndarray:
-        return self.session.run([OUTPUT_NAME], {INPUT_NAME: obs[None, ...]})[0][0]
+        """The Q-values for one observation; anything the runtime raises is a PolicyFault."""
+        try:
+            return self.session.run([OUTPUT_NAME], {INPUT_NAME: obs[None, ...]})[0][0]
+        except Exception as e:  # noqa: BLE001 - onnxruntime's own error types
+            raise PolicyFault(f"onnxruntime failed: {type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}") from None
 
     def decide(self, v: PolicyView) -> Decision:
         if self._held is not None and v.t is not None and self.period > 0.0:
@@ -206,13 +252,14 @@ class OnnxPolicy:
         return d
 
 
-def load_policy(kind: str, profile, model: str | Path | None = None, envelope="model"):
+def load_policy(kind: str, profile, model: str | Path | None = None, envelope="model", sha256: str | None = None,
+                budget_ms: float = DECISION_BUDGET_MS):
     if kind == "pure-pursuit":
         return PurePursuitPolicy(profile)
     if kind == "onnx":
         if model is None:
             raise PolicyError("policy onnx needs a model file (--model PATH)")
-        return OnnxPolicy(model, profile, envelope)
+        return OnnxPolicy(model, profile, envelope, sha256=sha256, budget_ms=budget_ms)
     raise PolicyError(f"unknown policy {kind!r}: use pure-pursuit or onnx")
 
 

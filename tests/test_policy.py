@@ -71,12 +71,42 @@ def test_a_corrupt_or_missing_file_is_a_clear_error(tmp_path, rc):
         load_policy("onnx", rc)
 
 
-def test_a_nan_q_value_is_a_policy_fault(tmp_path, rc):
+def test_a_model_with_nan_q_values_is_refused_at_warm_up(tmp_path, rc):
     b = np.zeros(len(ActionTable.for_profile(rc)), np.float32)
     b[3] = np.nan
-    pol = OnnxPolicy(linear_q_model(tmp_path / "nan.onnx", rc, b=b), rc)
+    with pytest.raises(PolicyError, match="warm-up gives non-finite Q-values"):
+        OnnxPolicy(linear_q_model(tmp_path / "nan.onnx", rc, b=b), rc)
+
+
+def test_nan_or_a_runtime_error_while_driving_is_a_policy_fault(tmp_path, rc):
+    pol = OnnxPolicy(linear_q_model(tmp_path / "ok.onnx", rc), rc)
+    n = len(ActionTable.for_profile(rc))
+    pol.session = type("S", (), {"run": lambda self, *a: [np.full((1, n), np.nan, np.float32)]})()
     with pytest.raises(PolicyFault, match="non-finite"):
         pol.decide(view(rc))
+
+    def boom(*a):
+        raise RuntimeError("[ONNXRuntimeError] : 6 : RUNTIME_EXCEPTION")
+
+    pol.session = type("S", (), {"run": lambda self, *a: boom()})()
+    with pytest.raises(PolicyFault, match="onnxruntime failed: RuntimeError"):
+        pol.decide(view(rc))
+
+
+def test_a_model_over_the_decision_budget_is_refused(tmp_path, rc):
+    path = linear_q_model(tmp_path / "ok.onnx", rc)
+    assert OnnxPolicy(path, rc).inference_p99_ms < 5.0
+    with pytest.raises(PolicyError, match=r"inference p99 .* over the decision budget of 1e-06 ms"):
+        OnnxPolicy(path, rc, budget_ms=1e-6)
+
+
+def test_a_pinned_sha256_refuses_any_other_model(tmp_path, rc):
+    from edge.policy import file_sha256
+
+    path = linear_q_model(tmp_path / "ok.onnx", rc)
+    assert OnnxPolicy(path, rc, sha256=file_sha256(path).upper()).model_sha256 == file_sha256(path)
+    with pytest.raises(PolicyError, match=r"pinned to 0000000000000000\.\.\. \(\[policy\] sha256\)"):
+        OnnxPolicy(path, rc, sha256="0" * 64)
 
 
 def test_pure_pursuit_on_a_straight_map_drives_straight_and_accelerates(rc):
