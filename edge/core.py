@@ -40,10 +40,11 @@ from edge.laps import LapCounter
 from edge.longitudinal import accel_to_request
 from edge.policy import PolicyFault, PolicyView
 from edge.stereo import StereoTriangulator
-from edge.supervisor import Supervisor, SupervisorConfig
+from edge.supervisor import Supervisor, SupervisorConfig, Vitals
 from edge.zenoh_io import decode_estop
 
-STANDSTILL_RPM = 10.0  # the VCU's own standstill threshold (ADS-DV)
+STANDSTILL_RPM = 10.0
+NEEDED_VCU = ("VCU2AI_Status", "VCU2AI_Speeds", "VCU2AI_Steer")  # the car cannot drive on stale ones  # the VCU's own standstill threshold (ADS-DV)
 
 ORANGE = COLOUR_CODE["orange"]
 
@@ -83,6 +84,7 @@ class Counters:
     bad_imu: int = 0
     bad_estop: int = 0
     bad_can: int = 0
+    stale_slam_ready: int = 0
     overruns: int = 0
     ticks: int = 0
     policy_runs: int = 0
@@ -123,6 +125,11 @@ class EdgeCore:
         self.prev_as = 0
         self.pose = np.zeros(3)
         self._map_cache = None
+        self.vcu_seen: dict[str, float] = {}  # VCU2AI message -> when it last came
+        self.torque_echo = [0.0, 0.0]  # the VCU's applied axle torques (VCU2AI_Drive_F/R), protocol N m
+        self.torque_max = [0.0, 0.0]
+        self.yaw_gyro: float | None = None  # the latest bias-corrected gyro rate (None: no fresh sample)
+        self.yaw_kin = 0.0  # the wheels' kinematic yaw rate at the latest speeds
 
     # -- inputs ----------------------------------------------------------------------------
     def on_can(self, t: float, msg: can.Message) -> Out:
@@ -134,11 +141,16 @@ class EdgeCore:
                 return Out()
             self.ai.on_frame(f, t)
             self.last_vcu_t = t
+            self.vcu_seen[f.name] = t
             v = f.values
             if f.name == "VCU2AI_Steer":
                 self.steer_meas = float(v["angle_rad"])
             elif f.name == "VCU2AI_Speeds":
                 self._odometry(t, v)
+            elif f.name == "VCU2AI_Drive_F":
+                self.torque_echo[0], self.torque_max[0] = float(v["front_axle_trq_nm"]), float(v["front_axle_trq_max_nm"])
+            elif f.name == "VCU2AI_Drive_R":
+                self.torque_echo[1], self.torque_max[1] = float(v["rear_axle_trq_nm"]), float(v["rear_axle_trq_max_nm"])
         except Exception as e:  # noqa: BLE001 - no frame may stop the car's loop: counted, noted, dropped
             return self._bad_payload(t, "can", e)
         return Out()
@@ -154,9 +166,12 @@ class EdgeCore:
             self.gyro.update(self.imu[1], standstill=still)
             w = self.gyro.correct(self.imu[1])
             gyro = self.gyro.learnt
+            self.yaw_gyro = w
         else:
             gyro = False
             w = speed * math.tan(self.steer_meas) / veh.wheelbase_m
+            self.yaw_gyro = None
+        self.yaw_kin = speed * math.tan(self.steer_meas) / veh.wheelbase_m
         beta = side_slip(self.profile, speed, w, self.steer_meas, self.cfg.slip_model)
         self.speed, self.yaw_rate = speed, w
         self.odo.append((t, speed, w, beta, gyro))
@@ -222,6 +237,18 @@ class EdgeCore:
             self.sup.trip(t, "remote_estop")
         return Out()
 
+    def on_slam_ready(self, t: float, job: int) -> Out:
+        """The adapter saw SLAM's back-end solve `job` finish (SlamConfig smooth_apply = "ready"): it is
+        applied at the next detection frame. Logged as an input, so replay applies it at that frame too."""
+        if not self.slam.mark_ready(int(job)):
+            self.count.stale_slam_ready += 1
+        return Out()
+
+    def wait_due(self) -> None:
+        """For a harness whose world waits (lock-step, replay, the deterministic loop): wait for any worker
+        result the next input will apply, so that no step of the core itself waits."""
+        self.slam.wait_due()
+
     def on_overrun(self, t: float, seconds: float) -> Out:
         self.count.overruns += 1
         if seconds > self.sup.cfg.overrun_s and self.ai.as_state == AS_DRIVING:
@@ -258,7 +285,8 @@ class EdgeCore:
         pose, cov = self.current_pose()
         self.pose = pose
         self.sup.watch(t, driving=driving, last_vcu_t=self.last_vcu_t, last_detection_t=self.last_detection_t,
-                       slam_healthy=self.slam.health.healthy)
+                       slam_healthy=self.slam.health.healthy, vitals=self._vitals(t, pose, cov) if driving else None,
+                       oldest_needed_vcu_t=min((self.vcu_seen.get(n, -math.inf) for n in NEEDED_VCU), default=None))
         decision = None
         lap_done = False
         if driving:
@@ -324,6 +352,23 @@ class EdgeCore:
             out.records.append(("state/map", {"t": t, "x": np.round(m["xy"][:, 0], 3).tolist(), "y": np.round(m["xy"][:, 1], 3).tolist(),
                                               "colour": m["colour"].tolist(), "seen": m["seen"].tolist()}))
         return out
+
+    def _vitals(self, t: float, pose, cov) -> Vitals:
+        """What the supervisor's motion watchdogs look at this tick."""
+        m = self.best_map()
+        xy = m["xy"]
+        near = float(np.min(np.hypot(xy[:, 0] - pose[0], xy[:, 1] - pose[1]))) if len(xy) >= 4 else None
+        sent = self.ai.sent  # the last tick's frames (what the VCU has received and applies now)
+        torque_req = None if sent is None else sent[1] + sent[2]
+        return Vitals(speed_mps=self.speed, pose=(float(pose[0]), float(pose[1]), float(pose[2])),
+                      pos_sd_m=math.sqrt(max(float(cov[0, 0] + cov[1, 1]), 0.0)), nearest_cone_m=near,
+                      steer_req_rad=None if sent is None else sent[0], steer_meas_rad=self.steer_meas,
+                      torque_req_nm=torque_req, torque_echo_nm=sum(self.torque_echo), torque_max_nm=sum(self.torque_max),
+                      yaw_gyro_radps=self.yaw_gyro, yaw_kin_radps=self.yaw_kin,
+                      moving_mission=self.finish_travel is None and not self.mission_done,
+                      odometer_m=self.slam.odo_m, map_size=len(xy), laps=self.laps.laps,
+                      first_lap_s=self.laps.lap_times[0] if self.laps.lap_times else None,
+                      lap_elapsed_s=None if self.laps.timing_t is None else t - self.laps.timing_t)
 
     def best_map(self) -> dict:
         """The most likely particle's map, rebuilt only when SLAM has changed it."""

@@ -9,12 +9,21 @@ and while driving, any of these latches a fault and a safe stop:
 
 | watchdog | trips when |
 |---|---|
-| `vcu_stale` | no VCU2AI frame for more than `vcu_stale_s` (50 ms) |
+| `vcu_stale` | no VCU2AI frame for more than `vcu_stale_s` (50 ms), or none of one the car needs (status, speeds, steer) for `vcu_msg_stale_s` (100 ms) |
 | `detections_stale` | no detection message for more than `detections_stale_s` (300 ms) |
 | `slam_unhealthy` | SLAM reports itself unhealthy |
 | `policy_fault` | the policy raised or returned a non-finite action |
 | `loop_overrun` | the daemon's loop reported an overrun past `overrun_s` |
 | `remote_estop` | an e-stop message arrived over zenoh |
+| `no_progress` | the car moved less than `no_progress_m` (SLAM pose) in the last `no_progress_s`, or its wheels stood that long; or along the track: before the first lap, `explore_m` driven without the map growing; after it, a lap longer than `lap_time_factor` times the first (+5 s) |
+| `lost` | for `lost_s`: SLAM's position sd above `lost_sigma_m`, or no mapped cone within `lost_corridor_m` (off the mapped corridor) |
+| `steering_not_following` | the measured steering angle off the request by more than `steer_follow_rad` for `actuator_s` |
+| `torque_not_following` | the VCU's torque echo off the request by more than `torque_follow_frac` of its maximum for `actuator_s` |
+| `imu_implausible` | the gyro's yaw rate and the wheels' kinematic yaw rate disagree by more than `imu_tol_radps` (+ `imu_tol_frac` of it) on average over `imu_window_s` while moving |
+
+The watchdogs on the car's motion (`no_progress`, `lost`, the actuators, the IMU) watch only while
+the car is driving its mission (not during the run-out's braking once the laps are done); their
+bounds scale with the profile (`for_profile`).
 
 Safe stop: zero torque, brake pressure ramping up at `brake_ramp_pct_per_s` to `brake_max_pct`,
 steering held where it was. `estop_grace_s` after the fault, ESTOP_REQUEST is raised so the VCU
@@ -24,6 +33,7 @@ fires the EBS (whether or not the car has stopped). A fault never clears while d
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 
@@ -38,13 +48,57 @@ class SupervisorConfig:
     brake_ramp_pct_per_s: float = 200.0
     brake_max_pct: float = 80.0
     estop_grace_s: float = 1.0
+    # the watchdogs on the car's motion (full-size values; for_profile scales the distances)
+    no_progress_s: float = 1.5
+    no_progress_m: float = 0.15
+    explore_m: float = 75.0  # before the first lap: this far driven without the map growing is no progress
+    lap_time_factor: float = 2.0  # after it: a lap this many times the first one's (plus 5 s) is no progress
+    vcu_msg_stale_s: float = 0.1  # each VCU2AI message the car needs (status, speeds, steer): as the VCU's own 10 periods
+    lost_sigma_m: float = 1.0
+    lost_corridor_m: float = 8.0
+    lost_s: float = 0.3
+    actuator_s: float = 0.5
+    steer_follow_rad: float = 0.1
+    torque_follow_frac: float = 0.2
+    imu_window_s: float = 1.0
+    # clean drives (rc-1-10, eight tracks) stay under 0.025 + 0.25 |kinematic| on every 1 s window
+    imu_tol_radps: float = 0.08
+    imu_tol_frac: float = 0.4
+    imu_min_speed_mps: float = 1.0
 
     @classmethod
     def for_profile(cls, profile, **over) -> "SupervisorConfig":
-        cfg = dict(steer_max_rad=profile.steering.max_rad, steer_rate_radps=profile.steering.rate_radps,
-                   speed_cap_mps=0.8 * profile.max_speed_mps)
+        st, sc = profile.steering, profile.track.scale
+        cfg = dict(steer_max_rad=st.max_rad, steer_rate_radps=st.rate_radps, speed_cap_mps=0.8 * profile.max_speed_mps,
+                   no_progress_m=0.15 * sc, lost_sigma_m=1.0 * sc, lost_corridor_m=8.0 * sc,
+                   explore_m=5.0 * profile.sensors.max_range_m,  # the map grew within 2.5 ranges on every clean lap tried
+                   imu_min_speed_mps=1.0 * sc,
+                   # a tracking error the actuator's own lag makes at full rate is not a fault
+                   steer_follow_rad=max(0.1, 0.25 * st.max_rad, 3.0 * st.rate_radps * st.lag_s))
         cfg.update(over)
         return cls(**cfg)
+
+
+@dataclass
+class Vitals:
+    """What the motion watchdogs see each tick (the core fills it)."""
+    speed_mps: float = 0.0
+    pose: tuple = (0.0, 0.0, 0.0)
+    pos_sd_m: float = 0.0  # SLAM's position standard deviation, sqrt(var x + var y)
+    nearest_cone_m: float | None = None  # distance to the nearest mapped cone (None: too few mapped yet)
+    steer_req_rad: float | None = None  # the request the VCU has been sent (None: none yet)
+    steer_meas_rad: float = 0.0
+    torque_req_nm: float | None = None
+    torque_echo_nm: float | None = None
+    torque_max_nm: float = 0.0
+    yaw_gyro_radps: float | None = None  # the gyro's (bias-corrected), None without a fresh sample
+    yaw_kin_radps: float = 0.0  # the wheels' kinematic yaw rate, v tan(steer) / L
+    moving_mission: bool = True  # driving the mission (False during the run-out's braking)
+    odometer_m: float = 0.0  # distance driven (SLAM's odometer)
+    map_size: int = 0  # landmarks in the map
+    laps: int = 0
+    first_lap_s: float | None = None
+    lap_elapsed_s: float | None = None  # since the last crossing of the line (None: not yet timing)
 
 
 @dataclass
@@ -65,6 +119,11 @@ class Supervisor:
         self.faults: list[tuple[float, str]] = []
         self.steer = 0.0
         self.last_t: float | None = None
+        self.since: dict[str, float] = {}  # condition -> when it began (cleared when it ends)
+        self.track: deque = deque()  # (t, x, y) of the last no_progress_s while driving
+        self.imu: deque = deque()  # (t, gyro - kinematic, |kinematic|) while moving
+        self.driving_since: float | None = None
+        self.map_max = (0, 0.0)  # (largest map so far, odometer when it grew)
 
     def trip(self, t: float, why: str) -> None:
         if self.fault is None:
@@ -72,16 +131,80 @@ class Supervisor:
         self.faults.append((round(t, 3), why))
 
     def watch(self, t: float, *, driving: bool, last_vcu_t: float | None, last_detection_t: float | None,
-              slam_healthy: bool) -> None:
-        if not driving or self.fault is not None:
+              slam_healthy: bool, vitals: Vitals | None = None, oldest_needed_vcu_t: float | None = None) -> None:
+        if not driving:
+            self.driving_since = None
+            self.since.clear()
+            self.track.clear()
+            self.imu.clear()
+            return
+        if self.driving_since is None:
+            self.driving_since = t
+        if self.fault is not None:
             return
         c = self.cfg
-        if last_vcu_t is None or t - last_vcu_t > c.vcu_stale_s + 1e-9:
+        if (last_vcu_t is None or t - last_vcu_t > c.vcu_stale_s + 1e-9
+                or oldest_needed_vcu_t is None or t - oldest_needed_vcu_t > c.vcu_msg_stale_s + 1e-9):
             self.trip(t, "vcu_stale")
         elif last_detection_t is None or t - last_detection_t > c.detections_stale_s + 1e-9:
             self.trip(t, "detections_stale")
         elif not slam_healthy:
             self.trip(t, "slam_unhealthy")
+        elif vitals is not None and vitals.moving_mission:
+            why = self._motion(t, vitals)
+            if why is not None:
+                self.trip(t, why)
+
+    def _held(self, name: str, cond: bool, t: float, for_s: float) -> bool:
+        """`cond` has held continuously for `for_s` (each condition keeps its own start time)."""
+        if not cond:
+            self.since.pop(name, None)
+            return False
+        t0 = self.since.setdefault(name, t)
+        return t - t0 >= for_s - 1e-9
+
+    def _motion(self, t: float, v: Vitals) -> str | None:
+        c = self.cfg
+        # no progress: over the last no_progress_s the pose moved less than no_progress_m, or the wheels stood
+        self.track.append((t, v.pose[0], v.pose[1]))
+        while self.track and self.track[0][0] < t - c.no_progress_s - 1e-9:
+            self.track.popleft()
+        t0, x0, y0 = self.track[0]
+        if t - self.driving_since >= c.no_progress_s - 1e-9 and t - t0 >= c.no_progress_s - 0.02:
+            if math.hypot(v.pose[0] - x0, v.pose[1] - y0) < c.no_progress_m:
+                return "no_progress"
+        if self._held("standing", v.speed_mps < 0.01, t, c.no_progress_s) and t - self.driving_since >= c.no_progress_s:
+            return "no_progress"
+        # ... or along the track: before the first lap the map grows as the car explores; after it, laps end
+        if v.map_size > self.map_max[0]:
+            self.map_max = (v.map_size, v.odometer_m)
+        if v.laps == 0 and v.odometer_m - self.map_max[1] > c.explore_m:
+            return "no_progress"
+        if (v.laps >= 1 and v.first_lap_s and v.lap_elapsed_s is not None
+                and v.lap_elapsed_s > c.lap_time_factor * v.first_lap_s + 5.0):
+            return "no_progress"
+        # lost: SLAM's own uncertainty, or no mapped cone near the car (off the mapped corridor)
+        far = v.nearest_cone_m is not None and v.nearest_cone_m > c.lost_corridor_m
+        if self._held("lost", v.pos_sd_m > c.lost_sigma_m or far, t, c.lost_s):
+            return "lost"
+        # actuators: the measured steering against the request, the VCU's torque echo against the request
+        if v.steer_req_rad is not None and self._held(
+                "steer", abs(v.steer_meas_rad - v.steer_req_rad) > c.steer_follow_rad, t, c.actuator_s):
+            return "steering_not_following"
+        if v.torque_req_nm is not None and v.torque_echo_nm is not None and v.torque_max_nm > 0 and self._held(
+                "torque", abs(v.torque_echo_nm - v.torque_req_nm) > c.torque_follow_frac * v.torque_max_nm, t, c.actuator_s):
+            return "torque_not_following"
+        # the IMU: its yaw rate against the wheels' (a constant disagreement is a gyro that lies)
+        if v.yaw_gyro_radps is not None and v.speed_mps >= c.imu_min_speed_mps:
+            self.imu.append((t, v.yaw_gyro_radps - v.yaw_kin_radps, abs(v.yaw_kin_radps)))
+        while self.imu and self.imu[0][0] < t - c.imu_window_s - 1e-9:
+            self.imu.popleft()
+        if len(self.imu) >= 0.8 * c.imu_window_s / 0.01:
+            diff = sum(d for _, d, _ in self.imu) / len(self.imu)
+            kin = sum(k for _, _, k in self.imu) / len(self.imu)
+            if abs(diff) > c.imu_tol_radps + c.imu_tol_frac * kin:
+                return "imu_implausible"
+        return None
 
     def limit(self, t: float, steer_rad: float, torque_f: float, torque_r: float, brake_pct: float,
               speed_mps: float) -> Limited:

@@ -13,7 +13,7 @@ default is every frame; `direction` is `ai2vcu`, `vcu2ai` or `both`):
 
 Sensor and actuator faults act on the world:
 
-- `detection_dropout` (no camera frames), `false_positives` (`rate` extra false cones per
+- `detection_dropout` (no camera frames; each frame lost with `probability`, default 1), `false_positives` (`rate` extra false cones per
   frame), `pixel_noise` (`scale` times the profile's pixel noise), `sensor_bias` (`wheel_rpm`,
   `steer_rad`, `yaw_rate_radps` added to the readings), `wheel_slip` (`slip` fraction of extra
   wheel speed), `steering_saturation` (`limit_rad` on the applied steering angle).
@@ -35,7 +35,7 @@ CAN_KINDS = {"drop", "delay", "duplicate", "corrupt", "silence", "stuck_handshak
 WORLD_KINDS = {"detection_dropout", "false_positives", "pixel_noise", "sensor_bias", "wheel_slip", "steering_saturation"}
 PARAMS = {
     "drop": {"probability"}, "delay": {"delay_s"}, "duplicate": set(), "corrupt": {"probability"}, "silence": set(),
-    "stuck_handshake": {"value"}, "detection_dropout": set(), "false_positives": {"rate"}, "pixel_noise": {"scale"},
+    "stuck_handshake": {"value"}, "detection_dropout": {"probability"}, "false_positives": {"rate"}, "pixel_noise": {"scale"},
     "sensor_bias": {"wheel_rpm", "steer_rad", "yaw_rate_radps"}, "wheel_slip": {"slip"},
     "steering_saturation": {"limit_rad"},
 }

@@ -42,6 +42,7 @@ class World:
         self.profile = profile
         self.n = n
         self.rng = np.random.default_rng(seed)
+        self.fault_rng = np.random.default_rng([seed, 0xFA17])  # faults' own draws: the world's stream is untouched
         self.geometry = track.geometry()
         self.vehicle = VehicleModel(profile, model)
         self.state = CarState.at(np.repeat(self.geometry.start_pose[None, :], n, axis=0))
@@ -86,7 +87,8 @@ class World:
         delivered = []
         if self.stereo:
             while self.next_frame_t <= self.t + 1e-9:
-                if self._fault("detection_dropout") is None:
+                drop = self._fault("detection_dropout")
+                if drop is None or self.fault_rng.random() >= drop.p("probability", 1.0):
                     noise = self._fault("pixel_noise")
                     fp = self._fault("false_positives")
                     pose = self.state.pose()

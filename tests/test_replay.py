@@ -1,6 +1,7 @@
 """Process replay: a drive logged by the daemon (through the bus and zenoh) replays exactly through
 a fresh core; a change in the core's behaviour is caught; cut and corrupt logs are handled."""
 
+import json
 import shutil
 from pathlib import Path
 
@@ -19,7 +20,7 @@ def drive(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("replay")
     prof = load_profile("rc-1-10")
     track = load_track(DEFAULT_TRACK).scaled(prof.track.scale)
-    res = run_demo(track, prof, "rc-1-10", laps=1, policy="pure-pursuit", log_dir=str(tmp), max_time_s=9.0)
+    res = run_demo(track, prof, "rc-1-10", laps=1, policy="pure-pursuit", log_dir=str(tmp), max_time_s=14.0)
     assert res["reached_driving"]
     return Path(res["log"])
 
@@ -210,7 +211,7 @@ DATA = Path(__file__).resolve().parent / "data"
 
 
 def test_the_committed_drive_replays_exactly_and_a_change_is_caught():
-    """tests/data/drive-rc-fsg: a full lap recorded by the demo (re-record: tests/data/record_drive.py)."""
+    """tests/data/drive-rc-fsg: the demo's first 16 s recorded (re-record: tests/data/record_drive.py)."""
     import json
     import sys
 
@@ -226,6 +227,50 @@ def test_the_committed_drive_replays_exactly_and_a_change_is_caught():
         pytest.skip(f"exact replay is promised on the build that recorded the drive; this one differs: {str(diff)[:300]}")
     rep = replay(log)
     assert rep.mismatches == 0, f"the core's behaviour changed (re-record if deliberate): {rep.first_mismatch}"
-    assert rep.inputs > 20_000 and rep.outputs_compared > 15_000
+    # 16 s simulated (11 s of driving; race control stops the drive at its time limit, a DNF)
+    assert rep.inputs > 12_000 and rep.outputs_compared > 8_000
     changed = replay(log, overrides={"model": None, "core": {"recent_s": 0.5}})
     assert changed.mismatches > 0 and changed.first_mismatch["t"] > 5.0
+
+
+def test_an_open_segment_of_a_killed_drive_is_recovered_into_a_complete_mcap(tmp_path):
+    """A drive killed mid-segment leaves no summary or footer (and perhaps half a chunk):
+    `coneracer log recover` rewrites what is readable so that mcap's own make_reader reads it all."""
+    import shutil as sh
+
+    from mcap.reader import make_reader
+
+    from edge.drivelog import DriveLog
+    from edge.log_cli import recover
+
+    log = DriveLog(tmp_path / "logs", {"profile": "rc-1-10"}, segment_s=1000.0, flush_s=0.1, name="d")
+    for i in range(3000):
+        log.write("/loop/tick", {"t": i * 0.01}, i * 0.01)
+        log.write("/state/pose", {"t": i * 0.01, "x": i * 0.1, "y": 0.0, "yaw": 0.0, "speed_mps": 1.0,
+                                  "cov_xy": [0.0, 0.0, 0.0]}, i * 0.01)
+    seg = log.paths[-1]
+    killed = tmp_path / "killed.mcap"
+    sh.copyfile(seg, killed)  # as a kill -9 leaves it: flushed chunks, no summary, no footer
+    with open(killed, "ab") as f:
+        f.write(b"\x06\x40\x00\x00")  # and the first bytes of a chunk that never finished
+    log.close()
+    with open(killed, "rb") as f, pytest.raises(Exception):
+        list(make_reader(f).iter_messages())  # the standard reader cannot take it as it is
+    res = recover(killed)
+    assert res["cut_at"] is not None and res["messages"] > 5000
+    with open(res["out"], "rb") as f:
+        r = make_reader(f)
+        assert r.get_summary() is not None
+        msgs = list(r.iter_messages())
+    assert len(msgs) == res["messages"]
+    topics = {ch.topic for _, ch, _ in msgs}
+    assert {"/meta/drive", "/loop/tick", "/state/pose", "/foxglove/pose"} <= topics
+    ticks = [m for _, ch, m in msgs if ch.topic == "/loop/tick"]
+    assert [json.loads(m.data)["t"] for m in ticks[:3]] == [0.0, 0.01, 0.02]  # in order, from the start
+    with pytest.raises(ConeracerError, match="not an MCAP file"):
+        recover(_write(tmp_path / "junk.mcap", b"junk" * 10))
+
+
+def _write(p, data):
+    p.write_bytes(data)
+    return p

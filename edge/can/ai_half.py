@@ -70,6 +70,7 @@ class AiHalf:
         self.mission_status = NOT_SELECTED
         self.shutdown_cause = 0  # the VCU's SHUTDOWN_CAUSE (DBC value table; 0 NO_SHUTDOWN)
         self.request = Request()
+        self.sent: tuple[float, float, float, float] | None = None  # (steer, torque F, torque R, brake) of the last tick
         self.vcu_frames = 0
         self.last_vcu_t: float | None = None
 
@@ -122,6 +123,7 @@ class AiHalf:
             if brake <= 0.0:
                 torque_f = max(0.0, min(self.trq_max_f_nm, r.torque_front_nm)) if math.isfinite(r.torque_front_nm) else 0.0
                 torque_r = max(0.0, min(self.trq_max_r_nm, r.torque_rear_nm)) if math.isfinite(r.torque_rear_nm) else 0.0
+        self.sent = (steer, torque_f, torque_r, brake) if driving else None  # what this tick asks for (after the clamps)
         # NEUTRAL while a wheel still turns is an emergency brake: stay FORWARD until standstill
         direction = FORWARD if driving and (self.mission_status != FINISHED or not self.standstill) else NEUTRAL
         c = self.codec
