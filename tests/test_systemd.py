@@ -52,6 +52,36 @@ def test_edge_unit_is_a_hardened_notify_service_with_a_watchdog():
     assert "--config /etc/coneracer/edge.toml" in s["ExecStart"]
 
 
+def test_edge_unit_filters_system_calls_and_addresses_and_binds_to_the_bus():
+    u = unit("coneracer-edge.service")
+    s = u["Service"]
+    assert s["SystemCallFilter"] == "@system-service" and s["IPAddressDeny"] == "any"
+    assert s["IPAddressAllow"] == "localhost" and s["ProtectProc"] == "invisible"
+    assert "sys-subsystem-net-devices-can0.device" in u["Unit"]["BindsTo"]
+
+
+def _offline_security_supported() -> bool:
+    if shutil.which("systemd-analyze") is None:
+        return False
+    r = subprocess.run(["systemd-analyze", "security", "--help"], capture_output=True, text=True, timeout=30)
+    return "--offline" in r.stdout
+
+
+@pytest.mark.skipif(not _offline_security_supported(),
+                    reason="systemd-analyze security --offline is not available (systemd >= 250: apt-get install systemd)")
+def test_edge_unit_exposure_is_at_most_2(tmp_path):
+    """`systemd-analyze security` rates what a compromised daemon could reach: 10 is none of the
+    sandboxing, 0 all of it; the car's unit must stay at 2.0 or below."""
+    import re
+
+    (tmp_path / "coneracer-edge.service").write_text((UNITS / "coneracer-edge.service").read_text())
+    r = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(tmp_path / "coneracer-edge.service")],
+                       capture_output=True, text=True, timeout=60)
+    m = re.search(r"Overall exposure level for coneracer-edge.service: ([0-9.]+)", r.stdout)
+    assert m, r.stdout[-500:] + r.stderr[-500:]
+    assert float(m.group(1)) <= 2.0, r.stdout
+
+
 def test_network_units_describe_vcan0_and_can0_at_500k():
     # networkd files are not units systemd-analyze verifies; hold them to what networkd needs
     assert unit("80-vcan0.netdev")["NetDev"]["Kind"] == "vcan"
