@@ -51,8 +51,10 @@ def _deliver(tamper, t, kind, item):
 
 def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mission: str = "trackdrive",
                     max_time_s: float | None = None, core_cfg: CoreConfig | None = None, tamper=None,
-                    res_at_s: float | None = None, stop_when=None, keep_records: bool = False) -> EdgeRun:
-    world = World(track, profile, laps=laps, seed=seed, stereo=True, max_time_s=max_time_s)
+                    res_at_s: float | None = None, stop_when=None, keep_records: bool = False, faults=None) -> EdgeRun:
+    """`faults`: a FaultPlan whose world faults (sensors, actuators) act on the drive (CAN faults need
+    the bus: hil/lockstep.py)."""
+    world = World(track, profile, laps=laps, seed=seed, stereo=True, max_time_s=max_time_s, faults=faults)
     core = EdgeCore(profile, policy, core_cfg or CoreConfig(laps=laps, seed=seed))
     vcu = Vcu(profile)
     op = vcu.operator

@@ -95,10 +95,10 @@ def judge(row: dict, res: dict, path) -> dict:
             if s and run_start is None:
                 run_start = t
             elif not s and run_start is not None:
-                stand = max(stand, t - run_start)
+                stand = max(stand, float(t - run_start))
                 run_start = None
         if run_start is not None:
-            stand = max(stand, min(end_drive, float(p[-1, 0])) - run_start)
+            stand = max(stand, float(min(end_drive, float(p[-1, 0])) - run_start))
     cause = emergency[1] if emergency else None
     # race control's RES stopped it, and the car had not latched a safe stop of its own before
     edge_t = res.get("edge_fault_t")
