@@ -44,6 +44,7 @@ from edge.supervisor import Supervisor, SupervisorConfig, Vitals
 from edge.zenoh_io import decode_estop
 
 STANDSTILL_RPM = 10.0
+ODO_MIN_DT_S = 0.004  # odometry readings closer than this are one (the VCU sends one every 10 ms)
 NEEDED_VCU = ("VCU2AI_Status", "VCU2AI_Speeds", "VCU2AI_Steer")  # the car cannot drive on stale ones  # the VCU's own standstill threshold (ADS-DV)
 
 ORANGE = COLOUR_CODE["orange"]
@@ -174,7 +175,12 @@ class EdgeCore:
         self.yaw_kin = speed * math.tan(self.steer_meas) / veh.wheelbase_m
         beta = side_slip(self.profile, speed, w, self.steer_meas, self.cfg.slip_model)
         self.speed, self.yaw_rate = speed, w
-        self.odo.append((t, speed, w, beta, gyro))
+        if self.odo and t - self.odo[-1][0] < ODO_MIN_DT_S:
+            # a second reading within a few ms (a duplicated or flooded frame): the latest stands for
+            # both, so a flood cannot queue up predictions for the next camera frame to pay for
+            self.odo[-1] = (t, speed, w, beta, gyro)
+        else:
+            self.odo.append((t, speed, w, beta, gyro))
         if self.last_odo_t is None:
             self.slam.predict(0.0, 0.0, t)
         self.last_odo_t = t

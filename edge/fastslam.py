@@ -54,6 +54,9 @@ class SlamConfig:
     gate_chi2: float = 11.8  # Mahalanobis gate, 2 dof (~99.7 %)
     new_landmark_chi2: float = 16.0  # beyond this for every landmark: a new one
     max_observations: int = 100
+    # landmarks a particle may hold: FS tracks have up to about 700 cones; a map that would grow past
+    # this is false detections (each update's cost grows with it): new ones are dropped, SLAM unhealthy
+    max_landmarks: int = 2048
     max_range_m: float = 15.0
     min_range_m: float = 2.0  # nearer cones fall below the cameras' view
     half_fov_rad: float = 0.7
@@ -178,6 +181,7 @@ class Health:
     merged_landmarks: int = 0  # landmarks dropped as a twin of another (the same cone mapped twice)
     smoothings: int = 0  # pose-graph smoothings applied to the map and the particles
     smoothings_refused: int = 0  # solved but not applied (no gain, or a correction beyond the bounds)
+    map_full_frames: int = 0  # frames whose new landmarks found no room (max_landmarks): unhealthy
     last_ess: float = 0.0
     healthy: bool = True
 
@@ -255,6 +259,9 @@ class FastSlam:
         self._old_hits: deque = deque()  # (odometer, old landmarks matched) of recent frames
         self._pending: dict | None = None  # a submitted smoothing: its job and what to apply it against
         self._jobs = 0  # smoothings submitted so far (the id of the last one)
+        self._map_full = False  # this update dropped new landmarks for want of room
+        if config.smooth:
+            import edge.lap_smoother  # noqa: F401  (now, not in the step of the first smoothing: scipy takes 0.1 s)
         if config.smooth_apply not in ("frames", "ready"):
             from edge.errors import ConeracerError
 
@@ -592,6 +599,9 @@ class FastSlam:
         if self.kernels:
             need = int((matched == -2).sum(axis=0).max()) if len(xy) else 0
             while need and int((~self.active).sum(axis=1).min()) < need:
+                if 2 * self.capacity > c.max_landmarks:
+                    self._map_full = True  # the kernel skips the new landmarks that find no slot
+                    break
                 self._grow()
                 used = np.pad(used, ((0, 0), (0, self.capacity - used.shape[1])))
             self.health.new_landmarks += update_landmarks(
@@ -653,9 +663,14 @@ class FastSlam:
                     self.lm_colour[idx[unknown], k[unknown]] = colour[j]
             new = np.flatnonzero(matched[j] == -2)
             if len(new):
-                if self.active[new].all(axis=1).any():
+                full = self.active[new].all(axis=1)
+                if full.any() and 2 * self.capacity > c.max_landmarks:
+                    self._map_full = True
+                    new = new[~full]
+                elif full.any():
                     self._grow()
                     used = np.pad(used, ((0, 0), (0, self.capacity - used.shape[1])))
+            if len(new):
                 slot = np.argmin(self.active[new], axis=1)  # first free slot per particle
                 world = self.pose[new, :2] + rot[new] @ z
                 self.lm[new, slot] = world
@@ -674,7 +689,10 @@ class FastSlam:
         w /= w.sum()
         ess = 1.0 / np.sum(w * w)
         self.health.last_ess = float(ess)
-        self.health.healthy = bool(np.all(np.isfinite(self.pose)) and np.isfinite(ess))
+        self.health.healthy = bool(np.all(np.isfinite(self.pose)) and np.isfinite(ess)) and not self._map_full
+        if self._map_full:
+            self.health.map_full_frames += 1
+            self._map_full = False
         if ess < self.cfg.resample_ess_frac * self.cfg.particles:
             idx = self._systematic_resample(w)
             # fancy indexing copies: no two particles share landmark storage afterwards

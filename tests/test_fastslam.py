@@ -388,3 +388,20 @@ def test_the_compiled_near_slot_prefilter_is_the_numpy_one():
         out = np.empty(cap, np.int64)
         got = out[:near_slots(lm, active, mu, reach * reach, out)]
         assert np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("use_numba", [True, False])
+def test_a_flood_of_false_cones_fills_the_map_to_its_cap_and_slam_says_unhealthy(use_numba):
+    """Random detections (an attacker, a broken detector) grow the map; past max_landmarks the new
+    ones are dropped and SLAM reports itself unhealthy (the supervisor's safe stop), so no update
+    grows slower without bound."""
+    slam = FastSlam(SlamConfig(particles=10, max_landmarks=128, use_numba=use_numba, smooth=False, seed=1))
+    rng = np.random.default_rng(0)
+    unhealthy = 0
+    for k in range(20):
+        slam.predict(0.0, 0.0, 0.04 * k)
+        xy = np.column_stack([rng.uniform(2.5, 12.0, 100), rng.uniform(-4.0, 4.0, 100)])
+        slam.update(xy, np.tile(np.eye(2) * 1e-3, (100, 1, 1)), np.zeros(100, np.int8), t=0.04 * k)
+        unhealthy += not slam.health.healthy
+    assert slam.capacity <= 128
+    assert slam.health.map_full_frames > 0 and unhealthy > 0
