@@ -9,15 +9,17 @@ Beside it, as the in-process baseline, the same number of valid driving periods 
 
     python bench/fuzz.py [--can-frames 1000000] [--payloads 100000] [--seed 0] [--json]
 
---json prints {can_frames, payloads, escaped, limit_violations, slowest_handler_ms,
-slowest_handler, bad_counted, ticks, baseline_tick_p99_ms, by_handler_max_ms, first_escape,
-first_violation, wall_s}. Exit 1 when anything escaped or a limit broke.
+--json prints {can_frames, payloads, escaped, limit_violations, slowest_handler_ms (CPU time of
+the slowest handler call: its own work), slowest_handler_wall_ms (wall time, which a busy machine's
+preemption adds to), slowest_handler, bad_counted, ticks, baseline_tick_p99_ms, by_handler_max_ms,
+first_escape, first_violation, wall_s}. Exit 1 when anything escaped or a limit broke.
 """
 
 from __future__ import annotations
 
 import _path  # noqa: F401  (first: import path and one-core pinning)
 import argparse
+import gc
 import json
 import sys
 import time
@@ -37,6 +39,7 @@ def main() -> int:
     ap.add_argument("--profile", default="rc-1-10")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--dump-slowest", metavar="FILE", help="write the slowest call's payload here")
     a = ap.parse_args()
     prof = load_profile(a.profile)
     pol = PurePursuitPolicy(prof)
@@ -52,9 +55,14 @@ def main() -> int:
         t0 = time.perf_counter()
         base.tick(t)
         ticks.append(time.perf_counter() - t0)
+    gc.collect()
+    gc.freeze()  # as the edge daemon does after its warm-up: start-up's objects out of the collector's way
     wall0 = time.perf_counter()
     rep = hammer(EdgeCore(prof, pol, CoreConfig(seed=a.seed)), np.random.default_rng(a.seed), a.can_frames, a.payloads)
     res = rep.as_dict()
+    if a.dump_slowest and rep.slowest_input is not None:
+        with open(a.dump_slowest, "wb") as f:
+            f.write(rep.slowest_input)
     res.update(baseline_tick_p99_ms=round(float(np.percentile(ticks, 99)) * 1e3, 3),
                wall_s=round(time.perf_counter() - wall0, 1), profile=a.profile, seed=a.seed)
     if a.json:
@@ -62,8 +70,8 @@ def main() -> int:
     else:
         print(f"fuzz: {rep.can_frames} CAN frames, {rep.payloads} payloads into the core ({a.profile}), {res['wall_s']} s")
         print(f"escaped {rep.escaped}, limit violations {rep.limit_violations}, counted as bad {rep.bad_counted}")
-        print(f"slowest handler call {rep.slowest_handler_ms} ms ({rep.slowest_handler}; goal <= 20 ms); "
-              f"a valid tick's p99 {res['baseline_tick_p99_ms']} ms")
+        print(f"slowest handler call {rep.slowest_handler_ms} ms of CPU ({rep.slowest_handler}; goal <= 20 ms), "
+              f"{rep.slowest_handler_wall_ms} ms of wall time; a valid tick's p99 {res['baseline_tick_p99_ms']} ms")
         for k in ("first_escape", "first_violation"):
             if res[k]:
                 print(f"{k}: {res[k]}")

@@ -23,6 +23,7 @@ for as long as it can before it exits, never leaving the last command standing.
 
 from __future__ import annotations
 
+import gc
 import json
 import queue
 import threading
@@ -92,6 +93,10 @@ class EdgeDaemon:
                                 cone_size_m=(2.0 * tr.cone_radius_m, tr.cone_height_m))
         self.ready = False
         self.warm_up()
+        # what start-up made (modules, the model, the warm-up's garbage) out of the collector's way:
+        # a full collection over it in the loop is a pause of tens of ms (bench/fuzz.py saw 78 ms)
+        gc.collect()
+        gc.freeze()
         self._open_zenoh()  # before run(): opening a session takes a while, the loop must not wait on it
 
     def warm_up(self, ticks: int = 30) -> None:

@@ -10,7 +10,8 @@ extreme signal values among them.
 `hammer(core, ...)` sends them into an `EdgeCore` between valid driving periods, ticks it, and
 returns what a fuzz run reports: how many escaped the handlers (raised), how many outputs broke
 the safety limits (steering past its maximum, torque with brake, non-finite values), and the
-slowest handler call. `bench/fuzz.py` and `tests/test_fuzz.py` run it.
+slowest handler call (its CPU time, the handler's own work, and its wall time, which a shared
+machine's preemption adds to). `bench/fuzz.py` and `tests/test_fuzz.py` run it.
 """
 
 from __future__ import annotations
@@ -153,16 +154,18 @@ class FuzzReport:
     payloads: int = 0
     escaped: int = 0
     limit_violations: int = 0
-    slowest_handler_ms: float = 0.0
+    slowest_handler_ms: float = 0.0  # CPU time of the slowest call (this thread's: the handler's own work)
     slowest_handler: str = ""
+    slowest_handler_wall_ms: float = 0.0  # wall time of the slowest call (includes the machine's preemption, GC)
     bad_counted: int = 0
     ticks: int = 0
     first_escape: str | None = None
     first_violation: str | None = None
     by_handler_max_ms: dict = field(default_factory=dict)
+    slowest_input: bytes | None = field(default=None, repr=False)  # the payload of the slowest call
 
     def as_dict(self) -> dict:
-        return dict(self.__dict__)
+        return {k: v for k, v in self.__dict__.items() if k != "slowest_input"}
 
 
 def _check_frames(core, frames) -> str | None:
@@ -198,6 +201,7 @@ def hammer(core, rng: np.random.Generator, n_can: int, n_payloads: int, tick_eve
     size = tuple(core.profile.stereo.image_size)
 
     def call(name, fn, *args):
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         try:
             out = fn(t, *args)
@@ -206,11 +210,14 @@ def hammer(core, rng: np.random.Generator, n_can: int, n_payloads: int, tick_eve
             if rep.first_escape is None:
                 rep.first_escape = f"{name}: {type(e).__name__}: {str(e)[:120]}"
             out = None
-        ms = (time.perf_counter() - t0) * 1e3
+        wall = (time.perf_counter() - t0) * 1e3
+        ms = (time.thread_time() - c0) * 1e3
+        rep.slowest_handler_wall_ms = max(rep.slowest_handler_wall_ms, round(wall, 3))
         if ms > rep.by_handler_max_ms.get(name, 0.0):
             rep.by_handler_max_ms[name] = round(ms, 3)
         if ms > rep.slowest_handler_ms:
             rep.slowest_handler_ms, rep.slowest_handler = round(ms, 3), name
+            rep.slowest_input = args[0] if args and isinstance(args[0], bytes) else None
         return out
 
     def drive_period():
