@@ -60,7 +60,7 @@ def test_sim_json_contract():
 
 def test_sim_plot(tmp_path):
     out = tmp_path / "drive.png"
-    run("edge", "sim", "--generate", "seed", "--seed", "3", "--profile", "rc-1-10", "--laps", "1", "--no-stereo",
+    run("edge", "sim", "--generate", "seed", "--seed", "0", "--profile", "rc-1-10", "--laps", "1", "--no-stereo",
         "--plot", str(out), check=0)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
