@@ -195,7 +195,7 @@ def check(cfg: EdgeConfig, where=None) -> EdgeConfig:
         raise ConeracerError(f"{where(BY_ATTR['envelope'])}: {e}") from None
     if cfg.model_sha256 is not None and not SHA256.match(cfg.model_sha256):
         raise ConeracerError(f"{where(BY_ATTR['model_sha256'])}: want the model's SHA-256 as 64 hex digits "
-                             "(sha256sum MODEL.onnx), got {cfg.model_sha256!r}")
+                             f"(sha256sum MODEL.onnx), got {cfg.model_sha256!r}")
     if cfg.log_dir is not None:
         check_log_dir(cfg.log_dir, where(BY_ATTR["log_dir"]))
     return replace(cfg, can=replace(cfg.can, **can), zenoh=replace(cfg.zenoh, **zen), **over)

@@ -110,7 +110,7 @@ def encode_estop(pressed: bool = True, source: str = "cli") -> bytes:
     return json.dumps({"schema": ESTOP_SCHEMA, "version": ESTOP_VERSION, "pressed": bool(pressed), "source": source}).encode()
 
 
-ESTOP_MAX_BYTES = 1024
+SMALL_MAX_BYTES = 1024  # an e-stop or clock message
 CLOCK_SCHEMA = "coneracer/clock"
 CLOCK_VERSION = 1
 
@@ -121,7 +121,7 @@ def encode_clock(period: int, t: float) -> bytes:
 
 def decode_clock(payload: bytes) -> int:
     """The period a lock-step HIL's clock message closes; PayloadError when it is malformed."""
-    doc = load(payload, "clock", ESTOP_MAX_BYTES)
+    doc = load(payload, "clock", SMALL_MAX_BYTES)
     if not isinstance(doc, dict) or doc.get("schema") != CLOCK_SCHEMA or not exact_int(doc.get("version"), CLOCK_VERSION):
         raise PayloadError(f"clock: expected schema {CLOCK_SCHEMA!r} version {CLOCK_VERSION}")
     k = doc.get("period")
@@ -132,7 +132,7 @@ def decode_clock(payload: bytes) -> int:
 
 def decode_estop(payload: bytes) -> bool:
     """True when the payload presses the e-stop; raises PayloadError (a ConeracerError) when it is malformed."""
-    doc = load(payload, "estop", ESTOP_MAX_BYTES)
+    doc = load(payload, "estop", SMALL_MAX_BYTES)
     if not isinstance(doc, dict) or doc.get("schema") != ESTOP_SCHEMA or not exact_int(doc.get("version"), ESTOP_VERSION):
         raise PayloadError(f"estop: expected schema {ESTOP_SCHEMA!r} version {ESTOP_VERSION}")
     if not isinstance(doc.get("pressed"), bool):

@@ -120,7 +120,7 @@ def payloads(rng: np.random.Generator, n: int, image_size=(640, 480)):
         elif r < 0.1:
             yield handler, rng.bytes(int(rng.integers(0, 300)))
         elif r < 0.15:
-            yield handler, makers[k]() and json.dumps(makers[k]()).encode()  # a valid message
+            yield handler, json.dumps(makers[k]()).encode()  # a valid message
         else:
             doc = makers[k]()
             for _ in range(int(rng.integers(1, 4))):
