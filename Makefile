@@ -38,7 +38,7 @@ test-fast: $(STAMP_DEV)
 bench: $(STAMP_DEV)
 	$(PY) bench/world.py
 
-# The shipped model from scratch (README, "The shipped model, measured"): its two training runs at
+# The shipped model from scratch (docs/results/training.md): its two training runs at
 # once, one core each, then the selection of their snapshots on validation tracks (2 jobs), then the
 # planner it drives under (trained under map-pursuit/2, it drives under /4). About 55 min on a
 # 2-core machine. RUNS=... puts the run folders elsewhere; MODEL=... the model.

@@ -1,4 +1,4 @@
-"""Pure pursuit (ground truth) on every real circuit with both profiles: the table in the README.
+"""Pure pursuit (ground truth) on every real circuit with both profiles: the table in docs/results/measured.md.
 
     python bench/circuits.py [--tracks ../shared/tracks] [--laps 2] [--json]
 

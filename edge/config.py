@@ -21,7 +21,7 @@
     [slam]
     particles = 100
     seed = 0
-    # any other SlamConfig setting (edge/fastslam.py; README, SLAM), e.g. odometry_trapezoid = true
+    # any other SlamConfig setting (edge/fastslam.py; docs/slam.md), e.g. odometry_trapezoid = true
     [log]
     dir = "logs"                             # "" disables the drive log
     segment_s = 60.0

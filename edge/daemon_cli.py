@@ -14,7 +14,7 @@ def register_edge(sub) -> None:
     p = sub.add_parser("edge", help="the car's runtime (edge daemon)", description="The car's runtime.")
     esub = p.add_subparsers(dest="edge_command", metavar="SUBCOMMAND", required=True)
     run = esub.add_parser("run", help="run the edge daemon",
-                          description="Detections and odometry in, ADS-DV frames out; see README 'Edge daemon'.")
+                          description="Detections and odometry in, ADS-DV frames out; see docs/edge-daemon.md.")
     run.add_argument("--config", metavar="TOML", help="config file (see edge/config.py); flags override it")
     run.add_argument("--can", metavar="SPEC", help="virtual:NAME | socketcan:CHANNEL (default: the config's [can], else ~/.canrc)")
     run.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", help="e.g. tcp/127.0.0.1:7447")

@@ -23,7 +23,7 @@ steering angle, and the profile (for scale and limits).
   that pure pursuit on the same SLAM map (edge/map_pursuit.py, at the envelope's lateral budget
   `HINT_AGGRESSIVENESS`) would ask for now, as steer / steer_max and v_ref / v_max. Shape (4K + 5,).
   The runner computes the hint (`hint=(steer_rad, v_ref_mps)`, edge/envelope.py `SpeedEnvelope.plan`)
-  and passes it in; the encoder itself keeps no state. Why (measured, README "Training"): the
+  and passes it in; the encoder itself keeps no state. Why (measured, docs/training.md): the
   boundary/3 models lost real layouts in hairpins by steering too little at the apex, where the
   planner, rounded to the action table and held as the network's actions are, lapped 14 of 15.
 - `bitmap/1` (the seed's input, at a size a small network can use): an egocentric raster, the car

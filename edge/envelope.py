@@ -14,7 +14,7 @@ names it in its metadata (`speed_envelope`: JSON `{"id": "map-pursuit/2", "aggre
 and the car's runner (edge/policy.py) applies exactly that one; a model without the key drives
 without an envelope, as it was trained.
 
-Why it exists (measured, README "Training"): the boundary/2 model, trained without it, arrived at the
+Why it exists (measured, docs/training.md): the boundary/2 model, trained without it, arrived at the
 tight generator's hairpins too fast and left the track (0 of 10 tight tracks, 16 of 20 hard); with
 the envelope at run time only, the same network lapped 7 of 10 and 19 of 20.
 """

@@ -100,7 +100,7 @@ class SlamConfig:
     smooth_max_frames: int = 6000  # history kept for the graph, 4 min at 25 Hz (older frames are forgotten;
     # a quarter more between trims)
     smooth_assoc_radius_m: float = 1.0
-    # options, off by default (README, SLAM: they make SLAM measured against the truth better, and
+    # options, off by default (docs/slam.md: they make SLAM measured against the truth better, and
     # the shipped model drive worse on the real layouts); CoreConfig.slam / `--slam KEY=VALUE` set them:
     # landmarks this near that no frame saw both of are one cone mapped twice, merged in the graph (m; 0: never)
     smooth_twin_radius_m: float = 0.0

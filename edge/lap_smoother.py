@@ -16,7 +16,7 @@ The graph: one pose per camera frame (x, y, heading), one position per cone of t
 
 It is solved by Gauss-Newton on the sparse normal equations (scipy's SuperLU), with Huber weights
 on the observations so that a stray observation cannot pull the map (a consistent set of wrong
-matches at a loop closure can: README, SLAM). `solve` is pure: the same inputs give the same
+matches at a loop closure can: docs/slam.md). `solve` is pure: the same inputs give the same
 result, so a drive replays exactly.
 """
 

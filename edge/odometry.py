@@ -4,13 +4,13 @@ Two models (`SLIP_MODELS`): `kinematic` (the default) and `single-track`. The si
 the car far better (below), and SLAM measured against the truth gains from it on rc-1-10's hard
 tracks, but the car drove worse with it: over 105 eval tracks the shipped model lapped 89 against
 91 and the car's pure pursuit 93-95 against 99, and the model shipped later 13 against 15 of the 15
-real layouts (README, SLAM). So it is an option (`CoreConfig.slip_model`, `coneracer slam eval
+real layouts (docs/slam.md). So it is an option (`CoreConfig.slip_model`, `coneracer slam eval
 --slip-model`) until that is understood.
 
 The motion model moves the car along heading + slip. The kinematic bicycle's slip,
 atan(l_r / L tan(steer)), is right only at walking pace: cornering, the rear tyres run at a slip
 angle that carries the car outwards, and the wheel odometry alone cannot see it. Measured on 6 of
-the HIL's generated hard tracks, driven on the truth (README, SLAM): at 0.6-1.0 of mu g of lateral
+the HIL's generated hard tracks, driven on the truth (docs/slam.md): at 0.6-1.0 of mu g of lateral
 acceleration the kinematic slip was off by 0.07-0.14 rad on average (0.12 rad sd) at
 rc-1-10 and 0.05-0.06 rad at the ADS-DV, enough to put the car 0.4 m off within a second of a
 hairpin at rc-1-10 scale, where too few cones were in view to pull it back.

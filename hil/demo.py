@@ -33,7 +33,7 @@ def free_port() -> int:
 
 # The demo's default driver: the shipped Q-network for the profile (models/<profile>.onnx, under
 # the speed envelope its metadata names), or pure pursuit on the SLAM map for a profile that has
-# no shipped model (ads-dv). README, "Training": what the shipped model laps.
+# no shipped model (ads-dv). docs/training.md: what the shipped model laps.
 
 
 def shipped_model(profile_name: str) -> str | None:

@@ -96,7 +96,7 @@ def test_eufs_comp_2021_ads_dv_full_mission_on_the_slam_map_deterministic():
     res = run_edge_direct(load_track(EUFS_COMP), prof, PurePursuitPolicy(prof), laps=2, seed=1).result
     assert_mission_done(res)
     # the hairpins are about as narrow as the car's swept width at full lock: the truth driver on the
-    # ground-truth centreline clips cones there too (README, "Edge daemon"); a regression shows as more
+    # ground-truth centreline clips cones there too (docs/edge-daemon.md); a regression shows as more
     assert res["cones_hit"] <= 20, res["cones_hit"]
 
 

@@ -193,7 +193,7 @@ def test_odometry_between_two_readings_can_be_integrated_with_their_mean():
 
 def test_the_back_end_can_take_a_share_of_the_filters_yaw_noise_for_a_learnt_gyro():
     """smooth_yaw_noise_share applies to the graph's odometry only, and only for a gyro whose bias
-    was learnt (with an unlearnt bias it made the ring below worse than no back end: README, SLAM)."""
+    was learnt (with an unlearnt bias it made the ring below worse than no back end: docs/slam.md)."""
     for gyro, share in ((True, 0.5), (False, 1.0)):
         slam = FastSlam(SlamConfig(particles=2, yaw_rate_noise_radps=0.02, smooth_yaw_noise_share=0.5))
         slam.predict(0.0, 0.0, 0.0)
@@ -282,7 +282,7 @@ def test_slam_eval_on_fsg_meets_the_pose_goals(ads_dv):
     bias is learnt at standstill, none diverges, each ends >= 5x nearer the truth than dead
     reckoning and meets the issue's goals, 0.2 m pose and 0.15 m map RMSE (measured with the
     back end: 0.089 / 0.073, 0.073 / 0.056, 0.066 / 0.057 m; without it the medians were 0.21 m;
-    the 20-seed tables are in the README, SLAM)."""
+    the 20-seed tables are in the docs/slam.md)."""
     from hil.cli import DEFAULT_TRACK
     from hil.slam_eval import run_slam_eval
     from hil.trackio import load_track

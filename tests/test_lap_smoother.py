@@ -115,7 +115,7 @@ def test_association_keeps_colours_apart_and_gates_by_distance():
 def test_outlying_observations_are_held_by_the_huber_weights():
     """40 observations a quarter-metre off (sd) are down-weighted (Huber): the map stays about
     where the others put it. (A consistent set of wrong matches at a loop closure is not caught:
-    README, SLAM, back end.)"""
+    docs/slam.md, back end.)"""
     inp, truth, cones = drifted_loop(seed=2)
     _, good = _smooth(inp)
     bad = dict(inp)

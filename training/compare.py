@@ -2,7 +2,7 @@
 
     python -m training.compare runs/A runs/B ... [--tracks 20] [--json]
 
-For the README's table (encoders, configs). Each run's network drives one lap from the start line
+For the table in docs/results/training.md (encoders, configs). Each run's network drives one lap from the start line
 of the hard generator's seeds 0..N-1 (never drawn in training) in the training environment of its
 own config (oracle map, its own encoder and reward), greedy. This is the quick comparison: it
 needs no export (a seed-report network's Q-values run into the thousands, beyond float32 export

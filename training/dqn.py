@@ -153,7 +153,7 @@ class QEnsemble(nn.Module):
     (`coneracer export A B C`, `coneracer select --ensemble K`). Snapshots of one run fail on
     different tracks; the shipped model, the mean of one run's 5 best snapshots on validation
     tracks, lapped 77 of 85 eval tracks where single snapshots of the run lapped 70 to 72
-    (README, "The shipped model, measured")."""
+    (docs/results/training.md)."""
 
     def __init__(self, nets):
         super().__init__()

@@ -153,7 +153,7 @@ def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, 
         res["baseline"] = {"policy": "pure-pursuit", **base}
         if res["mean_lap_time_s"] and base["mean_lap_time_s"]:
             res["lap_time_ratio"] = round(res["mean_lap_time_s"] / base["mean_lap_time_s"], 4)
-    # the same figures per --tracks spec (the README's table: hard, real layouts, tight)
+    # the same figures per --tracks spec (the table in docs/results/training.md: hard, real layouts, tight)
     res["groups"] = {}
     for g in dict.fromkeys(groups):
         entry = {"model": summarise([r for r in mine if r["group"] == g], laps)}
