@@ -12,10 +12,11 @@ and loops:
 - WATCHDOG=1 goes to systemd only while the loop is healthy (ticking on time, no fault latched);
 - a tick that comes later than 50 ms after its due time is reported to the core as an overrun.
 
-Clocks: `wall` (time.monotonic(), the car and a real-time HIL) or `vcu` (lock-step with a HIL:
-time advances 10 ms per VCU2AI_Status frame and the core ticks once that period's burst of VCU
-frames is in (its last, VCU2AI_Wheel_counts, or the next status), so the daemon keeps
-pace with a simulation that runs faster than real time; its watchdogs then count VCU periods).
+Clocks: `wall` (time.monotonic(), the car and a real-time HIL; SLAM's back-end result is applied
+when the worker is done, reported as a logged `/slam/ready` input) or `vcu` (lock-step with a HIL:
+a period is closed by the HIL's `car/<name>/sim/clock` message, or without zenoh by the VCU's
+burst of frames; see `_run_lockstep`), so the daemon keeps pace with a simulation that runs
+faster than real time and a drive does not depend on machine load.
 
 On any exception inside the loop the daemon sends safe frames (zero torque, brake, steering held)
 for as long as it can before it exits, never leaving the last command standing.
@@ -47,7 +48,6 @@ from edge.zenoh_io import Keys, decode_clock, make_config
 
 TELEMETRY_CHANNELS = {"state/pose": "pose", "state/map": "map", "state/health": "health", "control/action": "action"}
 OVERRUN_S = 0.05
-CLOCK_FALLBACK_S = 2.0
 
 
 @dataclass
@@ -83,7 +83,6 @@ class EdgeDaemon:
         self.frames_sent = 0
         self.vcu_periods = 0
         self.bad_clock = 0  # malformed lock-step clock messages (counted, dropped)
-        self.clock_fallback = False  # lock-step kept by CAN bursts: the HIL on zenoh sent no clock
         self.log = None
         if config.log_dir:
             meta = {"config": config.as_dict(), "profile": self.profile.name, **model_info(self.policy),
@@ -279,16 +278,15 @@ class EdgeDaemon:
         """Lock-step with a HIL: time is the VCU's period count, never the wall clock. With zenoh the
         HIL's clock message (`car/<name>/sim/clock`, after each period's sensor data and VCU frames)
         closes a period: the zenoh inputs before it, then the CAN frames on the bus, then the tick,
-        all stamped with that period, the same on every run at any machine load. Without zenoh a
+        all stamped with that period, the same on every run at any machine load (a HIL on zenoh
+        must send them: nothing here waits on the wall clock to guess otherwise). Without zenoh a
         period is the VCU's burst of frames: a VCU2AI_Status opens it (a byte-identical copy of the
         period's status does not: a duplicated frame), VCU2AI_Wheel_counts (or the next status)
-        closes it. A HIL on zenoh that sends no clock messages (an older one) is kept in time by the
-        bursts once CAN frames have come for `CLOCK_FALLBACK_S` with no clock message."""
+        closes it."""
         self._wd, self._next_wd = Notifier.watchdog_interval(), time.monotonic()
         status_id = self.core.codec.frame_id("VCU2AI_Status")
         last_id = self.core.codec.frame_id("VCU2AI_Wheel_counts")
         sim_clock = self.session is not None
-        clock_seen, first_can = False, None
         waiting: list = []  # zenoh inputs of the period its clock message has not closed yet
         ticked = 0
         status_data = None  # this period's VCU2AI_Status bytes, until it ticks
@@ -298,12 +296,6 @@ class EdgeDaemon:
                 try:
                     ch, payload = self.inbox.get(timeout=0.05)
                 except queue.Empty:
-                    if not clock_seen:
-                        if first_can is None and (m := self.bus.recv(timeout=0.0)) is not None:
-                            first_can = (time.monotonic(), m)
-                        if first_can is not None and time.monotonic() - first_can[0] > CLOCK_FALLBACK_S:
-                            sim_clock = False  # this HIL keeps no sim clock: bursts from here on
-                            self.clock_fallback = True
                     continue
                 if ch != "/sim/clock":
                     waiting.append((ch, payload))
@@ -313,25 +305,16 @@ class EdgeDaemon:
                 except PayloadError:
                     self.bad_clock += 1
                     continue
-                clock_seen = True
                 self.vcu_periods = k + 1
                 t = self._now()
                 for item in waiting:
                     self._handle(*item)
                 waiting.clear()
-                if first_can is not None:
-                    self._can(t, first_can[1])
-                    first_can = None
                 while (msg := self.bus.recv(timeout=0.0)) is not None:
                     self._can(t, msg)
                 self._tick(t)
                 continue
-            msg = first_can[1] if first_can is not None else self.bus.recv(timeout=0.05)
-            first_can = None
-            for item in waiting:
-                self._handle(*item)
-            waiting.clear()
-            self._drain_zenoh()
+            msg = self.bus.recv(timeout=0.05)
             if msg is None:
                 continue
             if msg.arbitration_id == status_id and not (ticked < self.vcu_periods and bytes(msg.data) == status_data):
