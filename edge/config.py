@@ -118,7 +118,7 @@ SCHEMA = (
     Key("policy", "sha256", "model_sha256", str, empty_is_none=True),
     Key("policy", "budget_ms", "budget_ms", float, 0.05, 100.0),
     Key("policy", "envelope", "envelope", object, flag="--envelope"),  # edge/envelope.py parse_setting checks it
-    Key("mission", "laps", "laps", int, 1, 100, flag="--laps"),
+    Key("mission", "laps", "laps", int, 1, 1000, flag="--laps"),
     Key("slam", "particles", "particles", int, 1, 5000, flag="--particles"),
     Key("slam", "seed", "seed", int, 0, 2**32 - 1, flag="--seed"),
     Key("log", "dir", "log_dir", str, empty_is_none=True, flag="--log-dir"),

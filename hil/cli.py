@@ -74,7 +74,7 @@ def register_sim(sub) -> None:
     )
     _add_track_source(p, required=False)
     p.add_argument("--profile", default="ads-dv", help="vehicle profile name or .toml path (default ads-dv)")
-    p.add_argument("--laps", type=count(1, 100), default=2, help="laps to drive (default 2)")
+    p.add_argument("--laps", type=count(1, 1000), default=2, help="laps to drive (default 2)")
     p.add_argument("--model", choices=("dynamic", "kinematic"), default="dynamic", help="vehicle model (default dynamic)")
     p.add_argument("--no-stereo", action="store_true", help="skip the stereo camera model (faster)")
     p.add_argument("--max-time", type=seconds(0.01, 1e6), default=None, help="DNF after this many simulated seconds")
@@ -226,7 +226,7 @@ def register_hil(sub) -> None:
                      help="virtual:NAME (in-process, default) or socketcan:CHANNEL (vcan0, can0)")
     run.add_argument("--profile", default="ads-dv", help="vehicle profile (default ads-dv)")
     run.add_argument("--mission", default="trackdrive", help="mission selected by the operator (default trackdrive)")
-    run.add_argument("--laps", type=count(1, 100), default=2, help="laps of the mission (default 2)")
+    run.add_argument("--laps", type=count(1, 1000), default=2, help="laps of the mission (default 2)")
     run.add_argument("--driver", choices=("truth", "external"), default="truth",
                      help="the AI on the bus: truth = pure pursuit on ground truth through the AI half of the protocol, "
                      "in this process; external = another process on the bus (the edge daemon, coneracer hil ai)")
@@ -339,7 +339,7 @@ def register_slam(sub) -> None:
                          "print pose and map errors. Without a track: the built-in FSG layout.")
     _add_track_source(ev, required=False)
     ev.add_argument("--profile", default="ads-dv")
-    ev.add_argument("--laps", type=count(1, 100), default=2)
+    ev.add_argument("--laps", type=count(1, 1000), default=2)
     ev.add_argument("--particles", type=count(1, 5000), default=100)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--plot", metavar="PNG", help="true path, SLAM path, dead reckoning, cones, the map, error over time")

@@ -58,7 +58,8 @@ def default_policy(profile_name: str, policy: str | None = None) -> tuple[str, s
 
 def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | None = None, model: str | None = None,
              log_dir: str | None = "out/logs", seed: int = 0, faults=None, max_time_s: float | None = None,
-             particles: int = 100, res_at_s: float | None = None, envelope: str = "model") -> dict:
+             particles: int = 100, res_at_s: float | None = None, envelope: str = "model", on_daemon=None,
+             path_every: int = 1) -> dict:
     from edge.daemon import EdgeDaemon
     from hil.lockstep import run_lockstep
 
@@ -71,6 +72,8 @@ def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | N
     cfg = replace(EdgeConfig(), profile=profile_arg, policy=policy, model=model, envelope=envelope, laps=laps, particles=particles,
                   seed=seed, log_dir=log_dir, clock="vcu", zenoh=ZenohConfig(car="sim", connect=(endpoint,)))
     daemon = EdgeDaemon(cfg, can_spec=f"virtual:{channel}")  # loads and checks the policy before the HIL starts
+    if on_daemon is not None:
+        on_daemon(daemon)  # a bench's probe, before the drive starts
     errors: list[BaseException] = []
     thread = threading.Thread(target=lambda: _run(daemon, errors), name="edge-daemon", daemon=True)
 
@@ -84,7 +87,7 @@ def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | N
     try:
         hil = run_lockstep(track, profile, can_spec=f"virtual:{channel}", laps=laps, seed=seed, driver="external",
                            clock="lockstep", zenoh_listen=endpoint, car="sim", faults=faults, max_time_s=max_time_s,
-                           res_at_s=res_at_s, on_ready=start_daemon, ai_alive=thread.is_alive)
+                           res_at_s=res_at_s, on_ready=start_daemon, ai_alive=thread.is_alive, path_every=path_every)
     finally:
         daemon.stop()
         thread.join(timeout=10)
@@ -148,7 +151,7 @@ def register_demo(sub) -> None:
                                    "(SLAM, the shipped policy, the safety supervisor).")
     _add_track_source(p, required=False)
     p.add_argument("--profile", default=None, help="vehicle profile (default: rc-1-10)")
-    p.add_argument("--laps", type=count(1, 100), default=2)
+    p.add_argument("--laps", type=count(1, 1000), default=2)
     p.add_argument("--policy", choices=("onnx", "pure-pursuit"), default=None,
                    help="default: the shipped model (models/<profile>.onnx) where the profile has one, else pure-pursuit")
     p.add_argument("--model", default=None, help="an ONNX model (implies --policy onnx)")

@@ -177,14 +177,15 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                  res_at_s: float | None = None, ai_stop_at_s: float | None = None, stereo: bool = False,
                  faults: FaultPlan | None = None, zenoh_listen: str | None = None, car: str = "sim",
                  driver: str = "truth", clock: str = "lockstep", liveness_s: float = LIVENESS_S,
-                 on_ready=None, ai_alive=None) -> HilResult:
+                 on_ready=None, ai_alive=None, path_every: int = 1) -> HilResult:
     """Run a mission. `driver`: `truth` (the built-in AI, in this process) or `external` (an AI
     process on the bus, e.g. the edge daemon or `coneracer hil ai`). `clock`: `lockstep` (the world
     waits for the AI's answer each period as long as it takes: an AI silent for `liveness_s` of wall
     time, or one `ai_alive()` reports gone, ends the run as a HarnessError, never as a protocol
     event) or `realtime` (10 ms periods on the wall clock: an AI that does not answer in time is
     missing, as on the car). CAN faults in the AI2VCU direction act on the external AI's frames
-    between the bus and the VCU."""
+    between the bus and the VCU. `path_every`: keep every n-th step of the driven path (a long
+    soak keeps its memory flat)."""
     if mission not in MISSIONS:
         raise ConeracerError(f"unknown mission {mission!r}: use one of {', '.join(MISSIONS)}")
     if driver not in ("truth", "external") or clock not in ("lockstep", "realtime"):
@@ -292,7 +293,8 @@ def run_lockstep(track: Track, profile: Profile, *, can_spec: str = "virtual:con
                 for _, frame in step.detections:
                     link.publish(frame)
                 link.publish_imu(world.t, step.wheels)  # last: an AI in lock-step waits for it
-            trace.append((world.t, world.state.x[0], world.state.y[0], world.state.vx[0]))
+            if period % path_every == 0:
+                trace.append((world.t, world.state.x[0], world.state.y[0], world.state.vx[0]))
             if dnf_at is None and world.race.race.dnf[0]:
                 dnf_at = round(world.t, 3)
     finally:
