@@ -8,6 +8,11 @@
     car = "sim"                              # key prefix car/<car>/...
     connect = ["tcp/127.0.0.1:7447"]         # loopback only; multicast scouting is always off
     listen = []
+    [ground]     # optional: a ground station off the car, TLS and user/password only (docs/ground-station.md)
+    listen = "tls/192.168.1.10:7448"         # an IP literal of the car's own interface
+    certificate = "/etc/coneracer/tls/car.pem"
+    private_key = "/etc/coneracer/tls/car.key"
+    users = "/etc/coneracer/ground-users.txt"  # zenoh's user:password dictionary
     [vehicle]
     profile = "ads-dv"                       # a shipped profile name or a path to a profile TOML
     [policy]
@@ -62,9 +67,19 @@ class ZenohConfig:
 
 
 @dataclass(frozen=True)
+class GroundConfig:
+    """The ground station's own zenoh session (edge/ground.py): off unless `listen` is set."""
+    listen: str | None = None  # tls/IP:PORT on the car
+    certificate: str | None = None  # the car's TLS certificate chain (PEM)
+    private_key: str | None = None  # its private key (PEM)
+    users: str | None = None  # zenoh's usrpwd dictionary file: one user:password per line
+
+
+@dataclass(frozen=True)
 class EdgeConfig:
     can: CanConfig = field(default_factory=CanConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    ground: GroundConfig = field(default_factory=GroundConfig)
     profile: str = "ads-dv"
     policy: str = "pure-pursuit"
     model: str | None = None
@@ -81,6 +96,7 @@ class EdgeConfig:
 
     def as_dict(self) -> dict:
         return {"can": dict(self.can.__dict__), "zenoh": {k: list(v) if isinstance(v, tuple) else v for k, v in self.zenoh.__dict__.items()},
+                "ground": dict(self.ground.__dict__),
                 **{k: getattr(self, k) for k in ("profile", "policy", "model", "model_sha256", "budget_ms", "envelope", "laps",
                                                  "particles", "seed", "log_dir", "segment_s", "clock")},
                 "slam": dict(self.slam)}
@@ -91,7 +107,7 @@ class Key:
     """One configuration key: where it lives in the file, the field it sets, its flag, what it takes."""
     section: str
     name: str
-    attr: str  # EdgeConfig field, or "can.X" / "zenoh.X"
+    attr: str  # EdgeConfig field, or "SUB.X" for a field of a sub-config (SUBS)
     kind: type  # str, int, float, list (of str), or object (checked by its own parser in check())
     lo: float | None = None
     hi: float | None = None
@@ -112,6 +128,10 @@ SCHEMA = (
     Key("zenoh", "car", "zenoh.car", str, flag="--car"),
     Key("zenoh", "connect", "zenoh.connect", list, flag="--zenoh-connect"),
     Key("zenoh", "listen", "zenoh.listen", list, flag="--zenoh-listen"),
+    Key("ground", "listen", "ground.listen", str, empty_is_none=True),
+    Key("ground", "certificate", "ground.certificate", str, empty_is_none=True),
+    Key("ground", "private_key", "ground.private_key", str, empty_is_none=True),
+    Key("ground", "users", "ground.users", str, empty_is_none=True),
     Key("vehicle", "profile", "profile", str, flag="--profile"),
     Key("policy", "kind", "policy", str, choices=("pure-pursuit", "onnx"), flag="--policy"),
     Key("policy", "model", "model", str, empty_is_none=True, flag="--model"),
@@ -125,6 +145,7 @@ SCHEMA = (
     Key("log", "segment_s", "segment_s", float, 1.0, 3600.0),
     Key("loop", "clock", "clock", str, choices=("wall", "vcu"), flag="--clock"),
 )
+SUBS = ("can", "zenoh", "ground")  # EdgeConfig's sub-configs, keyed "SUB.field" in SCHEMA
 BY_PLACE = {(k.section, k.name): k for k in SCHEMA}
 BY_ATTR = {k.attr: k for k in SCHEMA}
 
@@ -169,15 +190,16 @@ def check(cfg: EdgeConfig, where=None) -> EdgeConfig:
     the car's name, endpoints, the envelope, the pin, the log folder). `where(key)` names a field for
     the message (a file's `[section] key`, a flag); returns the config with its values normalised."""
     where = where or (lambda k: k.where())
-    over, can, zen = {}, {}, {}
+    over: dict = {}
+    subs: dict = {s: {} for s in SUBS}
     for key in SCHEMA:
-        obj = cfg.can if key.attr.startswith("can.") else cfg.zenoh if key.attr.startswith("zenoh.") else cfg
-        name = key.attr.split(".")[-1]
-        v = getattr(obj, name)
+        sub, _, name = key.attr.rpartition(".")
+        v = getattr(getattr(cfg, sub) if sub else cfg, name)
         if v is None and (key.empty_is_none or key.attr in ("can.bitrate",)):
             continue
         v = _typed(key, v, where(key))
-        (can if obj is cfg.can else zen if obj is cfg.zenoh else over)[name] = v
+        (subs[sub] if sub else over)[name] = v
+    zen = subs["zenoh"]
     if not CAR_NAME.match(zen["car"]):
         raise ConeracerError(f"{where(BY_ATTR['zenoh.car'])}: {zen['car']!r} is not a car name "
                              "(letters, digits, - and _, up to 64: it becomes the key prefix car/<name>/)")
@@ -198,7 +220,10 @@ def check(cfg: EdgeConfig, where=None) -> EdgeConfig:
                              f"(sha256sum MODEL.onnx), got {cfg.model_sha256!r}")
     if cfg.log_dir is not None:
         check_log_dir(cfg.log_dir, where(BY_ATTR["log_dir"]))
-    return replace(cfg, can=replace(cfg.can, **can), zenoh=replace(cfg.zenoh, **zen), **over)
+    from edge.ground import check_ground
+
+    check_ground(replace(cfg.ground, **subs["ground"]), lambda name: where(BY_ATTR[f"ground.{name}"]))
+    return replace(cfg, **{s: replace(getattr(cfg, s), **subs[s]) for s in SUBS}, **over)
 
 
 def check_log_dir(path: str, where: str) -> None:
@@ -246,7 +271,7 @@ def load_config(path: str | Path | None) -> EdgeConfig:
     p = Path(path)
     raw = read_toml(p, "edge config")
     over: dict = {}
-    can, zen = {}, {}
+    subs: dict = {s: {} for s in SUBS}
     for section, body in raw.items():
         if not isinstance(body, dict):
             raise ConeracerError(f"edge config {p}: {section!r} must be a [section]")
@@ -254,8 +279,8 @@ def load_config(path: str | Path | None) -> EdgeConfig:
             key = BY_PLACE.get((section, k))
             if key is not None:
                 v = _typed(key, v, f"edge config {p}: {key.where()}")
-                name = key.attr.split(".")[-1]
-                (can if key.attr.startswith("can.") else zen if key.attr.startswith("zenoh.") else over)[name] = v
+                sub, _, name = key.attr.rpartition(".")
+                (subs[sub] if sub else over)[name] = v
             elif section == "slam":
                 from edge.fastslam import SlamConfig
 
@@ -268,6 +293,7 @@ def load_config(path: str | Path | None) -> EdgeConfig:
                 hint = f" (known: {', '.join(known)})" if known else (
                     f" (sections: {', '.join(sorted({s_ for s_, _ in BY_PLACE}))})")
                 raise ConeracerError(f"edge config {p}: unknown key [{section}] {k}{hint}")
-    cfg = replace(EdgeConfig(), can=replace(CanConfig(), **can), zenoh=replace(ZenohConfig(), **zen), **over)
+    base = EdgeConfig()
+    cfg = replace(base, **{s: replace(getattr(base, s), **subs[s]) for s in SUBS}, **over)
     cfg = check(cfg, lambda key: f"edge config {p}: {key.where()}")
     return replace(cfg, envelope=str(cfg.envelope))

@@ -76,6 +76,7 @@ class EdgeDaemon:
         self.keys = Keys(config.zenoh.car)
         self.inbox: queue.Queue = queue.Queue()
         self.session = None
+        self.ground = None  # the ground station's TLS session (edge/ground.py), if configured
         self.pubs: dict = {}
         self.latest_action: dict | None = None  # not yet published over zenoh
         self.notifier = notifier or Notifier()
@@ -129,6 +130,12 @@ class EdgeDaemon:
     # -- zenoh ------------------------------------------------------------------------------
     def _open_zenoh(self) -> None:
         z = self.cfg.zenoh
+        if self.cfg.ground.listen is not None:
+            from edge.ground import GroundLink
+
+            # its e-stop is an input like the local one: through the inbox, into the drive log
+            self.ground = GroundLink(self.cfg.ground, self.keys, TELEMETRY_CHANNELS,
+                                     lambda payload: self.inbox.put(("/control/estop", payload)))
         if not z.connect and not z.listen:
             return
         import zenoh
@@ -177,8 +184,13 @@ class EdgeDaemon:
 
     def _publish(self, ch: str, doc: dict) -> None:
         pub = self.pubs.get(ch)
+        if pub is None and self.ground is None:
+            return
+        payload = json.dumps(doc, separators=(",", ":")).encode()
         if pub is not None:
-            pub.put(json.dumps(doc, separators=(",", ":")).encode())
+            pub.put(payload)
+        if self.ground is not None:
+            self.ground.publish(ch, payload)
 
     def _input(self, channel: str, doc: dict, t: float) -> None:
         if self.log:
@@ -354,6 +366,9 @@ class EdgeDaemon:
         if self.session is not None:
             self.session.close()
             self.session = None
+        if self.ground is not None:
+            self.ground.close()
+            self.ground = None
         try:
             self.bus.shutdown()
         except Exception:  # noqa: BLE001

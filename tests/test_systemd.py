@@ -130,3 +130,15 @@ def test_daemon_sends_ready_then_watchdog_only_while_healthy(tmp_path, monkeypat
     assert len(before) >= 5
     assert after == []  # a latched fault stops the pings: systemd restarts a daemon that stopped being healthy
     assert msgs[-1] == "STOPPING=1"
+
+
+def test_ground_station_drop_in_only_lets_a_subnet_in():
+    """The drop-in for a car with [ground] listen adds one IPAddressAllow and relaxes nothing else."""
+    p = configparser.ConfigParser(strict=False, interpolation=None)
+    p.optionxform = str
+    p.read(UNITS / "coneracer-edge.service.d" / "ground-station.conf")
+    assert p.sections() == ["Service"] and list(p["Service"]) == ["IPAddressAllow"]
+    import ipaddress
+
+    net = ipaddress.ip_network(p["Service"]["IPAddressAllow"])
+    assert net.is_private and not net.is_loopback and net.prefixlen >= 16
