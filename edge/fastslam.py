@@ -57,6 +57,10 @@ class SlamConfig:
     # landmarks a particle may hold: FS tracks have up to about 700 cones; a map that would grow past
     # this is false detections (each update's cost grows with it): new ones are dropped, SLAM unhealthy
     max_landmarks: int = 2048
+    # the association's work bound: observations x landmarks near the car it may pair per frame
+    # (each pair costs every particle a distance). A flood of false cones beyond it keeps only
+    # the nearest observations, counted; no drive of the shipped profiles comes near it
+    max_pairs: int = 16384
     max_range_m: float = 15.0
     min_range_m: float = 2.0  # nearer cones fall below the cameras' view
     half_fov_rad: float = 0.7
@@ -174,6 +178,8 @@ class Health:
     time_backwards: int = 0
     empty_frames: int = 0
     capped_observations: int = 0
+    budget_observations: int = 0  # observations left out by the max_pairs work bound
+    peak_pairs: int = 0  # the most observation x near-landmark pairs of one frame (against max_pairs)
     resamples: int = 0
     new_landmarks: int = 0
     deleted_landmarks: int = 0
@@ -426,6 +432,14 @@ class FastSlam:
             near = ((self.lm[:, :m_used, 0] - mu[:, :1]) ** 2 + (self.lm[:, :m_used, 1] - mu[:, 1:2]) ** 2 < reach * reach)
             slots = np.flatnonzero((near & self.active[:, :m_used]).any(axis=0))
         m_near = len(slots)
+        pairs = len(xy) * m_near
+        self.health.peak_pairs = max(self.health.peak_pairs, pairs)
+        if pairs > c.max_pairs:
+            keep = max(1, c.max_pairs // m_near)
+            self.health.budget_observations += len(xy) - keep
+            order = np.argsort(np.hypot(xy[:, 0], xy[:, 1]), kind="stable")[:keep]
+            xy, cov, colour = xy[order], cov[order], colour[order]
+            matched = matched[:keep]
         kk = min(4, m_near)
         if self.kernels:
             associate(mu, sig, self.lm, self.lm_cov, self.lm_colour, self.active, slots, xy, cov,
