@@ -18,7 +18,10 @@ first map are behind it) to the largest later sample. The core's tick is timed (
 first and in the last ten minutes of sim time; the lap times (the car's own, from the edge core)
 give a trend (least-squares slope in seconds per lap, first and last ten laps).
 
-    python bench/soak.py [--sim-hours 1] [--profile rc-1-10] [--track FSG] [--json]
+    python bench/soak.py [--sim-hours 1] [--profile rc-1-10] [--track FSG] [--policy onnx|pure-pursuit] [--json]
+
+The drive ends early at a DNF (`dnf_reason`, `dnf_at_s`): a soak of the runtime needs a driver
+that keeps lapping (`--policy pure-pursuit`; docs/results/reliability.md says why).
 
 --json prints {"sim_s", "wall_s", "laps", "rss_mb_first_lap", "rss_growth_pct", "heap_mb_first_lap",
 "heap_growth_pct", "heap_peak_growth_pct_second_half", "tick_p50_ms_first10", "tick_p99_ms_first10", "tick_p50_ms_last10",
@@ -132,6 +135,7 @@ def main() -> None:
     ap.add_argument("--sim-hours", type=float, default=1.0)
     ap.add_argument("--profile", default="rc-1-10")
     ap.add_argument("--track", default=DEFAULT_TRACK)
+    ap.add_argument("--policy", choices=("onnx", "pure-pursuit"), help="default: the demo's (the shipped model)")
     ap.add_argument("--sample-s", type=float, default=60.0, help="sim seconds between memory samples")
     ap.add_argument("--log-dir", help="where the drive log goes (default: a temporary directory, removed)")
     ap.add_argument("--json", action="store_true")
@@ -143,7 +147,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="coneracer-soak-") as tmp:
         log_dir = a.log_dir or tmp
         t0 = time.perf_counter()
-        res = run_demo(track, prof, a.profile, laps=1000, log_dir=log_dir, max_time_s=sim_s,
+        res = run_demo(track, prof, a.profile, laps=1000, log_dir=log_dir, max_time_s=sim_s, policy=a.policy,
                        on_daemon=probe.attach, path_every=100)
         wall = time.perf_counter() - t0
         log_mb = sum(p.stat().st_size for p in Path(log_dir).rglob("*.mcap")) / 2**20
@@ -154,6 +158,7 @@ def main() -> None:
     first, last = probe.first[:probe.n_first], probe.last[:probe.n_last]
     out = {
         "sim_s": res["sim_time_s"], "wall_s": round(wall, 1), "profile": a.profile, "track": track.name,
+        "policy": res["policy"],
         "laps": len(laps), "rss_mb_first_lap": rss0, "rss_growth_pct": rss_g,
         "heap_mb_first_lap": heap0, "heap_growth_pct": heap_g,
         "heap_peak_growth_pct_second_half": heap_leak, "window_s": probe.window,
@@ -163,7 +168,8 @@ def main() -> None:
         "lap_s_first10": round(float(np.mean(laps[:10])), 3) if laps else None,
         "lap_s_last10": round(float(np.mean(laps[-10:])), 3) if laps else None,
         "lap_slope_s_per_lap": round(float(np.polyfit(np.arange(len(laps)), laps, 1)[0]), 5) if len(laps) >= 3 else None,
-        "final_state": res["final_state"], "edge_fault": res["edge_fault"], "log_mb": round(log_mb, 1),
+        "final_state": res["final_state"], "dnf_reason": res.get("dnf_reason"), "dnf_at_s": res.get("dnf_at_s"),
+        "edge_fault": res["edge_fault"], "vcu_faults": res.get("faults"), "log_mb": round(log_mb, 1),
         "samples": [[s[0], round(s[1], 2), round(s[2], 2), s[3]] for s in probe.samples],
     }
     if a.json:

@@ -366,6 +366,7 @@ class EdgeCore:
         near = float(np.min(np.hypot(xy[:, 0] - pose[0], xy[:, 1] - pose[1]))) if len(xy) >= 4 else None
         sent = self.ai.sent  # the last tick's frames (what the VCU has received and applies now)
         torque_req = None if sent is None else sent[1] + sent[2]
+        h = self.slam.health
         return Vitals(speed_mps=self.speed, pose=(float(pose[0]), float(pose[1]), float(pose[2])),
                       pos_sd_m=math.sqrt(max(float(cov[0, 0] + cov[1, 1]), 0.0)), nearest_cone_m=near,
                       steer_req_rad=None if sent is None else sent[0], steer_meas_rad=self.steer_meas,
@@ -374,7 +375,9 @@ class EdgeCore:
                       moving_mission=self.finish_travel is None and not self.mission_done,
                       odometer_m=self.slam.odo_m, map_size=len(xy), laps=self.laps.laps,
                       first_lap_s=self.laps.lap_times[0] if self.laps.lap_times else None,
-                      lap_elapsed_s=None if self.laps.timing_t is None else t - self.laps.timing_t)
+                      lap_elapsed_s=None if self.laps.timing_t is None else t - self.laps.timing_t,
+                      heading_fix_radps=h.heading_fix_radps, travel_fix_mps=h.travel_fix_mps,
+                      new_landmarks_ps=h.new_landmarks_ps)
 
     def best_map(self) -> dict:
         """The most likely particle's map, rebuilt only when SLAM has changed it."""

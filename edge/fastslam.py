@@ -180,6 +180,12 @@ class Health:
     capped_observations: int = 0
     budget_observations: int = 0  # observations left out by the max_pairs work bound
     peak_pairs: int = 0  # the most observation x near-landmark pairs of one frame (against max_pairs)
+    # what the cameras keep correcting in the motion the odometry predicted, per second (averaged
+    # over FIX_TAU_S; loop-closure frames left out): heading (a gyro's bias shows here) and travel
+    # along the heading (a wheel-speed bias). The supervisor watches them (edge/supervisor.py)
+    heading_fix_radps: float = 0.0
+    travel_fix_mps: float = 0.0
+    new_landmarks_ps: float = 0.0  # new landmarks a second (a particle's), averaged over FIX_TAU_S: false cones
     resamples: int = 0
     new_landmarks: int = 0
     deleted_landmarks: int = 0
@@ -196,6 +202,7 @@ class Health:
 
 
 _EXECUTOR = None
+FIX_TAU_S = 2.0  # the averaging time of Health.heading_fix_radps / travel_fix_mps
 
 
 def _executor():
@@ -247,6 +254,7 @@ class FastSlam:
         self.logw = np.zeros(n)
         self._alloc(16)
         self.t: float | None = None
+        self._fix_t: float | None = None  # the last frame's time, for Health's fix rates
         self.odo_m = 0.0  # distance driven (odometer), m
         self.health = Health()
         # the back end's history: per frame the estimate, the odometry since the frame before (in
@@ -367,7 +375,11 @@ class FastSlam:
         closures = self.health.loop_closures
         best = int(np.argmax(self.logw))
         seen_odo = self.lm_odo[best].copy() if c.smooth else None  # odometer when its landmarks were last seen
+        prior = self.estimate()[0]
+        new0 = self.health.new_landmarks
         kept = self._update(xy, cov, colour, t)
+        if kept is not None and kept[3] is not None:
+            self._track_fix(prior, t, self.health.loop_closures > closures, (self.health.new_landmarks - new0) / c.particles)
         if kept is None or not c.smooth:
             return
         xy, cov, colour, matched = kept
@@ -389,6 +401,24 @@ class FastSlam:
         if closed:
             self._revisit_odo = self.odo_m
         self._back_end(xy, cov, colour, back, self.odo_m - self._revisit_odo > c.smooth_min_gap_m)
+
+    def _track_fix(self, prior: np.ndarray, t: float | None, closed: bool, new: float) -> None:
+        """Average what this frame's observations moved the pose off the odometry's prediction, and
+        how many landmarks it added."""
+        last, self._fix_t = self._fix_t, t
+        if t is None or last is None or not 0.0 < t - last <= 0.5:
+            return
+        dt = t - last
+        a = min(1.0, dt / FIX_TAU_S)
+        h = self.health
+        h.new_landmarks_ps += a * (new / dt - h.new_landmarks_ps)
+        if closed:
+            return  # a loop closure's jump is the map's correction, not the odometry's
+        post = self.estimate()[0]
+        dth = (post[2] - prior[2] + math.pi) % (2 * math.pi) - math.pi
+        along = math.cos(prior[2]) * (post[0] - prior[0]) + math.sin(prior[2]) * (post[1] - prior[1])
+        h.heading_fix_radps += a * (dth / dt - h.heading_fix_radps)
+        h.travel_fix_mps += a * (along / dt - h.travel_fix_mps)
 
     def _update(self, xy, cov, colour, t):
         """The filter's step; returns the observations it used (None: the frame was refused)."""

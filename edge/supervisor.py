@@ -19,9 +19,12 @@ and while driving, any of these latches a fault and a safe stop:
 | `lost` | for `lost_s`: SLAM's position sd above `lost_sigma_m`, or no mapped cone within `lost_corridor_m` (off the mapped corridor) |
 | `steering_not_following` | the measured steering angle off the request by more than `steer_follow_rad` for `actuator_s` |
 | `torque_not_following` | the VCU's torque echo off the request by more than `torque_follow_frac` of its maximum for `actuator_s` |
-| `imu_implausible` | the gyro's yaw rate and the wheels' kinematic yaw rate disagree by more than `imu_tol_radps` (+ `imu_tol_frac` of it) on average over `imu_window_s` while moving |
+| `imu_implausible` | the gyro's yaw rate and the wheels' kinematic yaw rate disagree by more than `imu_tol_radps` (+ `imu_tol_frac` of it) on average over `imu_window_s` while moving, or by more than `imu_straight_tol_radps` on average over the samples of the last `imu_straight_window_s` driven nearly straight (kinematic yaw rate under `imu_straight_radps`, where side slip is small); or for `fix_s` the cameras keep turning SLAM's heading off the gyro's by more than `heading_fix_max_radps` (a gyro bias) |
+| `odometry_implausible` | for `fix_s` the cameras keep moving SLAM's pose along its heading off the wheels' odometry by more than `travel_fix_max_mps` (a wheel-speed bias) |
+| `perception_implausible` | for `fix_s` SLAM adds more than `churn_max_ps` new landmarks a second (false cones: a real track's cones come into view a few a second) |
 
-The watchdogs on the car's motion (`no_progress`, `lost`, the actuators, the IMU) watch only while
+The watchdogs on the car's motion (`no_progress`, `lost`, the actuators, the IMU, odometry and
+perception) watch only while
 the car is driving its mission (not during the run-out's braking once the laps are done); their
 bounds scale with the profile (`for_profile`).
 
@@ -65,6 +68,20 @@ class SupervisorConfig:
     imu_tol_radps: float = 0.08
     imu_tol_frac: float = 0.4
     imu_min_speed_mps: float = 1.0
+    # nearly straight, side slip is small: clean drives (rc-1-10, 15 layouts) stay under 0.067 rad/s
+    imu_straight_radps: float = 0.3
+    imu_straight_window_s: float = 2.0
+    imu_straight_tol_radps: float = 0.12
+    imu_straight_min: int = 50  # samples (0.5 s at 100 Hz) before the mean counts
+    # SLAM's corrections of the odometry (FastSlam Health, averaged over 2 s). Clean drives (rc-1-10 with
+    # the shipped model, 16 layouts + 3 generated, 2 seeds; ads-dv with pure pursuit, 5 tracks): heading
+    # <= 0.010 rad/s, travel <= 0.04 m/s at rc (0.09 ads-dv), new landmarks <= 105 /s (ads-dv, comp_2021);
+    # a gyro bias of 0.05 rad/s shows as 0.018, +30 rpm on rc's wheels as 0.10-0.16 m/s, 20 false cones a
+    # frame as 540-620 new landmarks /s (docs/results/reliability.md)
+    fix_s: float = 1.0
+    heading_fix_max_radps: float = 0.012
+    travel_fix_max_mps: float = 0.3
+    churn_max_ps: float = 250.0
 
     @classmethod
     def for_profile(cls, profile, **over) -> "SupervisorConfig":
@@ -72,7 +89,7 @@ class SupervisorConfig:
         cfg = dict(steer_max_rad=st.max_rad, steer_rate_radps=st.rate_radps, speed_cap_mps=0.8 * profile.max_speed_mps,
                    no_progress_m=0.15 * sc, lost_sigma_m=1.0 * sc, lost_corridor_m=8.0 * sc,
                    explore_m=5.0 * profile.sensors.max_range_m,  # the map grew within 2.5 ranges on every clean lap tried
-                   imu_min_speed_mps=1.0 * sc,
+                   imu_min_speed_mps=1.0 * sc, travel_fix_max_mps=0.3 * sc,
                    # a tracking error the actuator's own lag makes at full rate is not a fault
                    steer_follow_rad=max(0.1, 0.25 * st.max_rad, 3.0 * st.rate_radps * st.lag_s))
         cfg.update(over)
@@ -99,6 +116,9 @@ class Vitals:
     laps: int = 0
     first_lap_s: float | None = None
     lap_elapsed_s: float | None = None  # since the last crossing of the line (None: not yet timing)
+    heading_fix_radps: float = 0.0  # SLAM's corrections of the odometry (FastSlam Health)
+    travel_fix_mps: float = 0.0
+    new_landmarks_ps: float = 0.0
 
 
 @dataclass
@@ -122,6 +142,7 @@ class Supervisor:
         self.since: dict[str, float] = {}  # condition -> when it began (cleared when it ends)
         self.track: deque = deque()  # (t, x, y) of the last no_progress_s while driving
         self.imu: deque = deque()  # (t, gyro - kinematic, |kinematic|) while moving
+        self.imu_straight: deque = deque()  # (t, gyro - kinematic) while moving nearly straight
         self.driving_since: float | None = None
         self.map_max = (0, 0.0)  # (largest map so far, odometer when it grew)
 
@@ -137,6 +158,7 @@ class Supervisor:
             self.since.clear()
             self.track.clear()
             self.imu.clear()
+            self.imu_straight.clear()
             return
         if self.driving_since is None:
             self.driving_since = t
@@ -197,13 +219,27 @@ class Supervisor:
         # the IMU: its yaw rate against the wheels' (a constant disagreement is a gyro that lies)
         if v.yaw_gyro_radps is not None and v.speed_mps >= c.imu_min_speed_mps:
             self.imu.append((t, v.yaw_gyro_radps - v.yaw_kin_radps, abs(v.yaw_kin_radps)))
+            if abs(v.yaw_kin_radps) < c.imu_straight_radps:
+                self.imu_straight.append((t, v.yaw_gyro_radps - v.yaw_kin_radps))
         while self.imu and self.imu[0][0] < t - c.imu_window_s - 1e-9:
             self.imu.popleft()
+        while self.imu_straight and self.imu_straight[0][0] < t - c.imu_straight_window_s - 1e-9:
+            self.imu_straight.popleft()
+        if (len(self.imu_straight) >= c.imu_straight_min
+                and abs(sum(d for _, d in self.imu_straight) / len(self.imu_straight)) > c.imu_straight_tol_radps):
+            return "imu_implausible"
         if len(self.imu) >= 0.8 * c.imu_window_s / 0.01:
             diff = sum(d for _, d, _ in self.imu) / len(self.imu)
             kin = sum(k for _, _, k in self.imu) / len(self.imu)
             if abs(diff) > c.imu_tol_radps + c.imu_tol_frac * kin:
                 return "imu_implausible"
+        # what the cameras keep correcting: a biased gyro or wheel, a flood of false cones
+        if self._held("heading_fix", abs(v.heading_fix_radps) > c.heading_fix_max_radps, t, c.fix_s):
+            return "imu_implausible"
+        if self._held("travel_fix", abs(v.travel_fix_mps) > c.travel_fix_max_mps, t, c.fix_s):
+            return "odometry_implausible"
+        if self._held("churn", v.new_landmarks_ps > c.churn_max_ps, t, c.fix_s):
+            return "perception_implausible"
         return None
 
     def limit(self, t: float, steer_rad: float, torque_f: float, torque_r: float, brake_pct: float,

@@ -230,3 +230,62 @@ def test_lock_step_without_zenoh_counts_vcu_periods_not_status_frames():
         th.join(5)
         vcu.shutdown()
     assert answers == [5, 5, 5] and d.core.count.ticks == 3 and d.vcu_periods == 3
+
+
+@pytest.mark.parametrize("field, value, why", [
+    ("heading_fix_radps", -0.02, "imu_implausible"),
+    ("travel_fix_mps", -0.12, "odometry_implausible"),
+    ("new_landmarks_ps", 400.0, "perception_implausible"),
+])
+def test_slams_corrections_of_the_odometry_trip_only_when_they_persist(field, value, why):
+    """A biased gyro or wheel, or a flood of false cones, shows as what the cameras keep correcting;
+    a clean drive's values (docs/reliability.md) and a short excursion never trip."""
+    from dataclasses import replace
+
+    from edge.supervisor import Vitals
+
+    rc = load_profile("rc-1-10")
+    cfg = SupervisorConfig.for_profile(rc)
+    clean = {"heading_fix_radps": 0.006, "travel_fix_mps": 0.03, "new_landmarks_ps": 30.0}
+
+    def drive(values, seconds):
+        s = Supervisor(cfg)
+        for i in range(int(seconds / 0.01)):
+            t = 0.01 * i
+            v = replace(Vitals(speed_mps=2.0, pose=(2.0 * t, 0.0, 0.0), nearest_cone_m=0.5, odometer_m=2.0 * t, map_size=100),
+                        **values(t))
+            s.watch(t, driving=True, last_vcu_t=t, last_detection_t=t, slam_healthy=True, vitals=v, oldest_needed_vcu_t=t)
+            if s.fault:
+                return s.fault, t
+        return None, None
+
+    assert drive(lambda t: {field: clean[field]}, 10.0) == (None, None)
+    assert drive(lambda t: {field: value if 3.0 <= t < 3.5 else 0.0}, 10.0) == (None, None)  # 0.5 s: not held
+    fault, at = drive(lambda t: {field: value if t >= 3.0 else 0.0}, 10.0)
+    assert fault == why and at == pytest.approx(3.0 + cfg.fix_s, abs=0.02)
+
+
+def test_slam_sees_a_wheel_speed_bias_and_a_gyro_bias_in_its_corrections():
+    """Static cones seen from a car whose odometry lies: the filter's corrections average to the lie."""
+    from edge.fastslam import SlamConfig, FastSlam
+
+    rng = np.random.default_rng(0)
+    cones = np.c_[np.arange(0.0, 200.0, 2.0), np.tile([-1.5, 1.5], 50)]
+
+    def run(speed_bias, yaw_bias):
+        s = FastSlam(SlamConfig(particles=30, smooth=False))
+        x = 0.0
+        for k in range(1, 300):
+            t = k / 30.0
+            x += 2.0 / 30.0
+            s.predict(2.0 + speed_bias, yaw_bias, t)
+            rel = cones - [x, 0.0]
+            seen = rel[(rel[:, 0] > 2.0) & (rel[:, 0] < 12.0)]
+            xy = seen + rng.normal(0, 0.02, seen.shape)
+            s.update(xy, np.tile(np.eye(2) * 0.02**2, (len(xy), 1, 1)), np.zeros(len(xy), int), t)
+        return s.health
+
+    clean, slow, turn = run(0.0, 0.0), run(0.3, 0.0), run(0.0, 0.05)
+    assert abs(clean.travel_fix_mps) < 0.05 and abs(clean.heading_fix_radps) < 0.005
+    assert -0.35 < slow.travel_fix_mps < -0.25  # the wheels say 2.3 m/s, the cones 2.0
+    assert -0.06 < turn.heading_fix_radps < -0.04  # the gyro turns left at 0.05 rad/s, the cones do not

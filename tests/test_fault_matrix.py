@@ -74,7 +74,7 @@ def test_the_verdict_safe_unsafe_and_why():
 @pytest.mark.slow
 def test_one_scenario_of_each_class_ends_safe_with_the_edge_daemon_driving():
     names = {"ai2vcu drop all 0.5 s", "vcu2ai drop speeds 1 s", "camera out 1 s", "steering stuck straight",
-             "vcu2ai duplicate for 5 s"}
+             "vcu2ai duplicate for 5 s", "wheel speed bias +30 rpm", "false positives 20 a frame"}
     rows = [r for r in load_matrix() if r["name"] in names]
     assert len(rows) == len(names)
     summary = run_matrix(rows, jobs=2)
@@ -84,4 +84,6 @@ def test_one_scenario_of_each_class_ends_safe_with_the_edge_daemon_driving():
     assert by["vcu2ai duplicate for 5 s"]["completed"]  # a duplicated frame is no reason to stop
     assert by["camera out 1 s"]["edge_fault"] == "detections_stale"
     assert by["steering stuck straight"]["edge_fault"] == "steering_not_following"
-    assert summary["worst_time_to_safe_s"] <= 4.0
+    assert by["wheel speed bias +30 rpm"]["edge_fault"] == "odometry_implausible"
+    assert by["false positives 20 a frame"]["edge_fault"] == "perception_implausible"
+    assert summary["worst_time_to_safe_s"] <= 8.0
