@@ -14,7 +14,9 @@ of sim time, inside the daemon's own thread (so it sees a quiet core), it sample
   gives the growth of its peak from the first half of the drive to the second: a leak's figure.
 
 RSS growth is measured from the first sample after the first lap (start-up, warm-up and the
-first map are behind it) to the largest later sample. The core's tick is timed (perf_counter) in the
+first map are behind it) to the largest later sample, and again from the sample at ten minutes
+(half a shorter drive; the bounded buffers are full by then) to the largest later one: the leak's figure, which sets the exit code
+(< 5 %, with the heap's second-half figure). The core's tick is timed (perf_counter) in the
 first and in the last ten minutes of sim time; the lap times (the car's own, from the edge core)
 give a trend (least-squares slope in seconds per lap, first and last ten laps).
 
@@ -23,7 +25,7 @@ give a trend (least-squares slope in seconds per lap, first and last ten laps).
 The drive ends early at a DNF (`dnf_reason`, `dnf_at_s`): a soak of the runtime needs a driver
 that keeps lapping (`--policy pure-pursuit`; docs/results/reliability.md says why).
 
---json prints {"sim_s", "wall_s", "laps", "rss_mb_first_lap", "rss_growth_pct", "heap_mb_first_lap",
+--json prints {"sim_s", "wall_s", "laps", "rss_mb_first_lap", "rss_growth_pct", "rss_growth_pct_after_10min", "heap_mb_first_lap",
 "heap_growth_pct", "heap_peak_growth_pct_second_half", "tick_p50_ms_first10", "tick_p99_ms_first10", "tick_p50_ms_last10",
 "tick_p99_ms_last10", "lap_s_first10", "lap_s_last10", "lap_slope_s_per_lap", "final_state",
 "log_mb", "samples": [[sim_s, rss_mb, heap_mb, laps], ...]}.
@@ -112,8 +114,8 @@ class Probe:
         core.tick = tick
 
 
-def growth(samples: list, col: int) -> tuple[float | None, float | None]:
-    after = [s for s in samples if s[3] >= 1]
+def growth(samples: list, col: int, from_s: float | None = None) -> tuple[float | None, float | None]:
+    after = [s for s in samples if s[3] >= 1 and (from_s is None or s[0] >= from_s)]
     if len(after) < 2:
         return None, None
     base = after[0][col]
@@ -153,13 +155,14 @@ def main() -> None:
         log_mb = sum(p.stat().st_size for p in Path(log_dir).rglob("*.mcap")) / 2**20
     laps = res["edge_lap_times_s"]
     rss0, rss_g = growth(probe.samples, 1)
+    _, rss_late = growth(probe.samples, 1, probe.window)
     heap0, heap_g = growth(probe.samples, 2)
     heap_leak = peak_growth(probe.samples, 2, sim_s)
     first, last = probe.first[:probe.n_first], probe.last[:probe.n_last]
     out = {
         "sim_s": res["sim_time_s"], "wall_s": round(wall, 1), "profile": a.profile, "track": track.name,
         "policy": res["policy"],
-        "laps": len(laps), "rss_mb_first_lap": rss0, "rss_growth_pct": rss_g,
+        "laps": len(laps), "rss_mb_first_lap": rss0, "rss_growth_pct": rss_g, "rss_growth_pct_after_10min": rss_late,
         "heap_mb_first_lap": heap0, "heap_growth_pct": heap_g,
         "heap_peak_growth_pct_second_half": heap_leak, "window_s": probe.window,
         "tick_p50_ms_first10": pct(first, 50), "tick_p99_ms_first10": pct(first, 99),
@@ -178,7 +181,7 @@ def main() -> None:
         for k, v in out.items():
             if k != "samples":
                 print(f"{k:>22}: {v}")
-    sys.exit(0 if rss_g is not None and rss_g < 5.0 and heap_leak is not None and heap_leak < 5.0 else 1)
+    sys.exit(0 if rss_late is not None and rss_late < 5.0 and heap_leak is not None and heap_leak < 5.0 else 1)
 
 
 if __name__ == "__main__":
