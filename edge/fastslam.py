@@ -202,7 +202,8 @@ class Health:
 
 
 _EXECUTOR = None
-FIX_TAU_S = 2.0  # the averaging time of Health.heading_fix_radps / travel_fix_mps
+FIX_TAU_S = 2.0
+MAP_FIELDS = ("lm", "lm_cov", "lm_colour", "lm_seen", "lm_exist", "active", "lm_last", "lm_odo")  # per particle  # the averaging time of Health.heading_fix_radps / travel_fix_mps
 
 
 def _executor():
@@ -255,6 +256,7 @@ class FastSlam:
         self._alloc(16)
         self.t: float | None = None
         self._fix_t: float | None = None  # the last frame's time, for Health's fix rates
+        self._spare: dict = {}  # resampling's second set of map buffers (MAP_FIELDS), swapped each time
         self.odo_m = 0.0  # distance driven (odometer), m
         self.health = Health()
         # the back end's history: per frame the estimate, the odometry since the frame before (in
@@ -297,6 +299,7 @@ class FastSlam:
     def _grow(self) -> None:
         old = (self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last, self.lm_odo)
         m = old[0].shape[1]
+        self._spare.clear()  # the wrong size now: the next resample makes new ones
         self._alloc(2 * m)
         for new, o in zip((self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last,
                            self.lm_odo), old):
@@ -739,12 +742,18 @@ class FastSlam:
             self._map_full = False
         if ess < self.cfg.resample_ess_frac * self.cfg.particles:
             idx = self._systematic_resample(w)
-            # fancy indexing copies: no two particles share landmark storage afterwards
             self.pose = self.pose[idx]
-            self.lm, self.lm_cov = self.lm[idx], self.lm_cov[idx]
-            self.lm_colour, self.lm_seen = self.lm_colour[idx], self.lm_seen[idx]
-            self.lm_exist, self.active = self.lm_exist[idx], self.active[idx]
-            self.lm_last, self.lm_odo = self.lm_last[idx], self.lm_odo[idx]
+            # real copies (no two particles share landmark storage afterwards), into the buffers the
+            # last resample left: no allocation, so no fresh pages to fault in (at a full map a
+            # fancy-indexed copy of 14 MB took 3-13 ms, the worst of a detection frame's steps)
+            for name in MAP_FIELDS:
+                a = getattr(self, name)
+                spare = self._spare.get(name)
+                if spare is None or spare.shape != a.shape:
+                    spare = np.empty_like(a)
+                np.take(a, idx, axis=0, out=spare)
+                self._spare[name] = a
+                setattr(self, name, spare)
             self.logw = np.zeros(self.cfg.particles)
             self.health.resamples += 1
         else:
