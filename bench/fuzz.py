@@ -12,7 +12,7 @@ Beside it, as the in-process baseline, the same number of valid driving periods 
 --json prints {can_frames, payloads, escaped, limit_violations, slowest_handler_ms (CPU time of
 the slowest handler call: its own work), slowest_handler_wall_ms (wall time, which a busy machine's
 preemption adds to), slowest_handler, bad_counted, ticks, baseline_tick_p99_ms, by_handler_max_ms,
-first_escape, first_violation, wall_s}. Exit 1 when anything escaped or a limit broke.
+first_escape, first_violation, wall_s, prefaulted}. Exit 1 when anything escaped or a limit broke.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from edge.core import CoreConfig, EdgeCore
+from edge.memory import prefault_heap, slam_bytes
 from edge.policy import PurePursuitPolicy
 from edge.profile import load_profile
 from hil.attack import hammer
@@ -39,6 +40,7 @@ def main() -> int:
     ap.add_argument("--profile", default="rc-1-10")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--no-prefault", action="store_true", help="leave the heap as it is (the daemon touches it first)")
     ap.add_argument("--dump-slowest", metavar="FILE", help="write the slowest call's payload here")
     a = ap.parse_args()
     prof = load_profile(a.profile)
@@ -55,16 +57,20 @@ def main() -> int:
         t0 = time.perf_counter()
         base.tick(t)
         ticks.append(time.perf_counter() - t0)
+    core = EdgeCore(prof, pol, CoreConfig(seed=a.seed))
+    # as the edge daemon does before its loop: the heap SLAM's full map needs, touched now
+    # (edge/memory.py), and start-up's objects frozen out of the garbage collector's way
+    prefaulted = not a.no_prefault and prefault_heap(slam_bytes(core.slam.cfg.particles, core.slam.cfg.max_landmarks))
     gc.collect()
-    gc.freeze()  # as the edge daemon does after its warm-up: start-up's objects out of the collector's way
+    gc.freeze()
     wall0 = time.perf_counter()
-    rep = hammer(EdgeCore(prof, pol, CoreConfig(seed=a.seed)), np.random.default_rng(a.seed), a.can_frames, a.payloads)
+    rep = hammer(core, np.random.default_rng(a.seed), a.can_frames, a.payloads)
     res = rep.as_dict()
     if a.dump_slowest and rep.slowest_input is not None:
         with open(a.dump_slowest, "wb") as f:
             f.write(rep.slowest_input)
     res.update(baseline_tick_p99_ms=round(float(np.percentile(ticks, 99)) * 1e3, 3),
-               wall_s=round(time.perf_counter() - wall0, 1), profile=a.profile, seed=a.seed)
+               wall_s=round(time.perf_counter() - wall0, 1), profile=a.profile, seed=a.seed, prefaulted=prefaulted)
     if a.json:
         print(json.dumps(res))
     else:

@@ -32,6 +32,7 @@
     segment_s = 60.0
     [loop]
     clock = "wall"                           # wall (the car) | vcu (lock-step with a HIL: one tick per VCU status)
+    prefault_mb = 64                         # heap touched before the loop (edge/memory.py); default: sized from [slam], 0: off
 
 Every key is optional. `SCHEMA` below is the one place each key is typed and ranged: a file is
 checked against it when it loads, and flags (`coneracer edge run --particles ...`) are checked
@@ -92,13 +93,14 @@ class EdgeConfig:
     log_dir: str | None = "logs"
     segment_s: float = 60.0
     clock: str = "wall"
+    prefault_mb: int | None = None  # heap touched before the loop (edge/memory.py); None: sized from SLAM, 0: off
     slam: dict = field(default_factory=dict)  # SlamConfig settings beyond particles and seed (CoreConfig.slam)
 
     def as_dict(self) -> dict:
         return {"can": dict(self.can.__dict__), "zenoh": {k: list(v) if isinstance(v, tuple) else v for k, v in self.zenoh.__dict__.items()},
                 "ground": dict(self.ground.__dict__),
                 **{k: getattr(self, k) for k in ("profile", "policy", "model", "model_sha256", "budget_ms", "envelope", "laps",
-                                                 "particles", "seed", "log_dir", "segment_s", "clock")},
+                                                 "particles", "seed", "log_dir", "segment_s", "clock", "prefault_mb")},
                 "slam": dict(self.slam)}
 
 
@@ -144,6 +146,7 @@ SCHEMA = (
     Key("log", "dir", "log_dir", str, empty_is_none=True, flag="--log-dir"),
     Key("log", "segment_s", "segment_s", float, 1.0, 3600.0),
     Key("loop", "clock", "clock", str, choices=("wall", "vcu"), flag="--clock"),
+    Key("loop", "prefault_mb", "prefault_mb", int, 0, 8192),
 )
 SUBS = ("can", "zenoh", "ground")  # EdgeConfig's sub-configs, keyed "SUB.field" in SCHEMA
 BY_PLACE = {(k.section, k.name): k for k in SCHEMA}
@@ -195,7 +198,7 @@ def check(cfg: EdgeConfig, where=None) -> EdgeConfig:
     for key in SCHEMA:
         sub, _, name = key.attr.rpartition(".")
         v = getattr(getattr(cfg, sub) if sub else cfg, name)
-        if v is None and (key.empty_is_none or key.attr in ("can.bitrate",)):
+        if v is None and (key.empty_is_none or key.attr in ("can.bitrate", "prefault_mb")):
             continue
         v = _typed(key, v, where(key))
         (subs[sub] if sub else over)[name] = v

@@ -40,6 +40,7 @@ from edge.config import EdgeConfig
 from edge.core import CoreConfig, EdgeCore
 from edge.drivelog import PAYLOAD_INPUTS, DriveLog, can_doc
 from edge.envelope import parse_setting
+from edge.memory import prefault_heap, slam_bytes
 from edge.policy import load_policy, model_info
 from edge.profile import load_profile
 from edge.sdnotify import Notifier
@@ -92,6 +93,10 @@ class EdgeDaemon:
             self.log = DriveLog(config.log_dir, meta, segment_s=config.segment_s, name=log_name,
                                 cone_size_m=(2.0 * tr.cone_radius_m, tr.cone_height_m))
         self.ready = False
+        # the memory SLAM's map may need at its cap, touched now, not in a step (edge/memory.py)
+        sc = self.core.slam.cfg
+        want = slam_bytes(sc.particles, sc.max_landmarks) if config.prefault_mb is None else config.prefault_mb << 20
+        self.prefaulted_mb = round(want / 2**20) if prefault_heap(want) else 0
         self.warm_up()
         # what start-up made (modules, the model, the warm-up's garbage) out of the collector's way:
         # a full collection over it in the loop is a pause of tens of ms (bench/fuzz.py saw 78 ms)

@@ -289,3 +289,22 @@ def test_slam_sees_a_wheel_speed_bias_and_a_gyro_bias_in_its_corrections():
     assert abs(clean.travel_fix_mps) < 0.05 and abs(clean.heading_fix_radps) < 0.005
     assert -0.35 < slow.travel_fix_mps < -0.25  # the wheels say 2.3 m/s, the cones 2.0
     assert -0.06 < turn.heading_fix_radps < -0.04  # the gyro turns left at 0.05 rad/s, the cones do not
+
+
+def test_the_daemon_touches_slams_heap_before_its_loop():
+    """glibc keeps freed memory once mallopt says so; the daemon sizes the touch from its SLAM settings."""
+    import platform
+
+    from edge.memory import LANDMARK_BYTES, prefault_heap, slam_bytes
+
+    assert slam_bytes(100, 2048) == 3 * 100 * 2048 * LANDMARK_BYTES + (16 << 20)
+    assert prefault_heap(0) is False
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert prefault_heap(1 << 20) is True
+    from dataclasses import replace
+
+    from edge.daemon import EdgeDaemon
+
+    d = EdgeDaemon(replace(EdgeConfig(), profile="rc-1-10", log_dir=None, particles=20, prefault_mb=0), can_spec="virtual:pf-test")
+    assert d.prefaulted_mb == 0  # 0: off
+    d.close()
