@@ -11,7 +11,7 @@ of sim time, inside the daemon's own thread (so it sees a quiet core), it sample
   daemon object: the daemon's own memory, whoever shares the process. It has bounded parts that
   fill after the first lap (the back end's history, `smooth_max_frames`, ~5 min; the codec's
   frame caches, cleared at 4096 entries), so beside its growth since the first lap the bench
-  gives the growth of its peak from the first half of the drive to the second: a leak's figure.
+  gives the growth of its peak from the first half of the samples after the first lap to the second: a leak's figure.
 
 RSS growth is measured from the first sample after the first lap (start-up, warm-up and the
 first map are behind it) to the largest later sample, and again from the sample at ten minutes
@@ -122,10 +122,13 @@ def growth(samples: list, col: int, from_s: float | None = None) -> tuple[float 
     return round(base, 2), round(100.0 * (max(s[col] for s in after[1:]) - base) / base, 2)
 
 
-def peak_growth(samples: list, col: int, sim_s: float) -> float | None:
-    a = [s[col] for s in samples if s[3] >= 1 and s[0] < sim_s / 2]
-    b = [s[col] for s in samples if s[0] >= sim_s / 2]
-    return round(100.0 * (max(b) - max(a)) / max(a), 2) if a and b else None
+def peak_growth(samples: list, col: int) -> float | None:
+    """The peak of the second half of the samples after the first lap against the first half's."""
+    after = [s[col] for s in samples if s[3] >= 1]
+    if len(after) < 2:
+        return None
+    a, b = after[: len(after) // 2], after[len(after) // 2:]
+    return round(100.0 * (max(b) - max(a)) / max(a), 2)
 
 
 def pct(a: np.ndarray, q: float) -> float | None:
@@ -157,7 +160,7 @@ def main() -> None:
     rss0, rss_g = growth(probe.samples, 1)
     _, rss_late = growth(probe.samples, 1, probe.window)
     heap0, heap_g = growth(probe.samples, 2)
-    heap_leak = peak_growth(probe.samples, 2, sim_s)
+    heap_leak = peak_growth(probe.samples, 2)
     first, last = probe.first[:probe.n_first], probe.last[:probe.n_last]
     out = {
         "sim_s": res["sim_time_s"], "wall_s": round(wall, 1), "profile": a.profile, "track": track.name,
