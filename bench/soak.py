@@ -17,7 +17,7 @@ RSS growth is measured from the first sample after the first lap (start-up, warm
 first map are behind it) to the largest later sample, and again from the sample at ten minutes
 (half a shorter drive; the bounded buffers are full by then) to the largest later one: the leak's figure, which sets the exit code
 (< 5 %, with the heap's second-half figure). The core's tick is timed (perf_counter) in the
-first and in the last ten minutes of sim time; the lap times (the car's own, from the edge core)
+first and in the last ten minutes the drive ran (however it ended); the lap times (the car's own, from the edge core)
 give a trend (least-squares slope in seconds per lap, first and last ten laps).
 
     python bench/soak.py [--sim-hours 1] [--profile rc-1-10] [--track FSG] [--policy onnx|pure-pursuit] [--json]
@@ -85,7 +85,7 @@ class Probe:
         self.sim_s, self.sample_s = sim_s, sample_s
         self.window = min(WINDOW_S, sim_s / 2)
         n = int(self.window * 100 * 1.2) + 1000  # preallocated: the probe itself must not grow
-        self.first, self.last = np.zeros(n), np.zeros(n)
+        self.first, self.last, self.ring_t = np.zeros(n), np.zeros(n), np.full(n, -np.inf)
         self.n_first = self.n_last = 0
         self.samples: list[list[float]] = []
         self.next_sample = sample_s
@@ -103,8 +103,9 @@ class Probe:
             if t < self.window and self.n_first < len(self.first):
                 self.first[self.n_first] = ms
                 self.n_first += 1
-            elif t >= self.sim_s - self.window and self.n_last < len(self.last):
-                self.last[self.n_last] = ms
+            else:  # a ring of the latest ticks: the last window of the drive, however it ends
+                self.last[self.n_last % len(self.last)] = ms
+                self.ring_t[self.n_last % len(self.last)] = t
                 self.n_last += 1
             if t >= self.next_sample:
                 self.next_sample += self.sample_s
@@ -161,7 +162,10 @@ def main() -> None:
     _, rss_late = growth(probe.samples, 1, probe.window)
     heap0, heap_g = growth(probe.samples, 2)
     heap_leak = peak_growth(probe.samples, 2)
-    first, last = probe.first[:probe.n_first], probe.last[:probe.n_last]
+    first = probe.first[:probe.n_first]
+    end_t = float(probe.ring_t.max()) if probe.n_last else 0.0
+    keep = probe.ring_t > max(end_t - probe.window, probe.window)  # the drive's last window, not overlapping the first
+    last = probe.last[keep]
     out = {
         "sim_s": res["sim_time_s"], "wall_s": round(wall, 1), "profile": a.profile, "track": track.name,
         "policy": res["policy"],
