@@ -11,14 +11,16 @@ of sim time, inside the daemon's own thread (so it sees a quiet core), it sample
   daemon object: the daemon's own memory, whoever shares the process. It has bounded parts that
   fill after the first lap (the back end's history, `smooth_max_frames`, ~5 min; the codec's
   frame caches, cleared at 4096 entries), so beside its growth since the first lap the bench
-  gives the growth of its peak from the first half of the samples after the first lap to the second: a leak's figure.
+  gives the growth of its peak from the first half of the samples after the first lap to the
+  second: a leak's figure.
 
 RSS growth is measured from the first sample after the first lap (start-up, warm-up and the
 first map are behind it) to the largest later sample, and again from the sample at ten minutes
-(half a shorter drive; the bounded buffers are full by then) to the largest later one: the leak's figure, which sets the exit code
-(< 5 %, with the heap's second-half figure). The core's tick is timed (perf_counter) in the
-first and in the last ten minutes the drive ran (however it ended); the lap times (the car's own, from the edge core)
-give a trend (least-squares slope in seconds per lap, first and last ten laps).
+(half a shorter drive; the bounded buffers are full by then) to the largest later one: the
+leak's figure, which sets the exit code (< 5 %, with the heap's second-half figure). The core's
+tick is timed (perf_counter) in the first and in the last ten minutes the drive ran (however it
+ended); the lap times (the car's own, from the edge core) give a trend (least-squares slope in
+seconds per lap, first and last ten laps).
 
     python bench/soak.py [--sim-hours 1] [--profile rc-1-10] [--track FSG] [--policy onnx|pure-pursuit] [--json]
 

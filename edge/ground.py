@@ -14,38 +14,24 @@ and the drive log like the local one, so replay stays exact.
 
 from __future__ import annotations
 
-import ipaddress
 import json
 import os
 from pathlib import Path
 
 from edge.errors import ConeracerError
+from edge.zenoh_io import make_config, parse_endpoint, peer_config
 
 MIN_PASSWORD = 12  # characters: a users file with a shorter one is refused
 
 
 def parse_tls_endpoint(ep: str) -> tuple[str, int]:
-    """(IP, port) of `tls/IP:PORT`: TLS only, an IP literal (a name could resolve anywhere) of one
-    interface (not 0.0.0.0, ::, nor multicast), port 1..65535; else a ConeracerError naming it."""
-    if not isinstance(ep, str):
-        raise ConeracerError(f"ground endpoint {ep!r}: want a string such as tls/192.168.1.10:7448")
-    proto, slash, rest = ep.partition("/")
-    host, colon, port = rest.rpartition(":")
-    if proto != "tls" or not slash or not colon or "#" in rest or "?" in rest:
-        raise ConeracerError(f"ground endpoint {ep!r}: the ground station link is TLS only, use tls/IP:PORT")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
-    try:
-        addr = ipaddress.ip_address(host)
-    except ValueError:
-        raise ConeracerError(f"ground endpoint {ep!r}: {host!r} is not an IP address (give the car's own "
-                             "interface address; a name could resolve anywhere)") from None
+    """(IP, port) of `tls/IP:PORT`: TLS only, an IP literal of one interface (not 0.0.0.0, ::, nor
+    multicast), port 1..65535; else a ConeracerError naming it."""
+    addr, port = parse_endpoint(ep, "tls", "tls/IP:PORT (the ground station link is TLS only)")
     if addr.is_unspecified or addr.is_multicast:
         raise ConeracerError(f"ground endpoint {ep!r}: {addr} is not one interface; give the address of the one "
                              "the ground station reaches")
-    if not port.isdigit() or not 0 < int(port) < 65536:
-        raise ConeracerError(f"ground endpoint {ep!r}: port {port!r} is not 1..65535")
-    return str(addr), int(port)
+    return str(addr), port
 
 
 def _readable(path: str, what: str, marker: str) -> None:
@@ -111,21 +97,9 @@ def check_ground(g, where) -> None:
     read_users(g.users, where("users"))
 
 
-def _base(listen=(), connect=()):
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return c
-
-
 def car_config(g):
     """The car's ground session: TLS listener with its certificate, every peer authenticated."""
-    c = _base(listen=[g.listen])
+    c = peer_config(listen=[g.listen])
     c.insert_json5("transport/link/tls/listen_certificate", json.dumps(str(g.certificate)))
     c.insert_json5("transport/link/tls/listen_private_key", json.dumps(str(g.private_key)))
     c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(g.users)))
@@ -136,15 +110,12 @@ def station_config(connect: str, ca: str | None = None, user: str | None = None,
     """The station's session: to `tls/CAR:PORT` (the car's certificate checked against `ca`) with a
     user and password; or, on the car itself, to a loopback `tcp/127.0.0.1:PORT`."""
     if connect.startswith("tcp/"):
-        from edge.zenoh_io import check_endpoint
-
-        check_endpoint(connect)
-        return _base(connect=[connect])
+        return make_config(connect=[connect])
     parse_tls_endpoint(connect)
     if ca is None or user is None or password is None:
         raise ConeracerError(f"{connect}: a TLS link needs --ca, --user and --password-file")
     _readable(ca, "--ca", "BEGIN CERTIFICATE")
-    c = _base(connect=[connect])
+    c = peer_config(connect=[connect])
     c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca)))
     c.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
     c.insert_json5("transport/auth/usrpwd/password", json.dumps(password))

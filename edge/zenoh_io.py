@@ -66,44 +66,57 @@ class Keys:
         return f"car/{self.car}/health"
 
 
-def check_endpoint(ep: str) -> tuple[str, str, int]:
-    """(protocol, host, port) of a loopback endpoint `tcp/HOST:PORT`, parsed, not prefix-matched: HOST
-    an IP literal in 127.0.0.0/8 or [::1]; anything else is a ConeracerError naming it."""
+def parse_endpoint(ep, proto: str, use: str):
+    """(IP address, port) of `PROTO/HOST:PORT`, parsed, not prefix-matched: HOST an IP literal (a
+    name could resolve anywhere), PORT 1..65535; anything else a ConeracerError naming it and `use`."""
     import ipaddress
 
     if not isinstance(ep, str):
-        raise ConeracerError(f"zenoh endpoint {ep!r}: want a string such as tcp/127.0.0.1:7447")
-    proto, slash, rest = ep.partition("/")
+        raise ConeracerError(f"zenoh endpoint {ep!r}: want a string such as {use}")
+    p, slash, rest = ep.partition("/")
     host, colon, port = rest.rpartition(":")
-    if proto != "tcp" or not slash or not colon or "#" in rest or "?" in rest:
-        raise ConeracerError(f"zenoh endpoint {ep!r}: use tcp/127.0.0.1:PORT (this project talks on loopback)")
+    if p != proto or not slash or not colon or "#" in rest or "?" in rest:
+        raise ConeracerError(f"zenoh endpoint {ep!r}: use {use}")
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
     try:
         addr = ipaddress.ip_address(host)
     except ValueError:
-        raise ConeracerError(f"zenoh endpoint {ep!r}: {host!r} is not an IP address; use tcp/127.0.0.1:PORT "
+        raise ConeracerError(f"zenoh endpoint {ep!r}: {host!r} is not an IP address; use {use} "
                              "(a name could resolve anywhere)") from None
-    if not addr.is_loopback:
-        raise ConeracerError(f"zenoh endpoint {ep!r}: {addr} is not a loopback address (127.0.0.0/8 or ::1)")
     if not port.isdigit() or not 0 < int(port) < 65536:
         raise ConeracerError(f"zenoh endpoint {ep!r}: port {port!r} is not 1..65535")
-    return proto, str(addr), int(port)
+    return addr, int(port)
 
 
-def make_config(listen: list[str] | None = None, connect: list[str] | None = None):
-    """A zenoh 1.x config: peer mode, multicast and gossip scouting off, explicit loopback endpoints only."""
+def check_endpoint(ep: str) -> tuple[str, str, int]:
+    """(protocol, host, port) of a loopback endpoint `tcp/HOST:PORT`: HOST an IP literal in
+    127.0.0.0/8 or [::1]; anything else is a ConeracerError naming it."""
+    addr, port = parse_endpoint(ep, "tcp", "tcp/127.0.0.1:PORT (this project talks on loopback)")
+    if not addr.is_loopback:
+        raise ConeracerError(f"zenoh endpoint {ep!r}: {addr} is not a loopback address (127.0.0.0/8 or ::1)")
+    return "tcp", str(addr), port
+
+
+def peer_config(listen: list[str] | None = None, connect: list[str] | None = None):
+    """A zenoh 1.x config: peer mode, multicast and gossip scouting off, these endpoints only
+    (checked by the caller)."""
     import zenoh
 
-    for ep in (listen or []) + (connect or []):
-        check_endpoint(ep)
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "false")  # peers learn of no one beyond the endpoints given
-    c.insert_json5("listen/endpoints", json.dumps(listen or []))
-    c.insert_json5("connect/endpoints", json.dumps(connect or []))
+    c.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
     return c
+
+
+def make_config(listen: list[str] | None = None, connect: list[str] | None = None):
+    """A peer config (`peer_config`) with explicit loopback endpoints only."""
+    for ep in list(listen or []) + list(connect or []):
+        check_endpoint(ep)
+    return peer_config(listen, connect)
 
 
 def encode_estop(pressed: bool = True, source: str = "cli") -> bytes:
