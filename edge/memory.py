@@ -5,7 +5,11 @@ SLAM's map grows by doubling up to `max_landmarks`, and a resample at a full map
 first write: in the project's VM 13.6 ms for 14 MB against 0.7 ms for memory already touched,
 so the frame that grew the map to its cap took 45 ms in `bench/fuzz.py` (docs/results/reliability.md).
 The usual real-time remedy on Linux: keep the C heap's memory once touched (glibc's `mallopt`:
-no trimming, no separate mmap per large block) and touch what the run will need at start-up.
+no trimming, no separate mmap per large block, one arena for every thread) and touch what the
+run will need at start-up. One arena: glibc gives a thread that allocates its own arena (a fresh
+mmap'd heap the touch never reached), so the daemon's loop and SLAM's worker grew new memory
+while the touched main heap sat free; with one, a 0.3 h soak's RSS growth after lap 1 fell from
+5.9 % to 2.1 % (docs/results/reliability.md).
 
 `prefault_heap(nbytes)` does that where the C library is glibc; elsewhere it does nothing and
 says so. The daemon calls it before its warm-up with `slam_bytes` of its SLAM settings.
@@ -19,6 +23,7 @@ import sys
 
 M_TRIM_THRESHOLD = -1  # glibc mallopt parameters (malloc.h)
 M_MMAP_MAX = -4
+M_ARENA_MAX = -8
 LANDMARK_BYTES = 2 * 8 + 4 * 8 + 1 + 4 + 8 + 1 + 8 + 8  # FastSlam MAP_FIELDS, per particle and slot
 
 
@@ -38,7 +43,7 @@ def prefault_heap(nbytes: int) -> bool:
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False  # musl and others: no mallopt
-    if not (mallopt(M_MMAP_MAX, 0) and mallopt(M_TRIM_THRESHOLD, -1)):
+    if not (mallopt(M_MMAP_MAX, 0) and mallopt(M_TRIM_THRESHOLD, -1) and mallopt(M_ARENA_MAX, 1)):
         return False
     import numpy as np
 
