@@ -38,6 +38,7 @@ from edge.imu import decode as decode_imu
 from edge.odometry import check_slip_model, side_slip
 from edge.laps import LapCounter
 from edge.longitudinal import accel_to_request
+from edge.map_pursuit import beyond_boundary_m
 from edge.policy import PolicyFault, PolicyView
 from edge.stereo import StereoTriangulator
 from edge.supervisor import Supervisor, SupervisorConfig, Vitals
@@ -48,6 +49,7 @@ ODO_MIN_DT_S = 0.004  # odometry readings closer than this are one (the VCU send
 NEEDED_VCU = ("VCU2AI_Status", "VCU2AI_Speeds", "VCU2AI_Steer")  # the car cannot drive on stale ones  # the VCU's own standstill threshold (ADS-DV)
 
 ORANGE = COLOUR_CODE["orange"]
+MIN_SEEN_BOUNDARY = 2  # landmarks seen fewer times do not draw the boundary (as the planner's min_seen)
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,7 @@ class EdgeCore:
         self.prev_as = 0
         self.pose = np.zeros(3)
         self._map_cache = None
+        self._beyond = (None, 0.0)  # (SLAM update, metres beyond the mapped boundary)
         self.vcu_seen: dict[str, float] = {}  # VCU2AI message -> when it last came
         self.torque_echo = [0.0, 0.0]  # the VCU's applied axle torques (VCU2AI_Drive_F/R), protocol N m
         self.torque_max = [0.0, 0.0]
@@ -364,6 +367,11 @@ class EdgeCore:
         m = self.best_map()
         xy = m["xy"]
         near = float(np.min(np.hypot(xy[:, 0] - pose[0], xy[:, 1] - pose[1]))) if len(xy) >= 4 else None
+        v = self.slam.health.updates  # how far outside the mapped boundary: once per SLAM update
+        if self._beyond[0] != v:
+            trusted = m["seen"] >= MIN_SEEN_BOUNDARY
+            self._beyond = (v, beyond_boundary_m(xy[trusted], m["colour"][trusted], self.profile.track.scale,
+                                                 np.array(pose[:2], float)))
         sent = self.ai.sent  # the last tick's frames (what the VCU has received and applies now)
         torque_req = None if sent is None else sent[1] + sent[2]
         h = self.slam.health
@@ -377,7 +385,7 @@ class EdgeCore:
                       first_lap_s=self.laps.lap_times[0] if self.laps.lap_times else None,
                       lap_elapsed_s=None if self.laps.timing_t is None else t - self.laps.timing_t,
                       heading_fix_radps=h.heading_fix_radps, travel_fix_mps=h.travel_fix_mps,
-                      new_landmarks_ps=h.new_landmarks_ps)
+                      new_landmarks_ps=h.new_landmarks_ps, beyond_boundary_m=self._beyond[1])
 
     def best_map(self) -> dict:
         """The most likely particle's map, rebuilt only when SLAM has changed it."""

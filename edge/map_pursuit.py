@@ -183,6 +183,11 @@ def _crosses(cur: np.ndarray, pts: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """For each step cur -> pts[k]: does it properly cross any segment of `edges`?"""
     if len(edges) == 0:
         return np.zeros(len(pts), bool)
+    return _crossing(cur, pts, edges).any(axis=1)
+
+
+def _crossing(cur: np.ndarray, pts: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(P, E): does the step cur -> pts[k] properly cross edges[e]?"""
     a, b = edges[:, 0], edges[:, 1]  # (E, 2)
 
     def orient(p, q, r):  # sign of cross(q - p, r - p), broadcast
@@ -191,7 +196,7 @@ def _crosses(cur: np.ndarray, pts: np.ndarray, edges: np.ndarray) -> np.ndarray:
     q = pts[:, None, :]  # (P, 1, 2)
     o1 = orient(cur, q, a[None]) * orient(cur, q, b[None])  # (P, E): a and b on either side of the step
     o2 = orient(a[None], b[None], cur) * orient(a[None], b[None], q)  # cur and the point on either side of the edge
-    return ((o1 < 0.0) & (o2 < 0.0)).any(axis=1)
+    return (o1 < 0.0) & (o2 < 0.0)
 
 
 def _along_boundary(cur: np.ndarray, pts: np.ndarray, edges: np.ndarray, max_rad: float) -> np.ndarray:
@@ -360,3 +365,27 @@ class MapPursuit:
         accel = max(-pp.a_brake_mps2 * 1.5, min(pp.a_accel_mps2, accel))
         self.last_steer = steer
         return steer, accel, {"path_m": round(length, 3), "points": int(self.points), "v_ref": round(v_ref, 3)}
+
+
+def beyond_boundary_m(xy: np.ndarray, colour: np.ndarray, scale: float, p: np.ndarray) -> float:
+    """How far the point `p` (map frame) lies outside the mapped track, 0.0 inside or where the map
+    around it does not say: the segment from `p` to the nearest centre point of a blue-yellow pair
+    within two track widths crosses a boundary segment (`boundary_edges`), and the distance from `p`
+    to the nearest such crossed segment is the answer. The supervisor's `off_track` watchdog."""
+    w = FULL_SIZE_WIDTH_M * scale
+    near = np.einsum("ij,ij->i", xy - p, xy - p) < (2.0 * w) ** 2
+    local, col = xy[near] - p, colour[near]  # p at the origin
+    if not ((col == BLUE).sum() >= 2 and (col == YELLOW).sum() >= 2):
+        return 0.0
+    pts, lr = centre_points(local, col, scale)
+    pts = pts[np.any(lr != 0.0, axis=1)]  # pairs only: a one-sided point's "inwards" is a guess
+    edges = boundary_edges(local, col, scale)
+    if len(pts) == 0 or len(edges) == 0:
+        return 0.0
+    q = pts[np.argmin(np.einsum("ij,ij->i", pts, pts))][None, :]
+    crossed = _crossing(np.zeros(2), q, edges)[0]
+    if not crossed.any():
+        return 0.0
+    a, e = edges[crossed, 0], edges[crossed, 1] - edges[crossed, 0]
+    u = np.clip(-(a * e).sum(axis=1) / np.maximum((e * e).sum(axis=1), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(a + u[:, None] * e, axis=1).min())

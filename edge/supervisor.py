@@ -17,13 +17,14 @@ and while driving, any of these latches a fault and a safe stop:
 | `remote_estop` | an e-stop message arrived over zenoh |
 | `no_progress` | the car moved less than `no_progress_m` (SLAM pose) in the last `no_progress_s`, or its wheels stood that long; or along the track: before the first lap, `explore_m` driven without the map growing; after it, a lap longer than `lap_time_factor` times the first (+5 s) |
 | `lost` | for `lost_s`: SLAM's position sd above `lost_sigma_m`, or no mapped cone within `lost_corridor_m` (off the mapped corridor) |
+| `off_track` | for `off_track_s`: the car's centre more than `off_track_m` outside the mapped boundary (the line to the nearest centre point of a mapped cone pair crosses a boundary segment: `edge.map_pursuit.beyond_boundary_m`) |
 | `steering_not_following` | the measured steering angle off the request by more than `steer_follow_rad` for `actuator_s` |
 | `torque_not_following` | the VCU's torque echo off the request by more than `torque_follow_frac` of its maximum for `actuator_s` |
 | `imu_implausible` | the gyro's yaw rate and the wheels' kinematic yaw rate disagree by more than `imu_tol_radps` (+ `imu_tol_frac` of it) on average over `imu_window_s` while moving, or by more than `imu_straight_tol_radps` on average over the samples of the last `imu_straight_window_s` driven nearly straight (kinematic yaw rate under `imu_straight_radps`, where side slip is small); or for `fix_s` the cameras keep turning SLAM's heading off the gyro's by more than `heading_fix_max_radps` (a gyro bias) |
 | `odometry_implausible` | for `fix_s` the cameras keep moving SLAM's pose along its heading off the wheels' odometry by more than `travel_fix_max_mps` (a wheel-speed bias) |
 | `perception_implausible` | for `fix_s` SLAM adds more than `churn_max_ps` new landmarks a second (false cones: a real track's cones come into view a few a second) |
 
-The watchdogs on the car's motion (`no_progress`, `lost`, the actuators, the IMU, odometry and
+The watchdogs on the car's motion (`no_progress`, `lost`, `off_track`, the actuators, the IMU, odometry and
 perception) watch only while
 the car is driving its mission (not during the run-out's braking once the laps are done); their
 bounds scale with the profile (`for_profile`).
@@ -60,6 +61,10 @@ class SupervisorConfig:
     lost_sigma_m: float = 1.0
     lost_corridor_m: float = 8.0
     lost_s: float = 0.3
+    # the car's centre this far outside the mapped boundary, for off_track_s: off the track (race
+    # control calls it after 1 s with the centre out; the car stops itself first)
+    off_track_m: float = 0.3
+    off_track_s: float = 0.5
     actuator_s: float = 0.5
     steer_follow_rad: float = 0.1
     torque_follow_frac: float = 0.2
@@ -87,7 +92,7 @@ class SupervisorConfig:
     def for_profile(cls, profile, **over) -> "SupervisorConfig":
         st, sc = profile.steering, profile.track.scale
         cfg = dict(steer_max_rad=st.max_rad, steer_rate_radps=st.rate_radps, speed_cap_mps=0.8 * profile.max_speed_mps,
-                   no_progress_m=0.15 * sc, lost_sigma_m=1.0 * sc, lost_corridor_m=8.0 * sc,
+                   no_progress_m=0.15 * sc, lost_sigma_m=1.0 * sc, lost_corridor_m=8.0 * sc, off_track_m=0.3 * sc,
                    explore_m=5.0 * profile.sensors.max_range_m,  # the map grew within 2.5 ranges on every clean lap tried
                    imu_min_speed_mps=1.0 * sc, travel_fix_max_mps=0.3 * sc,
                    # a tracking error the actuator's own lag makes at full rate is not a fault
@@ -119,6 +124,7 @@ class Vitals:
     heading_fix_radps: float = 0.0  # SLAM's corrections of the odometry (FastSlam Health)
     travel_fix_mps: float = 0.0
     new_landmarks_ps: float = 0.0
+    beyond_boundary_m: float = 0.0  # how far the car's centre is outside the mapped boundary (0 inside)
 
 
 @dataclass
@@ -209,6 +215,8 @@ class Supervisor:
         far = v.nearest_cone_m is not None and v.nearest_cone_m > c.lost_corridor_m
         if self._held("lost", v.pos_sd_m > c.lost_sigma_m or far, t, c.lost_s):
             return "lost"
+        if self._held("off_track", v.beyond_boundary_m > c.off_track_m, t, c.off_track_s):
+            return "off_track"
         # actuators: the measured steering against the request, the VCU's torque echo against the request
         if v.steer_req_rad is not None and self._held(
                 "steer", abs(v.steer_meas_rad - v.steer_req_rad) > c.steer_follow_rad, t, c.actuator_s):

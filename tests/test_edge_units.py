@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from edge.config import EdgeConfig, load_config
+from edge.detections import COLOUR_CODE
 from edge.encoder import make_encoder
 from edge.errors import ConeracerError
 from edge.laps import LapCounter
@@ -308,3 +309,91 @@ def test_the_daemon_touches_slams_heap_before_its_loop():
     d = EdgeDaemon(replace(EdgeConfig(), profile="rc-1-10", log_dir=None, particles=20, prefault_mb=0), can_spec="virtual:pf-test")
     assert d.prefaulted_mb == 0  # 0: off
     d.close()
+
+
+_ARENAS = """
+import ctypes, sys, threading
+import numpy as np
+sys.path.insert(0, {root!r})
+from edge.memory import prefault_heap
+if sys.argv[1] == "touch":
+    assert prefault_heap(8 << 20)
+def work():
+    keep = [np.ones(40_000) for _ in range(50)]  # 320 kB blocks: heap, not mmap, under mallopt
+    del keep
+threads = [threading.Thread(target=work) for _ in range(4)]
+[t.start() for t in threads]
+[t.join() for t in threads]
+ctypes.CDLL("libc.so.6").malloc_stats()
+"""
+
+
+def test_one_arena_so_every_threads_memory_comes_from_the_touched_heap(tmp_path):
+    """glibc gives threads arenas of their own, which the start-up touch never reached (the soak's
+    RSS grew 5.9 % after lap 1 with them); prefault_heap leaves one, which malloc_stats shows."""
+    import platform
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if not (platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"):
+        pytest.skip("mallopt arenas are glibc's")
+    script = tmp_path / "arenas.py"
+    script.write_text(_ARENAS.format(root=str(Path(__file__).resolve().parents[1])))
+
+    def arenas(mode):
+        r = subprocess.run([sys.executable, str(script), mode], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        return r.stderr.count("Arena ")
+
+    assert arenas("plain") > 1  # the threads made their own (the check can see them)
+    assert arenas("touch") == 1
+
+
+def _straight(scale=1.0):
+    """A 3 m wide straight (full size), cones every 2 m: blue on the left (+y), yellow on the right."""
+    w, xs = 3.0 * scale, np.arange(0.0, 12.01, 2.0) * scale
+    xy = np.array([(x, w / 2) for x in xs] + [(x, -w / 2) for x in xs])
+    colour = np.array([COLOUR_CODE["blue"]] * len(xs) + [COLOUR_CODE["yellow"]] * len(xs))
+    return xy, colour
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.3])
+def test_beyond_the_mapped_boundary_is_measured_outside_only(scale):
+    from edge.map_pursuit import beyond_boundary_m
+
+    xy, colour = _straight(scale)
+    at = lambda x, y: beyond_boundary_m(xy, colour, scale, np.array([x, y]) * scale)  # noqa: E731
+    assert at(5.0, 0.0) == 0.0 and at(5.0, 1.3) == 0.0 and at(5.0, -1.3) == 0.0  # inside, near either line
+    assert at(5.0, 2.0) == pytest.approx(0.5 * scale, abs=1e-9)  # past the blue line by 0.5 m (full size)
+    assert at(7.0, -2.5) == pytest.approx(1.0 * scale, abs=1e-9)  # past the yellow line by 1 m
+    assert at(5.0, 1.5 + 2 * 3.0) == 0.0  # two widths out: no map there (the `lost` corridor's case)
+    one_side = colour == COLOUR_CODE["blue"]
+    assert beyond_boundary_m(xy[one_side], colour[one_side], scale, np.array([5.0, 2.0]) * scale) == 0.0  # cannot say
+
+
+def test_off_track_trips_when_the_centre_stays_outside_the_mapped_boundary():
+    from dataclasses import replace
+
+    from edge.supervisor import Vitals
+
+    rc = load_profile("rc-1-10")
+    cfg = SupervisorConfig.for_profile(rc)
+    assert cfg.off_track_m == pytest.approx(0.3 * rc.track.scale)
+
+    def drive(beyond):
+        s = Supervisor(cfg)
+        for i in range(1000):
+            t = 0.01 * i
+            v = replace(Vitals(speed_mps=2.0, pose=(2.0 * t, 0.0, 0.0), nearest_cone_m=0.3, odometer_m=2.0 * t,
+                               map_size=100), beyond_boundary_m=beyond(t))
+            s.watch(t, driving=True, last_vcu_t=t, last_detection_t=t, slam_healthy=True, vitals=v, oldest_needed_vcu_t=t)
+            if s.fault:
+                return s.fault, t
+        return None, None
+
+    out = 2.0 * cfg.off_track_m
+    assert drive(lambda t: 0.9 * cfg.off_track_m) == (None, None)  # a wheel over the line is not off the track
+    assert drive(lambda t: out if 3.0 <= t < 3.4 else 0.0) == (None, None)  # a brief excursion, back in
+    fault, at = drive(lambda t: out if t >= 3.0 else 0.0)
+    assert fault == "off_track" and at == pytest.approx(3.0 + cfg.off_track_s, abs=0.02)
