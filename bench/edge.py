@@ -22,9 +22,9 @@ import time
 
 import numpy as np
 
-from edge.core import CoreConfig
-from edge.policy import PurePursuitPolicy
+from edge.policy.runner import PurePursuitPolicy
 from edge.profile import load_profile
+from edge.runtime.core import CoreConfig
 from hil.cli import DEFAULT_TRACK
 from hil.edge_loop import run_edge_direct
 from hil.trackio import load_track

@@ -26,10 +26,10 @@ import time
 
 import numpy as np
 
-from edge.core import CoreConfig, EdgeCore
-from edge.memory import prefault_heap, slam_bytes
-from edge.policy import PurePursuitPolicy
+from edge.policy.runner import PurePursuitPolicy
 from edge.profile import load_profile
+from edge.runtime.core import CoreConfig, EdgeCore
+from edge.runtime.memory import prefault_heap, slam_bytes
 from hil.attack import hammer
 
 
@@ -59,7 +59,7 @@ def main() -> int:
         ticks.append(time.perf_counter() - t0)
     core = EdgeCore(prof, pol, CoreConfig(seed=a.seed))
     # as the edge daemon does before its loop: the heap SLAM's full map needs, touched now
-    # (edge/memory.py), and start-up's objects frozen out of the garbage collector's way
+    # (edge/runtime/memory.py), and start-up's objects frozen out of the garbage collector's way
     prefaulted = not a.no_prefault and prefault_heap(slam_bytes(core.slam.cfg.particles, core.slam.cfg.max_landmarks))
     gc.collect()
     gc.freeze()

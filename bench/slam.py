@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from edge.fastslam import FastSlam, SlamConfig
+from edge.slam.fastslam import FastSlam, SlamConfig
 
 CASES = ((100, 30, 300), (500, 30, 300), (100, 60, 600))
 

@@ -7,7 +7,7 @@ import signal
 from dataclasses import replace
 
 from edge.cli import int_flag, seconds
-from edge.config import CanConfig, ZenohConfig, check, load_config
+from edge.runtime.config import CanConfig, ZenohConfig, check, load_config
 
 
 def register_edge(sub) -> None:
@@ -15,7 +15,7 @@ def register_edge(sub) -> None:
     esub = p.add_subparsers(dest="edge_command", metavar="SUBCOMMAND", required=True)
     run = esub.add_parser("run", help="run the edge daemon",
                           description="Detections and odometry in, ADS-DV frames out; see docs/edge-daemon.md.")
-    run.add_argument("--config", metavar="TOML", help="config file (see edge/config.py); flags override it")
+    run.add_argument("--config", metavar="TOML", help="config file (see edge/runtime/config.py); flags override it")
     run.add_argument("--can", metavar="SPEC", help="virtual:NAME | socketcan:CHANNEL (default: the config's [can], else ~/.canrc)")
     run.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", help="e.g. tcp/127.0.0.1:7447")
     run.add_argument("--zenoh-listen", metavar="ENDPOINT", action="append")
@@ -59,7 +59,7 @@ def config_from_args(args):
 
 
 def cmd_edge_run(args) -> int:
-    from edge.daemon import EdgeDaemon
+    from edge.runtime.daemon import EdgeDaemon
 
     cfg = config_from_args(args)
     daemon = EdgeDaemon(cfg, can_spec=args.can)

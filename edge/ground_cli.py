@@ -1,4 +1,4 @@
-"""`coneracer ground`: the ground station's side of the car's TLS link (edge/ground.py).
+"""`coneracer ground`: the ground station's side of the car's TLS link (edge/runtime/ground.py).
 
     coneracer ground watch --connect tls/CAR_IP:7448 --ca ca.pem --user pit --password-file pw.txt
     coneracer ground estop --connect tls/CAR_IP:7448 --ca ca.pem --user pit --password-file pw.txt
@@ -35,20 +35,18 @@ def _password(path: str | None) -> str | None:
 
 
 def _open(args):
-    import zenoh
-
-    from edge.config import CAR_NAME
+    from edge.runtime.config import CAR_NAME
 
     if not CAR_NAME.match(args.car):
         raise ConeracerError(f"--car {args.car!r}: not a car name (letters, digits, - and _, up to 64)")
-    from edge.ground import station_config
+    from edge.runtime.ground import station_config
+    from edge.runtime.zenoh_io import open_session
 
-    cfg = station_config(args.connect, args.ca, args.user, _password(args.password_file))
-    return zenoh.open(cfg)
+    return open_session(station_config(args.connect, args.ca, args.user, _password(args.password_file)))
 
 
 def cmd_watch(args) -> int:
-    from edge.zenoh_io import Keys
+    from edge.runtime.zenoh_io import Keys
 
     keys = Keys(args.car)
     got = threading.Event()
@@ -85,7 +83,7 @@ def cmd_watch(args) -> int:
 
 
 def cmd_estop(args) -> int:
-    from edge.zenoh_io import Keys, encode_estop
+    from edge.runtime.zenoh_io import Keys, encode_estop
 
     session = _open(args)
     try:

@@ -1,11 +1,11 @@
-"""`coneracer log`: tools for drive logs (edge/drivelog.py) on the car or off it.
+"""`coneracer log`: tools for drive logs (edge/log/drivelog.py) on the car or off it.
 
 - `coneracer log recover SEG [--out FILE]`: a segment left open by a killed drive (no MCAP summary
   or footer, perhaps a half-written chunk at its end) rewritten as a complete MCAP file that
   `mcap.reader.make_reader` (and Foxglove) read: every schema, channel and message up to the last
   complete chunk, in order. The original is left as it is. Default output: `SEG.recovered.mcap`.
 - `coneracer log digest DRIVE`: the drive's SHA-256 over every record but the adapter's own
-  timing (edge/replay.py `digest`): two logs of the same drive give the same digest.
+  timing (edge/log/replay.py `digest`): two logs of the same drive give the same digest.
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ def cmd_recover(args) -> int:
 
 
 def cmd_digest(args) -> int:
-    from edge.replay import digest
+    from edge.log.replay import digest
 
     print(digest(args.drive))
     return 0

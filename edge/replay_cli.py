@@ -1,4 +1,4 @@
-"""`coneracer replay LOG`: process replay of a drive log (edge/replay.py)."""
+"""`coneracer replay LOG`: process replay of a drive log (edge/log/replay.py)."""
 
 from __future__ import annotations
 
@@ -31,10 +31,10 @@ def register_replay(sub) -> None:
 
 def cmd_replay(args) -> int:
     from edge.errors import ConeracerError
-    from edge.replay import replay
+    from edge.log.replay import replay
 
     if args.to_bus:
-        from edge.reinject import reinject
+        from edge.log.reinject import reinject
 
         res = reinject(args.log, args.to_bus, realtime=args.realtime, speed=args.speed, car=args.car,
                        zenoh_listen=args.zenoh_listen, zenoh_connect=args.zenoh_connect)
@@ -47,7 +47,7 @@ def cmd_replay(args) -> int:
                      if res["zenoh_skipped"] else ""))
         return 0
     if args.export_can or args.export_csv:
-        from edge.export import export_can, export_csv
+        from edge.log.convert import export_can, export_csv
 
         done = {}
         if args.export_can:
@@ -61,7 +61,7 @@ def cmd_replay(args) -> int:
     if args.model or args.config or args.envelope:
         overrides = {"model": args.model}
         if args.envelope:
-            overrides["envelope"] = args.envelope  # checked where the policy is built (edge/replay.py)
+            overrides["envelope"] = args.envelope  # checked where the policy is built (edge/log/replay.py)
         if args.config:
             try:
                 with open(args.config, "rb") as f:

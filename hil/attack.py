@@ -26,8 +26,8 @@ import can
 import numpy as np
 
 from edge.can.ai_half import AS_DRIVING
-from edge.detections import DetectionFrame
-from edge.imu import ImuSample
+from edge.sensors.detections import DetectionFrame
+from edge.sensors.imu import ImuSample
 
 HANDLERS = ("on_detections", "on_imu", "on_estop")
 EXTREMES = [1e308, -1e308, 1e-308, 0, -1, 2**63, -(2**63), 10**30, True, False, None, "", "x" * 50, [], {},

@@ -1,4 +1,4 @@
-"""The HIL's CAN bus: `virtual:NAME` opens `InProcessBus`, anything else goes to edge.canbus.open_bus.
+"""The HIL's CAN bus: `virtual:NAME` opens `InProcessBus`, anything else goes to edge.runtime.canbus.open_bus.
 
 `InProcessBus` is python-can's virtual bus (same channels and semantics: a bus opened with
 python-can's own `virtual` interface on the same channel, as the edge daemon does, hears it and is
@@ -20,7 +20,7 @@ import can
 from can.interfaces.virtual import VirtualBus, channels_lock
 
 from edge.can.codec import copy_message
-from edge.canbus import open_bus as edge_open_bus
+from edge.runtime.canbus import open_bus as edge_open_bus
 
 
 class InProcessBus(VirtualBus):

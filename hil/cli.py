@@ -283,7 +283,7 @@ def cmd_hil_estop(args) -> int:
 
     import zenoh
 
-    from edge.zenoh_io import Keys, encode_estop, make_config
+    from edge.runtime.zenoh_io import Keys, encode_estop, make_config
 
     session = zenoh.open(make_config(connect=[args.zenoh]))
     try:
@@ -346,12 +346,12 @@ def register_slam(sub) -> None:
     ev.add_argument("--seeds", metavar="A:B", help="run seeds A..B-1 (each its own generated track with --generate) "
                     "and summarise them against the accuracy goals (scaled to the profile); replaces --seed")
     ev.add_argument("--jobs", type=int, default=1, help="parallel runs with --seeds (default 1)")
-    from edge.odometry import SLIP_MODELS
+    from edge.slam.odometry import SLIP_MODELS
 
     ev.add_argument("--slip-model", default="kinematic", choices=SLIP_MODELS,
-                    help="odometry's side slip (edge/odometry.py; default kinematic, as the car)")
+                    help="odometry's side slip (edge/slam/odometry.py; default kinematic, as the car)")
     ev.add_argument("--slam", metavar="KEY=VALUE", action="append", default=[],
-                    help="a SlamConfig setting (edge/fastslam.py), as the car's CoreConfig.slam takes it; repeat for "
+                    help="a SlamConfig setting (edge/slam/fastslam.py), as the car's CoreConfig.slam takes it; repeat for "
                     "more, e.g. --slam odometry_trapezoid=true --slam smooth_yaw_noise_share=0.5")
     ev.add_argument("--oracle", metavar="N", type=int, default=0,
                     help="also a bound free of association errors: the back end's pose graph given the true cone of "
@@ -371,7 +371,7 @@ def _seed_range(text: str) -> range:
 
 
 def _slam_settings(args) -> dict:
-    from edge.fastslam import SlamConfig
+    from edge.slam.fastslam import SlamConfig
 
     return SlamConfig.parse_overrides(args.slam)  # checked here, before any run
 

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.config import EdgeConfig, ZenohConfig
 from edge.errors import ConeracerError
+from edge.runtime.config import EdgeConfig, ZenohConfig
 
 MODELS = Path(__file__).resolve().parent.parent / "models"  # the shipped models, <profile>.onnx
 
@@ -60,7 +60,7 @@ def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | N
              log_dir: str | None = "out/logs", seed: int = 0, faults=None, max_time_s: float | None = None,
              particles: int = 100, res_at_s: float | None = None, envelope: str = "model", on_daemon=None,
              path_every: int = 1) -> dict:
-    from edge.daemon import EdgeDaemon
+    from edge.runtime.daemon import EdgeDaemon
     from hil.lockstep import run_lockstep
 
     if model is None:
@@ -175,7 +175,7 @@ def cmd_demo(args) -> int:
     profile, track = _drivable(args)
     policy = "onnx" if args.model else args.policy
     if args.log_dir:
-        from edge.config import check_log_dir
+        from edge.runtime.config import check_log_dir
 
         check_log_dir(args.log_dir, "--log-dir")
         Path(args.log_dir).mkdir(parents=True, exist_ok=True)

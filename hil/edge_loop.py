@@ -1,7 +1,7 @@
 """The edge core and the virtual car in one deterministic loop, without a bus or zenoh in between.
 
 The same events the daemon's adapters would deliver (VCU2AI frames, detection and IMU payloads,
-10 ms ticks), handed to `edge.core.EdgeCore` directly, with the core's AI2VCU frames handed back
+10 ms ticks), handed to `edge.runtime.core.EdgeCore` directly, with the core's AI2VCU frames handed back
 to the VCU. Same seed, same drive, bit for bit: the fault tests and quick experiments use it; the
 demo and the closed-loop tests go through the real bus and zenoh (hil/demo.py).
 
@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS
-from edge.core import CoreConfig, EdgeCore
-from edge.imu import ImuSample
+from edge.runtime.core import CoreConfig, EdgeCore
+from edge.sensors.imu import ImuSample
 from hil.lockstep import GO_DELAY_S
 from hil.race import outcome
 from hil.vcu import Vcu

@@ -34,7 +34,7 @@ import shapely
 import shapely.geometry
 
 from edge.errors import ConeracerError
-from edge.polyline import resample_closed
+from edge.planning.polyline import resample_closed
 from hil.track import Track
 from hil.validate import FsRules, check_fs_rules, validate_track
 

@@ -25,12 +25,12 @@ import numpy as np
 
 from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS, AiHalf, Request
 from edge.can.codec import AI2VCU, Codec
-from hil.bus import open_bus  # noqa: F401  (re-exported: hil.lockstep.open_bus)
 from edge.errors import ConeracerError, HarnessError
-from edge.imu import ImuSample
-from edge.longitudinal import PROTOCOL_TRQ_MAX_NM
+from edge.planning.longitudinal import PROTOCOL_TRQ_MAX_NM
 from edge.profile import Profile
-from edge.zenoh_io import Keys, decode_estop, encode_clock, make_config
+from edge.runtime.zenoh_io import Keys, decode_estop, encode_clock, make_config
+from edge.sensors.imu import ImuSample
+from hil.bus import open_bus  # noqa: F401  (re-exported: hil.lockstep.open_bus)
 from hil.faults import CanFaults, FaultPlan
 from hil.race import outcome
 from hil.sim import TruthDriver

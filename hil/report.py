@@ -1,6 +1,6 @@
 """`coneracer report LOG --out DIR`: figures and an index page for a logged drive.
 
-From the drive log alone (edge/drivelog.py), no simulation truth needed:
+From the drive log alone (edge/log/drivelog.py), no simulation truth needed:
 - `trajectory.png`: the car's path (the SLAM pose) coloured by speed, over the last SLAM map;
 - `timeseries.png`: speed, steering, torque and brake over time, with the AS state transitions
   and the faults marked;
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.errors import ConeracerError
-from edge.replay import read_log
+from edge.log.replay import read_log
 
 COLOUR = {0: "#1f4fff", 1: "#f0c800", 2: "#ff8000", 3: "#888888"}
 

@@ -3,7 +3,7 @@
 - `StereoRig`: projects cones into both images of the profile's calibrated stereo pair with
   OpenCV (`cv2.projectPoints`), adds pixel noise, keeps what is in both fields of view and range,
   misses more cones the further away they are, adds false positives and colour confusion, and
-  emits `edge.detections.DetectionFrame`s stamped with the capture time (delivery after the
+  emits `edge.sensors.detections.DetectionFrame`s stamped with the capture time (delivery after the
   profile's latency is the world's job).
 - `WheelSensors`: per-wheel speed (rpm, quantised to 1 rpm as on CAN) and 16-bit wrapping encoder
   pulse counts, measured steering angle, an optional IMU yaw rate with bias, and the seed's noisy
@@ -20,8 +20,8 @@ import math
 import cv2
 import numpy as np
 
-from edge.detections import COLOUR_CODE, DetectionFrame
 from edge.profile import Profile
+from edge.sensors.detections import COLOUR_CODE, DetectionFrame
 
 BLUE, YELLOW, ORANGE, UNKNOWN = (COLOUR_CODE[c] for c in ("blue", "yellow", "orange", "unknown"))
 

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from edge.planning.pure_pursuit import PurePursuit, PursuitParams
+from edge.planning.racing_line import racing_line
 from edge.profile import Profile
-from edge.pure_pursuit import PurePursuit, PursuitParams
-from edge.racing_line import racing_line
 from hil.race import outcome
 from hil.track import Track
 from hil.vehicle import Command

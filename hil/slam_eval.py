@@ -3,13 +3,13 @@ simulated sensors, and measure pose and map errors (what `coneracer slam eval` p
 
 Odometry for SLAM: speed from the rear (unsteered) wheels' rpm, yaw rate from the IMU less its
 bias (learnt while the car stands for `standstill_s` at the start, as an FS car waits in
-AS_READY; edge.imu.GyroBias, the car's own), or v tan(steer) / L without an IMU. Errors are
+AS_READY; edge.sensors.imu.GyroBias, the car's own), or v tan(steer) / L without an IMU. Errors are
 measured from the moment the car moves. Camera frames arrive after their latency; SLAM is advanced through
 the odometry up to each frame's capture stamp before the frame is applied, so the filter never
 mixes a late frame with a newer pose. Dead reckoning integrates the same odometry alone.
 
 `oracle_every=N` (`--oracle N`) adds a bound for the same measurements, odometry model and noise
-model, free of association errors: the back end's pose graph (`edge.lap_smoother.solve`: every frame's odometry with
+model, free of association errors: the back end's pose graph (`edge.slam.pose_graph.solve`: every frame's odometry with
 the filter's own covariance, every observation with the stereo covariance) given the true cone of
 each observation, solved over all frames up to t at every N-th frame t once the car moves. The
 error at t is what a smoother that never misassociates and re-solves the whole drive each time
@@ -26,11 +26,11 @@ import time
 
 import numpy as np
 
-from edge.fastslam import FastSlam, SlamConfig
-from edge.imu import GyroBias
-from edge.odometry import check_slip_model, side_slip
 from edge.profile import Profile
-from edge.stereo import StereoTriangulator
+from edge.sensors.imu import GyroBias
+from edge.sensors.stereo import StereoTriangulator
+from edge.slam.fastslam import FastSlam, SlamConfig
+from edge.slam.odometry import check_slip_model, side_slip
 from hil.sim import TruthDriver
 from hil.track import Track
 from hil.vehicle import Command
@@ -207,7 +207,7 @@ def oracle_bound(hist: dict, ids: list, truth: np.ndarray, moving: np.ndarray, c
     """The bound of `oracle_every` (module doc). hist: FastSlam.history(); ids: per frame, the true cone
     of each observation SLAM was given (-1: false positive); truth (K, 3): the true pose per frame;
     moving (K,): frames errors count at; slam_errors: SLAM's error at those frames, in order."""
-    from edge.lap_smoother import SmootherConfig, solve
+    from edge.slam.pose_graph import SmootherConfig, solve
 
     k = len(hist["obs"])
     if hist["forgotten"] or k != len(ids) or any(len(o[0]) != len(i) for o, i in zip(hist["obs"], ids)):

@@ -17,7 +17,7 @@ import numpy as np
 import shapely
 
 from edge.errors import ConeracerError
-from edge.polyline import resample_closed
+from edge.planning.polyline import resample_closed
 
 MIN_CONES_PER_SIDE = 4
 

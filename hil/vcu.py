@@ -28,10 +28,21 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from edge.can.ai_half import (AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, AS_OFF, AS_READY, FINISHED, NEUTRAL,
-                              PERIOD_S, SELECTED, STANDSTILL_RPM)
+from edge.can.ai_half import (
+    AS_DRIVING,
+    AS_EMERGENCY,
+    AS_FINISHED,
+    AS_NAMES,
+    AS_OFF,
+    AS_READY,
+    FINISHED,
+    NEUTRAL,
+    PERIOD_S,
+    SELECTED,
+    STANDSTILL_RPM,
+)
 from edge.can.codec import AI2VCU, Codec, Frame
-from edge.longitudinal import PROTOCOL_TRQ_MAX_NM
+from edge.planning.longitudinal import PROTOCOL_TRQ_MAX_NM
 from edge.profile import Profile
 from hil.vehicle import Command
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.detections import COLOUR_CODE, DetectionFrame
 from edge.profile import Profile
+from edge.sensors.detections import COLOUR_CODE, DetectionFrame
 from hil.faults import FaultPlan
 from hil.race import RaceControl
 from hil.sensors import StereoRig, WheelSensors

@@ -6,8 +6,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from edge.actions import ActionTable
-from edge.encoder import make_encoder
+from edge.policy.actions import ActionTable
+from edge.policy.encoder import make_encoder
 
 
 def linear_q_model(path, profile, *, encoder="boundary", w=None, b=None, meta_over=None, in_shape=None,

@@ -38,9 +38,39 @@ def test_edge_never_reads_the_wall_clock_for_control():
 def test_edge_imports_without_the_hil_extra():
     """Importing the car's modules must not pull in hil's or training's dependencies."""
     code = (
-        "import sys; import edge.cli, edge.profile, edge.detections, edge.pure_pursuit, edge.racing_line;"
+        "import sys; import edge.cli, edge.profile, edge.sensors.detections, edge.planning.pure_pursuit, edge.planning.racing_line;"
         "bad = [m for m in ('hil', 'training', 'torch', 'shapely', 'matplotlib', 'numba') if m in sys.modules];"
         "print(bad); sys.exit(1 if bad else 0)"
     )
     p = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
     assert p.returncode == 0, p.stdout + p.stderr
+
+
+ROLES = ("can", "sensors", "slam", "planning", "policy", "runtime", "log")
+
+
+def test_edge_is_in_role_subpackages_each_saying_what_it_holds():
+    """edge/ keeps only its face at the top (CLI, errors, profiles); the rest lives by role."""
+    top = sorted(p.stem for p in (REPO / "edge").glob("*.py"))
+    assert [m for m in top if not (m in ("__init__", "__main__", "cli", "errors", "profile") or m.endswith("_cli"))] == []
+    subs = sorted(p.parent.name for p in (REPO / "edge").glob("*/__init__.py"))
+    assert subs == sorted(ROLES)
+    for role in ROLES:
+        doc = ast.get_docstring(ast.parse((REPO / "edge" / role / "__init__.py").read_text()))
+        assert doc and len(doc) > 80, role
+
+
+def _calls(path):
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and isinstance(node.func.value, ast.Name):
+            yield f"{node.func.value.id}.{node.func.attr}"
+
+
+def test_only_edge_runtime_opens_sockets():
+    """Sessions, sockets and CAN buses are opened in edge/runtime; the rest of the car asks it."""
+    opens = {"zenoh.open", "socket.socket", "can.Bus", "can.ThreadSafeBus"}
+    offenders = [(str(p.relative_to(REPO)), c) for p in (REPO / "edge").rglob("*.py")
+                 if "runtime" not in p.relative_to(REPO / "edge").parts for c in _calls(p) if c in opens]
+    assert offenders == []
+    # and the check sees them where they are
+    assert any(c == "zenoh.open" for p in (REPO / "edge" / "runtime").rglob("*.py") for c in _calls(p))

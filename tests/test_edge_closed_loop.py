@@ -13,9 +13,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
-from edge.config import EdgeConfig, ZenohConfig
-from edge.daemon import EdgeDaemon
 from edge.profile import load_profile
+from edge.runtime.config import EdgeConfig, ZenohConfig
+from edge.runtime.daemon import EdgeDaemon
 from hil.cli import DEFAULT_TRACK
 from hil.demo import free_port, run_demo
 from hil.trackio import load_track
@@ -48,7 +48,7 @@ def assert_mission_done(res):
 @pytest.fixture(scope="module")
 def rc_fsg_direct():
     """rc-1-10 on FSG scaled, 2 laps, seed 0, in the deterministic loop (same events, no bus/zenoh)."""
-    from edge.policy import PurePursuitPolicy
+    from edge.policy.runner import PurePursuitPolicy
     from hil.edge_loop import run_edge_direct
 
     prof = load_profile("rc-1-10")
@@ -89,7 +89,7 @@ EUFS_COMP = Path(DEFAULT_TRACK).parent / "eufs_comp_2021.csv"  # shipped beside 
 @pytest.mark.slow
 def test_eufs_comp_2021_ads_dv_full_mission_on_the_slam_map_deterministic():
     """The full-size car on the layout with six 3 m hairpins, SLAM in the loop, deterministic."""
-    from edge.policy import PurePursuitPolicy
+    from edge.policy.runner import PurePursuitPolicy
     from hil.edge_loop import run_edge_direct
 
     prof = load_profile("ads-dv")
@@ -116,7 +116,7 @@ def test_the_planners_chain_keeps_to_its_own_leg_of_a_hairpin():
     map-pursuit/2's centreline chain stepped through the yellow cones to the hairpin's next leg, the
     pursuit steered -0.5 rad and a wheel left the track at 59.3 s. map-pursuit/3's chain does not
     cross the boundary (test_policy has the map of that moment)."""
-    from edge.policy import PurePursuitPolicy
+    from edge.policy.runner import PurePursuitPolicy
     from hil.edge_loop import run_edge_direct
 
     prof = load_profile("ads-dv")
@@ -129,7 +129,7 @@ def test_pure_pursuit_goes_round_the_square_corners_of_eufs_rectangle():
     """rc-1-10 on EUFS rectangle, noise seed 0, SLAM in the loop: map-pursuit/3's chain stopped at the
     first 90-degree corner (it turns at most 1 rad a step), the car braked for its end and ran on into
     the corner ("left the track"). map-pursuit/4's chain turns square corners."""
-    from edge.policy import PurePursuitPolicy
+    from edge.policy.runner import PurePursuitPolicy
     from hil.edge_loop import run_edge_direct
 
     prof = load_profile("rc-1-10")
@@ -216,7 +216,7 @@ def test_telemetry_over_zenoh_pose_action_health_map():
     about 10 Hz and its map at about 1 Hz, as JSON with the documented fields."""
     import zenoh
 
-    from edge.zenoh_io import Keys, make_config
+    from edge.runtime.zenoh_io import Keys, make_config
     from hil.lockstep import run_lockstep
 
     prof = load_profile("rc-1-10")
@@ -265,7 +265,7 @@ def test_a_lock_step_demo_drive_is_the_same_on_an_idle_and_a_saturated_machine(t
     record but the adapter's own timing). The wall-clock figure x_realtime is the only field left out."""
     import multiprocessing as mp
 
-    from edge.replay import digest
+    from edge.log.replay import digest
     from hil.demo import default_policy
 
     prof = load_profile("rc-1-10")

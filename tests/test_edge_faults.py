@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from edge.can.ai_half import AS_DRIVING
-from edge.core import CoreConfig
-from edge.policy import Decision, PurePursuitPolicy
+from edge.policy.runner import Decision, PurePursuitPolicy
 from edge.profile import load_profile
+from edge.runtime.core import CoreConfig
+from hil.cli import DEFAULT_TRACK
 from hil.edge_loop import run_edge_direct
 from hil.trackio import load_track
-from hil.cli import DEFAULT_TRACK
 
 T_FAULT = 8.0  # GO is at ~5.2 s: the car is well under way
 
@@ -191,7 +191,7 @@ def test_a_flood_of_malformed_payloads_is_counted_and_control_unaffected(setup, 
 
 
 def test_remote_estop_over_zenoh_payload(setup):
-    from edge.zenoh_io import encode_estop
+    from edge.runtime.zenoh_io import encode_estop
 
     prof, track = setup
     state = {"done": False}
@@ -212,7 +212,7 @@ def test_remote_estop_over_zenoh_payload(setup):
 def test_the_closed_loop_measures_how_far_the_pose_the_car_drives_on_is_from_the_truth(setup):
     """hil.edge_loop compares EdgeCore.current_pose with the truth at every step once the car moves:
     small on a clean drive, and larger when the gyro lies by 0.3 rad/s from T_FAULT on."""
-    from edge.imu import ImuSample, decode
+    from edge.sensors.imu import ImuSample, decode
 
     clean, _ = drive(setup)
     r = clean.result
@@ -249,7 +249,7 @@ def test_the_end_of_the_mission_solves_the_whole_drive_once_more(setup, monkeypa
     """When the mission is done (the laps and the run-out behind it), the core asks SLAM for one
     more solve of the whole drive (FastSlam.finish) while the car brakes to a stop, and the
     mission still ends in AS_FINISHED."""
-    from edge.fastslam import FastSlam
+    from edge.slam.fastslam import FastSlam
 
     calls = []
     orig = FastSlam.finish

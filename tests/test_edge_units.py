@@ -6,14 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from edge.config import EdgeConfig, load_config
-from edge.detections import COLOUR_CODE
-from edge.encoder import make_encoder
 from edge.errors import ConeracerError
-from edge.laps import LapCounter
-from edge.longitudinal import PROTOCOL_TRQ_MAX_NM, accel_to_request
+from edge.planning.longitudinal import PROTOCOL_TRQ_MAX_NM, accel_to_request
+from edge.policy.encoder import make_encoder
 from edge.profile import load_profile
-from edge.supervisor import Supervisor, SupervisorConfig
+from edge.runtime.config import EdgeConfig, load_config
+from edge.runtime.laps import LapCounter
+from edge.runtime.supervisor import Supervisor, SupervisorConfig
+from edge.sensors.detections import COLOUR_CODE
 
 
 def test_config_errors_name_the_key_and_the_file(tmp_path):
@@ -36,7 +36,7 @@ def test_config_errors_name_the_key_and_the_file(tmp_path):
 
 
 def test_the_slam_section_takes_any_slam_setting_and_the_car_gets_it(tmp_path):
-    from edge.daemon import EdgeDaemon
+    from edge.runtime.daemon import EdgeDaemon
 
     p = tmp_path / "e.toml"
     p.write_text("[slam]\nparticles = 30\nodometry_trapezoid = true\nsmooth_yaw_noise_share = 0.5\n")
@@ -63,7 +63,7 @@ def test_the_slam_section_takes_any_slam_setting_and_the_car_gets_it(tmp_path):
 def test_closing_the_daemon_leaves_no_slam_solve_in_flight():
     """The process has one SLAM worker: an end-of-drive solve still running when the daemon closes
     is waited for (FastSlam.settle), not left for the next drive in the process to wait behind."""
-    from edge.daemon import EdgeDaemon
+    from edge.runtime.daemon import EdgeDaemon
 
     d = EdgeDaemon(EdgeConfig(profile="rc-1-10", log_dir=None), can_spec="virtual:settle")
     slam = d.core.slam
@@ -77,7 +77,7 @@ def test_closing_the_daemon_leaves_no_slam_solve_in_flight():
 
 
 def test_the_speed_envelope_setting_is_model_off_or_an_aggressiveness(tmp_path):
-    from edge.envelope import EnvelopeSpec, parse_setting
+    from edge.planning.envelope import EnvelopeSpec, parse_setting
 
     assert load_config(None).envelope == "model"
     p = tmp_path / "e.toml"
@@ -201,8 +201,8 @@ def test_lock_step_without_zenoh_counts_vcu_periods_not_status_frames():
     import threading
     import time
 
-    from edge.config import EdgeConfig
-    from edge.daemon import EdgeDaemon
+    from edge.runtime.config import EdgeConfig
+    from edge.runtime.daemon import EdgeDaemon
     from hil.bus import open_bus
 
     d = EdgeDaemon(EdgeConfig(profile="rc-1-10", log_dir=None, clock="vcu"), can_spec="virtual:dup-status")
@@ -243,7 +243,7 @@ def test_slams_corrections_of_the_odometry_trip_only_when_they_persist(field, va
     a clean drive's values (docs/reliability.md) and a short excursion never trip."""
     from dataclasses import replace
 
-    from edge.supervisor import Vitals
+    from edge.runtime.supervisor import Vitals
 
     rc = load_profile("rc-1-10")
     cfg = SupervisorConfig.for_profile(rc)
@@ -268,7 +268,7 @@ def test_slams_corrections_of_the_odometry_trip_only_when_they_persist(field, va
 
 def test_slam_sees_a_wheel_speed_bias_and_a_gyro_bias_in_its_corrections():
     """Static cones seen from a car whose odometry lies: the filter's corrections average to the lie."""
-    from edge.fastslam import SlamConfig, FastSlam
+    from edge.slam.fastslam import FastSlam, SlamConfig
 
     rng = np.random.default_rng(0)
     cones = np.c_[np.arange(0.0, 200.0, 2.0), np.tile([-1.5, 1.5], 50)]
@@ -296,7 +296,7 @@ def test_the_daemon_touches_slams_heap_before_its_loop():
     """glibc keeps freed memory once mallopt says so; the daemon sizes the touch from its SLAM settings."""
     import platform
 
-    from edge.memory import LANDMARK_BYTES, prefault_heap, slam_bytes
+    from edge.runtime.memory import LANDMARK_BYTES, prefault_heap, slam_bytes
 
     assert slam_bytes(100, 2048) == 3 * 100 * 2048 * LANDMARK_BYTES + (16 << 20)
     assert prefault_heap(0) is False
@@ -304,7 +304,7 @@ def test_the_daemon_touches_slams_heap_before_its_loop():
         assert prefault_heap(1 << 20) is True
     from dataclasses import replace
 
-    from edge.daemon import EdgeDaemon
+    from edge.runtime.daemon import EdgeDaemon
 
     d = EdgeDaemon(replace(EdgeConfig(), profile="rc-1-10", log_dir=None, particles=20, prefault_mb=0), can_spec="virtual:pf-test")
     assert d.prefaulted_mb == 0  # 0: off
@@ -315,7 +315,7 @@ _ARENAS = """
 import ctypes, sys, threading
 import numpy as np
 sys.path.insert(0, {root!r})
-from edge.memory import prefault_heap
+from edge.runtime.memory import prefault_heap
 if sys.argv[1] == "touch":
     assert prefault_heap(8 << 20)
 def work():
@@ -360,7 +360,7 @@ def _straight(scale=1.0):
 
 @pytest.mark.parametrize("scale", [1.0, 0.3])
 def test_beyond_the_mapped_boundary_is_measured_outside_only(scale):
-    from edge.map_pursuit import beyond_boundary_m
+    from edge.planning.map_pursuit import beyond_boundary_m
 
     xy, colour = _straight(scale)
     at = lambda x, y: beyond_boundary_m(xy, colour, scale, np.array([x, y]) * scale)  # noqa: E731
@@ -375,7 +375,7 @@ def test_beyond_the_mapped_boundary_is_measured_outside_only(scale):
 def test_off_track_trips_when_the_centre_stays_outside_the_mapped_boundary():
     from dataclasses import replace
 
-    from edge.supervisor import Vitals
+    from edge.runtime.supervisor import Vitals
 
     rc = load_profile("rc-1-10")
     cfg = SupervisorConfig.for_profile(rc)

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from edge.detections import COLOUR_CODE
-from edge.fastslam import FastSlam, SlamConfig
-from edge.stereo import StereoTriangulator
+from edge.sensors.detections import COLOUR_CODE
+from edge.sensors.stereo import StereoTriangulator
+from edge.slam.fastslam import FastSlam, SlamConfig
 from hil.sensors import StereoRig
 
 BLUE, YELLOW, UNKNOWN = COLOUR_CODE["blue"], COLOUR_CODE["yellow"], COLOUR_CODE["unknown"]
@@ -70,7 +70,7 @@ def test_loop_closure_pulls_the_pose_back_onto_the_first_laps_map(ads_dv):
     is too small for the first landmarks to gate, so without loop closure the filter maps them
     again where its drifted pose puts them. With it, several observations agreeing on one rigid
     correction move the particles' prior onto the old map. (The back end off: it alone brings the
-    first case back too, test_lap_smoother.py.)"""
+    first case back too, test_pose_graph.py.)"""
     runs = {after: drive_circle(ads_dv, 20.0, 8.0, particles=30, odo_bias=0.005, laps=1.3, loop_closure_after_m=after,
                                 smooth=False)
             for after in (0.0, 30.0)}
@@ -115,7 +115,7 @@ def test_loop_closure_needs_observations_that_agree_on_one_correction(compiled):
     """Four old landmarks seen from a pose 0.2 m and 10 mrad off the particle's: the correction is
     found exactly. Two of them moved by half a metre in different directions (a match to the wrong
     cone): the two that still agree are fewer than `loop_closure_min_obs`, and no correction."""
-    import edge.fastslam_kernel as fk
+    import edge.slam.kernels as fk
 
     fn = fk._closure_correction if compiled else fk.closure_correction_py
     true = np.array([0.2, -0.1, 0.01])
@@ -136,7 +136,7 @@ def test_a_loop_closure_larger_than_the_drift_could_make_is_refused(compiled):
     """A 30 mrad turn agreed by four hits: after ~100 m of driving the drift model's heading sd is
     5 mrad, so the correction is six sd out (a match to the wrong cones) and refused; after 300 m
     (sd at its 15 mrad cap) the same correction is found."""
-    import edge.fastslam_kernel as fk
+    import edge.slam.kernels as fk
 
     fn = fk._closure_correction if compiled else fk.closure_correction_py
     true = np.array([0.1, 0.05, 0.03])
@@ -219,9 +219,9 @@ def test_slam_settings_are_checked_by_name_and_type():
 
 
 def test_the_cars_core_passes_its_slam_settings_on(rc):
-    from edge.core import CoreConfig, EdgeCore
     from edge.errors import ConeracerError
-    from edge.policy import load_policy
+    from edge.policy.runner import load_policy
+    from edge.runtime.core import CoreConfig, EdgeCore
 
     pol = load_policy("pure-pursuit", rc, None, None)
     core = EdgeCore(rc, pol, CoreConfig(slam={"odometry_trapezoid": True, "smooth_yaw_noise_share": 0.5}))
@@ -299,7 +299,7 @@ def test_slam_eval_on_fsg_meets_the_pose_goals(ads_dv):
 
 
 def test_the_gyro_bias_is_learnt_at_standstill_only():
-    from edge.imu import GyroBias
+    from edge.sensors.imu import GyroBias
 
     rng = np.random.default_rng(0)
     g = GyroBias(min_samples=50)
@@ -369,7 +369,7 @@ def test_the_compiled_near_slot_prefilter_is_the_numpy_one():
     """The slots the association searches (a landmark some particle has active within reach of
     its proposal mean): the kernel against the numpy path's expression, over maps with holes, a
     particle far off, and landmarks at exactly the reach."""
-    from edge.fastslam_kernel import near_slots
+    from edge.slam.kernels import near_slots
 
     rng = np.random.default_rng(4)
     for trial in range(30):

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from edge.detections import DetectionFrame, PayloadError, decode
+from edge.sensors.detections import DetectionFrame, PayloadError, decode
 from hil.track import Track
 from hil.validate import validate_track
 
@@ -83,12 +83,12 @@ def test_damaged_real_looking_tracks_give_errors_not_crashes(drop, dup, jitter, 
 # -- the core's handlers: nothing gets past count-and-drop ---------------------------------------
 
 from edge.can.ai_half import AS_DRIVING, AS_READY  # noqa: E402
-from edge.core import CoreConfig, EdgeCore  # noqa: E402
-from edge.imu import ImuLimits, ImuSample  # noqa: E402
-from edge.imu import decode as decode_imu  # noqa: E402
-from edge.policy import PurePursuitPolicy  # noqa: E402
+from edge.policy.runner import PurePursuitPolicy  # noqa: E402
 from edge.profile import load_profile  # noqa: E402
-from edge.zenoh_io import decode_estop  # noqa: E402
+from edge.runtime.core import CoreConfig, EdgeCore  # noqa: E402
+from edge.runtime.zenoh_io import decode_estop  # noqa: E402
+from edge.sensors.imu import ImuLimits, ImuSample  # noqa: E402
+from edge.sensors.imu import decode as decode_imu  # noqa: E402
 from hil.attack import RAW_ATTACKS, hammer  # noqa: E402
 
 _RC = load_profile("rc-1-10")

@@ -1,4 +1,4 @@
-"""The ground station link (edge/ground.py): TLS with the car's certificate and user/password, on
+"""The ground station link (edge/runtime/ground.py): TLS with the car's certificate and user/password, on
 loopback with a self-signed CA made here; the config refuses every weaker set-up in one line."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from dataclasses import replace
 
 import pytest
 
-from edge.config import EdgeConfig, GroundConfig, check, load_config
 from edge.errors import ConeracerError
+from edge.runtime.config import EdgeConfig, GroundConfig, check, load_config
 
 zenoh = pytest.importorskip("zenoh")
 x509 = pytest.importorskip("cryptography.x509")
@@ -101,7 +101,7 @@ def test_users_file_is_checked_and_never_echoes_a_password(pki, tmp_path):
 
 
 def _daemon(pki, port):
-    from edge.daemon import EdgeDaemon
+    from edge.runtime.daemon import EdgeDaemon
 
     cfg = replace(EdgeConfig(), profile="rc-1-10", log_dir=None, ground=ground(pki, port))
     d = EdgeDaemon(check(cfg), can_spec=f"virtual:ground-{port}")
@@ -140,7 +140,7 @@ def test_ground_station_watches_and_stops_the_car_over_tls(pki, capsys):
 
 def test_plain_tcp_to_the_ground_port_gets_nothing(pki):
     """The TLS port does not speak plain zenoh/TCP: a peer without TLS learns nothing."""
-    from edge.zenoh_io import Keys, make_config
+    from edge.runtime.zenoh_io import Keys, make_config
 
     port = free_port()
     d, t = _daemon(pki, port)

@@ -6,8 +6,8 @@ import re
 import numpy as np
 import pytest
 
-from edge.actions import ActionTable
-from edge.policy import OnnxPolicy, PolicyError, PolicyFault, PolicyView, PurePursuitPolicy, load_policy
+from edge.policy.actions import ActionTable
+from edge.policy.runner import OnnxPolicy, PolicyError, PolicyFault, PolicyView, PurePursuitPolicy, load_policy
 from edge.profile import load_profile
 from tests.onnx_models import linear_q_model
 
@@ -101,7 +101,7 @@ def test_a_model_over_the_decision_budget_is_refused(tmp_path, rc):
 
 
 def test_a_pinned_sha256_refuses_any_other_model(tmp_path, rc):
-    from edge.policy import file_sha256
+    from edge.policy.runner import file_sha256
 
     path = linear_q_model(tmp_path / "ok.onnx", rc)
     assert OnnxPolicy(path, rc, sha256=file_sha256(path).upper()).model_sha256 == file_sha256(path)
@@ -163,7 +163,7 @@ def test_centre_point_thinning_keeps_what_the_plain_greedy_loop_keeps():
     """`merge_near` (bit masks over one pairwise test) against the plain loop it replaced: in
     order of x, keep a point unless it is within the radius of one kept already. Random sets
     with near-duplicates, a NaN point and exact ties."""
-    from edge.map_pursuit import merge_near
+    from edge.planning.map_pursuit import merge_near
 
     def plain(p, radius):
         out = []
@@ -190,7 +190,7 @@ def test_a_model_trained_under_the_speed_envelope_gets_it_on_the_car(tmp_path, r
     import dataclasses
     import json
 
-    from edge.envelope import EnvelopeSpec, SpeedEnvelope
+    from edge.planning.envelope import EnvelopeSpec, SpeedEnvelope
 
     table = ActionTable.for_profile(rc)
     k = int(np.flatnonzero((table.accel_mps2 == table.accel_mps2.max()) & (table.steer_rad > 0))[0])
@@ -221,7 +221,7 @@ def test_a_boundary_4_model_is_fed_the_planners_suggestion(tmp_path, rc):
     asks for on the same view: the runner computes it and passes it to the encoder. With the
     model's envelope at that budget the two share one planner; under another envelope (a team's
     --envelope 0.3) the hint stays the encoding's and only the cap changes."""
-    from edge.envelope import HINT_AGGRESSIVENESS, EnvelopeSpec, SpeedEnvelope
+    from edge.planning.envelope import HINT_AGGRESSIVENESS, EnvelopeSpec, SpeedEnvelope
 
     spec = EnvelopeSpec(HINT_AGGRESSIVENESS).to_json()
     path = linear_q_model(tmp_path / "h.onnx", rc, encoder="boundary/4", meta_over={"speed_envelope": spec})
@@ -252,8 +252,8 @@ def test_the_planner_slows_for_the_curvature_it_is_steering(rc):
     import dataclasses
     import math
 
-    from edge.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner
-    from edge.map_pursuit import STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
+    from edge.planning.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner
+    from edge.planning.map_pursuit import STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
 
     s = rc.track.scale
     v = view(rc)
@@ -280,7 +280,7 @@ def test_the_planner_slows_for_the_curvature_it_is_steering(rc):
 def test_a_model_names_the_planner_of_its_hint(tmp_path, rc):
     """A boundary/4 model trained under map-pursuit/1 gets that planner's suggestion, under any
     envelope a team drives it with."""
-    from edge.envelope import ENVELOPE_ID, HINT_AGGRESSIVENESS, EnvelopeSpec
+    from edge.planning.envelope import ENVELOPE_ID, HINT_AGGRESSIVENESS, EnvelopeSpec
 
     spec = EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/1").to_json()
     path = linear_q_model(tmp_path / "h1.onnx", rc, encoder="boundary/4", meta_over={"speed_envelope": spec})
@@ -298,7 +298,7 @@ def test_a_model_drives_under_the_planner_its_metadata_names(tmp_path, rc):
     boundary/4 hint use that planner, at the trained envelope's budget; a team's envelope setting
     still replaces the envelope, not the hint's planner. An unknown id, or a planner with no envelope
     to drive it, is refused naming the model."""
-    from edge.envelope import HINT_AGGRESSIVENESS, EnvelopeSpec
+    from edge.planning.envelope import HINT_AGGRESSIVENESS, EnvelopeSpec
 
     spec = EnvelopeSpec(0.3, "map-pursuit/2").to_json()
     path = linear_q_model(tmp_path / "p4.onnx", rc, encoder="boundary/4",
@@ -322,7 +322,7 @@ def test_the_centreline_chain_does_not_step_across_the_boundary():
     import json
     from pathlib import Path
 
-    from edge.map_pursuit import _crosses, boundary_edges, centre_points, chain
+    from edge.planning.map_pursuit import _crosses, boundary_edges, centre_points, chain
 
     d = json.loads((Path(__file__).parent / "data" / "hairpin-crossing.json").read_text())
     xy, colour = np.array(d["xy"]), np.array(d["colour"])
@@ -339,7 +339,7 @@ def test_the_centreline_chain_does_not_step_across_the_boundary():
 
 
 def test_boundary_segments_join_neighbours_along_a_side_not_across_the_track():
-    from edge.map_pursuit import boundary_edges
+    from edge.planning.map_pursuit import boundary_edges
 
     xs = np.arange(0.0, 20.0, 2.0)
     xy = np.concatenate([np.column_stack([xs, np.full_like(xs, 1.5)]), np.column_stack([xs, np.full_like(xs, -1.5)]),
@@ -362,8 +362,15 @@ def test_boundary_segments_do_not_block_a_real_layout(rc):
     """On every closed layout in shared/tracks, from the start pose, the chain with the boundary
     check reaches as far along the track as the chain without it (the boundary lies along the track,
     never across it), and the one that turns square corners too."""
-    from edge.map_pursuit import FULL_SIZE_WIDTH_M, SHARP_TURN_RAD, _crosses, boundary_edges, centre_points, chain
-    from edge.polyline import to_car_frame
+    from edge.planning.map_pursuit import (
+        FULL_SIZE_WIDTH_M,
+        SHARP_TURN_RAD,
+        _crosses,
+        boundary_edges,
+        centre_points,
+        chain,
+    )
+    from edge.planning.polyline import to_car_frame
     from hil.trackio import load_track
     from tests.conftest import closed_track_files
 
@@ -408,7 +415,7 @@ def _square_corner():
 def test_the_centreline_chain_turns_a_square_corner():
     """map-pursuit/4: the chain goes round a 90-degree corner; map-pursuit/3's stopped at it (its
     steps turn at most 1 rad), and the car braked for the chain's end and ran on into the corner."""
-    from edge.map_pursuit import SHARP_TURN_RAD, _crosses, boundary_edges, centre_points, chain
+    from edge.planning.map_pursuit import SHARP_TURN_RAD, _crosses, boundary_edges, centre_points, chain
 
     xy, colour = _square_corner()
     pts, lr = centre_points(xy, colour, 1.0)
@@ -429,7 +436,14 @@ def test_the_centreline_chain_turns_a_square_corner():
 def test_a_sharp_turn_needs_a_boundary_that_turns_too():
     """The sharp step is refused onto a pair beside which the boundary runs across the step, and onto
     a one-sided centre point (no pair to say which way the track runs)."""
-    from edge.map_pursuit import SHARP_EDGE_ALIGN_RAD, SHARP_TURN_RAD, _along_boundary, boundary_edges, centre_points, chain
+    from edge.planning.map_pursuit import (
+        SHARP_EDGE_ALIGN_RAD,
+        SHARP_TURN_RAD,
+        _along_boundary,
+        boundary_edges,
+        centre_points,
+        chain,
+    )
 
     edges = np.array([[[20.0, 4.0], [20.0, 6.0]]])  # a boundary along +y
     cur = np.array([22.0, 0.0])

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from edge.errors import ConeracerError
+from edge.log.replay import read_log, replay
 from edge.profile import load_profile
-from edge.replay import read_log, replay
 from hil.cli import DEFAULT_TRACK
 from hil.demo import run_demo
 from hil.trackio import load_track
@@ -82,7 +82,7 @@ def test_a_corrupt_file_is_one_clear_error(tmp_path):
 def test_can_export_reads_back_with_python_can(drive, tmp_path, ext):
     import can
 
-    from edge.export import export_can
+    from edge.log.convert import export_can
 
     out = tmp_path / f"drive.{ext}"
     n = export_can(drive, out)
@@ -96,7 +96,7 @@ def test_can_export_reads_back_with_python_can(drive, tmp_path, ext):
 def test_csv_export_has_every_detection_and_pose(drive, tmp_path):
     import csv
 
-    from edge.export import export_csv
+    from edge.log.convert import export_csv
 
     res = export_csv(drive, tmp_path)
     rows = list(csv.DictReader(open(tmp_path / "pose.csv")))
@@ -125,7 +125,7 @@ def test_report_draws_the_drive_from_its_log(drive, tmp_path):
 def test_the_report_names_the_vcus_last_shutdown_cause():
     """The summary takes SHUTDOWN_CAUSE from the last health record that carries it (None in a log
     from before the car kept it, such as the committed drive)."""
-    from edge.replay import LogRecord
+    from edge.log.replay import LogRecord
     from hil.report import summarise
 
     recs = [LogRecord("/meta/drive", {"profile": "rc-1-10"}),
@@ -167,8 +167,8 @@ def test_to_bus_reinjects_the_logged_inputs_with_their_timing(drive):
     import can
     import zenoh
 
-    from edge.reinject import reinject
-    from edge.zenoh_io import Keys, make_config
+    from edge.log.reinject import reinject
+    from edge.runtime.zenoh_io import Keys, make_config
 
     recs = read_log(drive).records
     s0 = next(r.doc["t"] for r in recs if r.channel in ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop"))
@@ -240,7 +240,7 @@ def test_an_open_segment_of_a_killed_drive_is_recovered_into_a_complete_mcap(tmp
 
     from mcap.reader import make_reader
 
-    from edge.drivelog import DriveLog
+    from edge.log.drivelog import DriveLog
     from edge.log_cli import recover
 
     log = DriveLog(tmp_path / "logs", {"profile": "rc-1-10"}, segment_s=1000.0, flush_s=0.1, name="d")

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from edge.detections import COLOUR_CODE, DetectionFrame, PayloadError, decode
-from edge.stereo import StereoTriangulator
+from edge.sensors.detections import COLOUR_CODE, DetectionFrame, PayloadError, decode
+from edge.sensors.stereo import StereoTriangulator
 from hil.sensors import BLUE, UNKNOWN, YELLOW, StereoRig, WheelSensors
 from hil.vehicle import CarState
 

@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from edge.detections import DetectionFrame
-from edge.stereo import StereoTriangulator
+from edge.sensors.detections import DetectionFrame
+from edge.sensors.stereo import StereoTriangulator
 from hil.sensors import StereoRig
 
 

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from edge.config import EdgeConfig
-from edge.daemon import EdgeDaemon
+from edge.runtime.config import EdgeConfig
+from edge.runtime.daemon import EdgeDaemon
 
 UNITS = Path(__file__).resolve().parent.parent / "systemd"
 INSTALL_PATH = "/opt/coneracer/venv/bin/coneracer"
@@ -91,7 +91,7 @@ def test_network_units_describe_vcan0_and_can0_at_500k():
 
 
 def test_shipped_config_loads():
-    from edge.config import load_config
+    from edge.runtime.config import load_config
 
     cfg = load_config(UNITS / "coneracer-edge.toml")
     assert cfg.can.channel == "can0" and cfg.clock == "wall" and cfg.log_dir == "/var/log/coneracer"

@@ -13,7 +13,7 @@ import pytest
 torch = pytest.importorskip("torch", reason="the training tests need the train extra (torch)")
 gym = pytest.importorskip("gymnasium")
 
-from edge.policy import OnnxPolicy, PolicyError  # noqa: E402
+from edge.policy.runner import OnnxPolicy, PolicyError  # noqa: E402
 from training.dqn import DqnConfig, NStep, Replay  # noqa: E402
 from training.env import ENV_ID, ConeRacerEnv, circle_track, make_vec, register  # noqa: E402
 from training.train import Trainer  # noqa: E402
@@ -36,8 +36,8 @@ def test_env_passes_gymnasiums_checker(encoder):
 def test_the_env_trains_under_the_planner_its_config_names():
     """env.speed_envelope_id picks the planner of the envelope, of boundary/4's hint and of the
     demonstrations (the shipped config pins the shipped model's, map-pursuit/2); default: the newest."""
-    from edge.envelope import ENVELOPE_ID, ENVELOPES
     from edge.errors import ConeracerError
+    from edge.planning.envelope import ENVELOPE_ID, ENVELOPES
     from training.cli import config_path
 
     env = ConeRacerEnv({"encoder": "boundary/4", "tracks": "hard", "track_pool": 2, "speed_envelope": 0.35,
@@ -76,7 +76,7 @@ def test_slam_like_map_errors():
     """Missed cones, flipped colours and false landmarks change what the map holds; the drifting
     pose error keeps a cone consistent with the pose of its first sighting and off once the drift
     has moved on."""
-    from edge.polyline import to_car_frame
+    from edge.planning.polyline import to_car_frame
 
     base = {"tracks": "hard", "track_pool": 5, "map_noise_m": 0.0}
     clean = ConeRacerEnv(base)
@@ -371,7 +371,7 @@ def test_export_parity_and_metadata(exported, rc):
     assert res["parity_observations"] == 1000 and res["max_abs_diff"] <= 1e-5
     meta = res["metadata"]
     assert meta["encoder"] == "boundary/3" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
-    from edge.envelope import ENVELOPE_ID
+    from edge.planning.envelope import ENVELOPE_ID
 
     assert json.loads(meta["speed_envelope"]) == {"id": ENVELOPE_ID, "aggressiveness": 0.35}
     pol = OnnxPolicy(d / "model.onnx", rc)
@@ -387,8 +387,8 @@ def test_an_exported_model_can_be_set_to_drive_under_another_planner(exported, t
     original file back; a model without an envelope, an unknown id and checkpoints are refused."""
     import onnx
 
-    from edge.envelope import ENVELOPE_ID
     from edge.errors import ConeracerError
+    from edge.planning.envelope import ENVELOPE_ID
     from training.export import set_planner
 
     d, _ = exported
@@ -632,9 +632,9 @@ def test_follow_check_measures_a_boundary_4_model_against_its_planner(tmp_path, 
     """training.follow_check: a boundary/4 model whose Q-values only read the planner's steering
     input (its weights pick the column nearest it) chooses the planner's column on nearly every
     moving decision; a boundary/3 model is refused, named; the rounded planner laps a hard track."""
-    from edge.actions import ActionTable
-    from edge.encoder import make_encoder
     from edge.errors import ConeracerError
+    from edge.policy.actions import ActionTable
+    from edge.policy.encoder import make_encoder
     from hil.edge_loop import run_edge_direct
     from hil.generate import generate
     from tests.onnx_models import linear_q_model
@@ -660,7 +660,7 @@ def test_follow_check_measures_a_boundary_4_model_against_its_planner(tmp_path, 
 
 
 def test_set_takes_toml_values_and_bare_words():
-    """`--set KEY=VALUE` (training/cli.apply_overrides, through edge.config.parse_assignment)."""
+    """`--set KEY=VALUE` (training/cli.apply_overrides, through edge.runtime.config.parse_assignment)."""
     from edge.errors import ConeracerError
     from training.cli import apply_overrides
 

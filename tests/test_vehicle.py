@@ -8,8 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from edge.pure_pursuit import PurePursuit, PursuitParams
-from hil.vehicle import G, CarState, Command, VehicleModel
+from edge.planning.pure_pursuit import PurePursuit, PursuitParams
+from hil.vehicle import CarState, Command, G, VehicleModel
 
 MODELS = ["kinematic", "dynamic"]
 
@@ -209,9 +209,9 @@ def test_compiled_pure_pursuit_matches_its_numpy_reference(profile):
     """`PurePursuit.command` (the kernel) against `command_reference` along a drive on the FSG
     racing line with the car thrown off it now and then (the global search), and on a path shorter
     than the local window: the same steer, acceleration and nearest index, bit for bit."""
+    from hil.cli import DEFAULT_TRACK
     from hil.sim import TruthDriver
     from hil.trackio import load_track
-    from hil.cli import DEFAULT_TRACK
 
     track = load_track(DEFAULT_TRACK).scaled(profile.track.scale)
     line = TruthDriver(track, profile).line
@@ -233,12 +233,12 @@ def test_compiled_pure_pursuit_matches_its_numpy_reference(profile):
 
 @pytest.mark.parametrize("name", ["rc-1-10", "ads-dv"])
 def test_odometry_side_slip_follows_the_car_when_cornering_hard(name):
-    """The car's odometry (edge.odometry.side_slip, from speed, gyro yaw rate and steering) against
+    """The car's odometry (edge.slam.odometry.side_slip, from speed, gyro yaw rate and steering) against
     the slip the HIL's dynamic model really has on steady circles from 0.3 to 0.9 of mu g: within
     0.005 rad (the same single-track model, so under 1 mrad here), where the kinematic bicycle's
     angle is off by 0.04-0.14 rad."""
-    from edge.odometry import side_slip
     from edge.profile import load_profile
+    from edge.slam.odometry import side_slip
 
     p = load_profile(name)
     m = VehicleModel(p, "dynamic")
@@ -269,8 +269,8 @@ def test_odometry_side_slip_follows_the_car_when_cornering_hard(name):
 def test_odometry_side_slip_stays_bounded_in_a_spin():
     """Spinning (yaw rate far beyond what speed and full lock allow), the slip is held to what the
     tyres can do instead of growing with r / v."""
-    from edge.odometry import side_slip
     from edge.profile import load_profile
+    from edge.slam.odometry import side_slip
 
     p = load_profile("rc-1-10")
     bound = (p.vehicle.cg_to_rear_m * math.tan(p.steering.max_rad) / p.vehicle.wheelbase_m
@@ -280,10 +280,10 @@ def test_odometry_side_slip_stays_bounded_in_a_spin():
 
 
 def test_an_unknown_slip_model_is_refused_naming_the_choices():
-    from edge.core import CoreConfig, EdgeCore
     from edge.errors import ConeracerError
-    from edge.policy import PurePursuitPolicy
+    from edge.policy.runner import PurePursuitPolicy
     from edge.profile import load_profile
+    from edge.runtime.core import CoreConfig, EdgeCore
 
     p = load_profile("rc-1-10")
     with pytest.raises(ConeracerError, match="kinematic, single-track"):

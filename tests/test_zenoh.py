@@ -8,9 +8,9 @@ import time
 
 import pytest
 
-from edge.detections import decode
 from edge.errors import ConeracerError
-from edge.zenoh_io import Keys, decode_estop, encode_estop, make_config
+from edge.runtime.zenoh_io import Keys, decode_estop, encode_estop, make_config
+from edge.sensors.detections import decode
 from hil.generate import hard_track
 from hil.lockstep import run_lockstep
 

@@ -15,8 +15,8 @@ from edge.errors import ConeracerError
 
 def need_torch(cmd: str) -> None:
     try:
-        import torch  # noqa: F401
         import gymnasium  # noqa: F401
+        import torch  # noqa: F401
     except ImportError as e:
         raise ConeracerError(f"`coneracer {cmd}` needs the training install ({e.name} is missing): "
                              "pip install -e '.[train]'") from None
@@ -36,7 +36,7 @@ def config_path(name_or_path: str) -> Path:
 
 def apply_overrides(cfg, items: list[str]):
     """`KEY=VALUE` pairs (VALUE in TOML syntax; a bare word is taken as a string) onto a config."""
-    from edge.config import parse_assignment
+    from edge.runtime.config import parse_assignment
     from training.dqn import DqnConfig
 
     d = cfg.as_dict()

@@ -79,7 +79,7 @@ class DqnConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> "DqnConfig":
-        from edge.config import read_toml
+        from edge.runtime.config import read_toml
 
         return cls.from_dict(read_toml(path, "training config"), str(path))
 

@@ -1,7 +1,7 @@
 """The training environment: one car on a generated track, in gymnasium's API.
 
 The world is the HIL's (hil/world.py: the same vehicle model, wheel sensors and race control); the
-observation encoder and the action table are the car's own (edge/encoder.py, edge/actions.py), so
+observation encoder and the action table are the car's own (edge/policy/encoder.py, edge/policy/actions.py), so
 a model trained here is fed exactly what the car feeds it. For speed the map is an oracle: the true
 cones the stereo rig could see (the rig's own projection, range and field of view) within the last
 `recent_s`, each displaced by a fixed per-episode error and seen through a noisy pose, which is the
@@ -29,14 +29,14 @@ from dataclasses import asdict, dataclass, fields
 import gymnasium as gym
 import numpy as np
 
-from edge.actions import ActionTable
-from edge.detections import COLOUR_CODE
-from edge.encoder import make_encoder
-from edge.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner, planner_overrides
 from edge.errors import ConeracerError
-from edge.policy import PolicyView, PurePursuitPolicy
-from edge.polyline import to_car_frame
+from edge.planning.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner, planner_overrides
+from edge.planning.polyline import to_car_frame
+from edge.policy.actions import ActionTable
+from edge.policy.encoder import make_encoder
+from edge.policy.runner import PolicyView, PurePursuitPolicy
 from edge.profile import load_profile
+from edge.sensors.detections import COLOUR_CODE
 from hil.generate import GenerationError, generate
 from hil.sensors import StereoRig
 from hil.track import Track, TrackError
@@ -70,10 +70,10 @@ class EnvConfig:
     stall_s: float = 4.0
     start_speed_frac: float = 0.0  # start rolling at up to this fraction of the speed cap
     random_start: bool = True  # start anywhere on the lap (not only the start line)
-    # the car's speed envelope (edge/envelope.py), applied to every action as the car will: the
+    # the car's speed envelope (edge/planning/envelope.py), applied to every action as the car will: the
     # lateral budget's share of mu g (0.35: the car's pure pursuit), 0 for none
     speed_envelope: float = 0.0
-    # which planner's envelope (and boundary/4 hint): an id of edge/envelope.py ENVELOPES
+    # which planner's envelope (and boundary/4 hint): an id of edge/planning/envelope.py ENVELOPES
     speed_envelope_id: str = ENVELOPE_ID
     # SLAM-like map errors (all off by default; full-scale metres): a pose error that drifts
     # (an Ornstein-Uhlenbeck process with this stationary std and time constant; each cone enters

@@ -71,8 +71,8 @@ def resolve_tracks(specs: list[str], profile) -> tuple[list, list[str], list[str
 
 def _drive(job) -> dict:
     track, profile_name, kind, model, laps, seed, envelope, slam = job
-    from edge.core import CoreConfig
-    from edge.policy import load_policy
+    from edge.policy.runner import load_policy
+    from edge.runtime.core import CoreConfig
     from hil.edge_loop import run_edge_direct
 
     profile = load_profile(profile_name)
@@ -104,7 +104,7 @@ def parse_envelope(text: str):
     """`model` (the model's own), `off`, or an aggressiveness (a number in (0, 1]); argparse's type."""
     import argparse
 
-    from edge.envelope import parse_setting
+    from edge.planning.envelope import parse_setting
 
     try:
         return parse_setting(text)
@@ -115,8 +115,8 @@ def parse_envelope(text: str):
 def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, seed: int = 0, jobs: int = 1,
              baseline: bool = True, progress=None, envelope="model", slam: dict | None = None) -> dict:
     """slam: SlamConfig overrides for the car's SLAM in every drive (CoreConfig.slam)."""
-    from edge.fastslam import SlamConfig
-    from edge.policy import OnnxPolicy
+    from edge.policy.runner import OnnxPolicy
+    from edge.slam.fastslam import SlamConfig
 
     slam = SlamConfig.parse_overrides(slam or {})
 

@@ -19,7 +19,7 @@ import json
 import gymnasium as gym
 import numpy as np
 
-from edge.actions import ActionTable
+from edge.policy.actions import ActionTable
 from training.env import ConeRacerEnv
 
 

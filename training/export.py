@@ -1,11 +1,11 @@
 """`coneracer export`: a training checkpoint to the ONNX model the car runs.
 
 The graph has one float input `obs` [batch, *encoder shape] and one output `q` [batch, actions].
-Metadata (what the car checks before it drives, edge/policy.py): `encoder` (id/version),
+Metadata (what the car checks before it drives, edge/policy/runner.py): `encoder` (id/version),
 `action_table` (JSON), `profile`; and for the record `config_digest`, `config_name`,
 `decision_period_s`, `trained_steps`, `commit` (git HEAD of the tree that exported it), and
 `init_from` (JSON) for a run started from another run's network; `ensemble` (JSON: each member's
-run, step and config digest) for a model that is the mean of several networks' Q-values; `speed_envelope` (JSON, edge/envelope.py)
+run, step and config digest) for a model that is the mean of several networks' Q-values; `speed_envelope` (JSON, edge/planning/envelope.py)
 for a run trained under the car's speed envelope, which the car then applies too; `selection` (JSON)
 for a snapshot chosen by `coneracer select` (the validation tracks, how many snapshots, its figures).
 
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.errors import ConeracerError
-from edge.policy import INPUT_NAME, OUTPUT_NAME
+from edge.policy.runner import INPUT_NAME, OUTPUT_NAME
 
 PARITY_TOL = 1e-5
 
@@ -104,8 +104,8 @@ def export(checkpoint, out: str | Path, *, parity_n: int = 1000, extra: dict | N
     import onnxruntime as ort
     import torch
 
+    from edge.policy.runner import OnnxPolicy
     from edge.profile import load_profile
-    from edge.policy import OnnxPolicy
 
     net, meta, step, config = load_networks(checkpoint)
     out = Path(out)
@@ -156,8 +156,8 @@ def set_planner(model_path, planner: str, out) -> dict:
     planner it was trained under still in `speed_envelope`. Naming that one removes the key."""
     import onnx
 
-    from edge.envelope import EnvelopeSpec, planner_overrides
-    from edge.policy import OnnxPolicy
+    from edge.planning.envelope import EnvelopeSpec, planner_overrides
+    from edge.policy.runner import OnnxPolicy
     from edge.profile import load_profile
 
     model_path, out = Path(model_path), Path(out)
@@ -198,7 +198,7 @@ def register_export(sub) -> None:
     p.add_argument("--parity", type=int, default=1000, help="observations for the parity check (default 1000)")
     p.add_argument("--planner", default=None, metavar="ID",
                    help="with one exported MODEL.onnx as the input: write a copy that drives under this planner "
-                        "(edge/envelope.py, e.g. map-pursuit/4) instead of the one it was trained under; needs no torch")
+                        "(edge/planning/envelope.py, e.g. map-pursuit/4) instead of the one it was trained under; needs no torch")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)
 

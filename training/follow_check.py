@@ -21,7 +21,7 @@ import json
 import numpy as np
 
 from edge.errors import ConeracerError
-from edge.policy import Decision, OnnxPolicy, PurePursuitPolicy
+from edge.policy.runner import Decision, OnnxPolicy, PurePursuitPolicy
 from edge.profile import load_profile
 
 
@@ -32,7 +32,7 @@ class RoundedPlanner(PurePursuitPolicy):
     name = "rounded-planner"
 
     def __init__(self, profile, period_s: float = 0.05):
-        from edge.actions import ActionTable
+        from edge.policy.actions import ActionTable
 
         super().__init__(profile)
         self.table = ActionTable.for_profile(profile)

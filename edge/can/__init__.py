@@ -1,1 +1,4 @@
-"""The car's CAN: the ADS-DV DBC, its codec, and the AI half of the protocol."""
+"""The car's CAN in the FS-AI ADS-DV protocol: the message definitions (`ads_dv.dbc`), the codec
+between frames and SI values (`codec`, through cantools) and the AI half of the protocol
+(`ai_half`: the AI side's state machine, handshake and mission).
+"""

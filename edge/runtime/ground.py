@@ -1,6 +1,6 @@
 """The ground station link: the only way off the car's loopback, TLS and user/password only.
 
-The car's own zenoh session stays on 127.0.0.1 (edge/zenoh_io.py). With `[ground] listen` set the
+The car's own zenoh session stays on 127.0.0.1 (edge/runtime/zenoh_io.py). With `[ground] listen` set the
 daemon opens a second session that listens on one explicitly configured `tls/IP:PORT` with the
 car's certificate and zenoh's user/password authentication (a peer without a listed user and
 password is refused at the handshake). Over it the car publishes its telemetry (pose, map,
@@ -19,7 +19,7 @@ import os
 from pathlib import Path
 
 from edge.errors import ConeracerError
-from edge.zenoh_io import make_config, parse_endpoint, peer_config
+from edge.runtime.zenoh_io import make_config, parse_endpoint, peer_config
 
 MIN_PASSWORD = 12  # characters: a users file with a shorter one is refused
 
@@ -76,7 +76,7 @@ def read_users(path: str, what: str = "users file") -> list[str]:
 
 
 def check_ground(g, where) -> None:
-    """A GroundConfig (edge/config.py) that can open, or a ConeracerError naming the key via
+    """A GroundConfig (edge/runtime/config.py) that can open, or a ConeracerError naming the key via
     `where(field)`: either off (no key set) or listen, certificate, private key and users all set."""
     fields = ("listen", "certificate", "private_key", "users")
     if g.listen is None:

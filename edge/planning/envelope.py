@@ -2,7 +2,7 @@
 
 A Q-network picks steering and acceleration from its table. The envelope leaves the steering alone
 and caps the acceleration so that the car does not go faster than the car's own planner would on
-the same map: the speed `v_ref` that pure pursuit on the SLAM map (edge/map_pursuit.py) asks for,
+the same map: the speed `v_ref` that pure pursuit on the SLAM map (edge/planning/map_pursuit.py) asks for,
 the least of the curvature limit of the centreline ahead (lateral budget `aggressiveness` x mu g),
 the braking distance to each corner, the stop before the end of what is mapped, and the cap.
 The cap on the acceleration is `speed_gain * (v_ref - speed)`, no lower than the braking limit:
@@ -11,7 +11,7 @@ below `v_ref` it only softens the approach to it, above it the car brakes.
 The network is trained with the same envelope in its environment (training/env.py,
 `env.speed_envelope`): it learns Q-values of actions as they are carried out. The exported model
 names it in its metadata (`speed_envelope`: JSON `{"id": "map-pursuit/2", "aggressiveness": a}`)
-and the car's runner (edge/policy.py) applies exactly that one; a model without the key drives
+and the car's runner (edge/policy/runner.py) applies exactly that one; a model without the key drives
 without an envelope, as it was trained.
 
 Why it exists (measured, docs/training.md): the boundary/2 model, trained without it, arrived at the
@@ -26,9 +26,9 @@ import math
 from dataclasses import dataclass
 
 from edge.errors import ConeracerError
-from edge.map_pursuit import SHARP_TURN_RAD, STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
+from edge.planning.map_pursuit import SHARP_TURN_RAD, STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
 
-# Each envelope id is one planner (edge/map_pursuit.py MapPursuitParams): map-pursuit/1 without the
+# Each envelope id is one planner (edge/planning/map_pursuit.py MapPursuitParams): map-pursuit/1 without the
 # limit on the speed for the curvature being steered (STEER_SPEED_SHARE), map-pursuit/2 with it,
 # map-pursuit/3 also with a centreline chain that does not step across the boundary
 # (BOUNDARY_GAP_WIDTHS), map-pursuit/4 also with a chain that turns square corners

@@ -26,13 +26,13 @@
     [slam]
     particles = 100
     seed = 0
-    # any other SlamConfig setting (edge/fastslam.py; docs/slam.md), e.g. odometry_trapezoid = true
+    # any other SlamConfig setting (edge/slam/fastslam.py; docs/slam.md), e.g. odometry_trapezoid = true
     [log]
     dir = "logs"                             # "" disables the drive log
     segment_s = 60.0
     [loop]
     clock = "wall"                           # wall (the car) | vcu (lock-step with a HIL: one tick per VCU status)
-    prefault_mb = 64                         # heap touched before the loop (edge/memory.py); default: sized from [slam], 0: off
+    prefault_mb = 64                         # heap touched before the loop (edge/runtime/memory.py); default: sized from [slam], 0: off
 
 Every key is optional. `SCHEMA` below is the one place each key is typed and ranged: a file is
 checked against it when it loads, and flags (`coneracer edge run --particles ...`) are checked
@@ -49,8 +49,8 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from edge.envelope import parse_setting
 from edge.errors import ConeracerError
+from edge.planning.envelope import parse_setting
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,7 @@ class ZenohConfig:
 
 @dataclass(frozen=True)
 class GroundConfig:
-    """The ground station's own zenoh session (edge/ground.py): off unless `listen` is set."""
+    """The ground station's own zenoh session (edge/runtime/ground.py): off unless `listen` is set."""
     listen: str | None = None  # tls/IP:PORT on the car
     certificate: str | None = None  # the car's TLS certificate chain (PEM)
     private_key: str | None = None  # its private key (PEM)
@@ -85,15 +85,15 @@ class EdgeConfig:
     policy: str = "pure-pursuit"
     model: str | None = None
     model_sha256: str | None = None  # pin: the only model file the car may run
-    budget_ms: float = 5.0  # the model's inference p99 at warm-up must fit this (edge/policy.py)
-    envelope: str = "model"  # edge/envelope.py parse_setting: model | off | an aggressiveness such as "0.3"
+    budget_ms: float = 5.0  # the model's inference p99 at warm-up must fit this (edge/policy/runner.py)
+    envelope: str = "model"  # edge/planning/envelope.py parse_setting: model | off | an aggressiveness such as "0.3"
     laps: int = 2
     particles: int = 100
     seed: int = 0
     log_dir: str | None = "logs"
     segment_s: float = 60.0
     clock: str = "wall"
-    prefault_mb: int | None = None  # heap touched before the loop (edge/memory.py); None: sized from SLAM, 0: off
+    prefault_mb: int | None = None  # heap touched before the loop (edge/runtime/memory.py); None: sized from SLAM, 0: off
     slam: dict = field(default_factory=dict)  # SlamConfig settings beyond particles and seed (CoreConfig.slam)
 
     def as_dict(self) -> dict:
@@ -139,7 +139,7 @@ SCHEMA = (
     Key("policy", "model", "model", str, empty_is_none=True, flag="--model"),
     Key("policy", "sha256", "model_sha256", str, empty_is_none=True),
     Key("policy", "budget_ms", "budget_ms", float, 0.05, 100.0),
-    Key("policy", "envelope", "envelope", object, flag="--envelope"),  # edge/envelope.py parse_setting checks it
+    Key("policy", "envelope", "envelope", object, flag="--envelope"),  # edge/planning/envelope.py parse_setting checks it
     Key("mission", "laps", "laps", int, 1, 1000, flag="--laps"),
     Key("slam", "particles", "particles", int, 1, 5000, flag="--particles"),
     Key("slam", "seed", "seed", int, 0, 2**32 - 1, flag="--seed"),
@@ -206,7 +206,7 @@ def check(cfg: EdgeConfig, where=None) -> EdgeConfig:
     if not CAR_NAME.match(zen["car"]):
         raise ConeracerError(f"{where(BY_ATTR['zenoh.car'])}: {zen['car']!r} is not a car name "
                              "(letters, digits, - and _, up to 64: it becomes the key prefix car/<name>/)")
-    from edge.zenoh_io import check_endpoint
+    from edge.runtime.zenoh_io import check_endpoint
 
     for attr in ("zenoh.connect", "zenoh.listen"):
         for ep in zen[attr.split(".")[1]]:
@@ -223,7 +223,7 @@ def check(cfg: EdgeConfig, where=None) -> EdgeConfig:
                              f"(sha256sum MODEL.onnx), got {cfg.model_sha256!r}")
     if cfg.log_dir is not None:
         check_log_dir(cfg.log_dir, where(BY_ATTR["log_dir"]))
-    from edge.ground import check_ground
+    from edge.runtime.ground import check_ground
 
     check_ground(replace(cfg.ground, **subs["ground"]), lambda name: where(BY_ATTR[f"ground.{name}"]))
     return replace(cfg, **{s: replace(getattr(cfg, s), **subs[s]) for s in SUBS}, **over)
@@ -285,7 +285,7 @@ def load_config(path: str | Path | None) -> EdgeConfig:
                 sub, _, name = key.attr.rpartition(".")
                 (subs[sub] if sub else over)[name] = v
             elif section == "slam":
-                from edge.fastslam import SlamConfig
+                from edge.slam.fastslam import SlamConfig
 
                 try:
                     over.setdefault("slam", {}).update(SlamConfig.parse_overrides({k: v}))

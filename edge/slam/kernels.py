@@ -1,5 +1,5 @@
 """The FastSLAM 2.0 association and proposal step compiled with numba: the same equations as the
-numpy path in `edge/fastslam.py` (which stays as the reference and the fallback where numba is
+numpy path in `edge/slam/fastslam.py` (which stays as the reference and the fallback where numba is
 missing), per particle and per observation in one compiled loop instead of one numpy pass per
 observation over all particles.
 

@@ -18,7 +18,7 @@ Schema `coneracer/detections`, version 1, carried as UTF-8 JSON (zenoh key
 
 `decode` checks everything and raises `PayloadError` naming the first problem; callers count and
 drop such payloads, a bad message is never fatal. Limits: at most `MAX_BYTES` bytes and
-`MAX_CONES` cones, numbers finite and short (edge/payload.py), pixel coordinates within half an
+`MAX_CONES` cones, numbers finite and short (edge/sensors/payload.py), pixel coordinates within half an
 image of it, confidence in 0..1.
 """
 
@@ -29,14 +29,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from edge.payload import PayloadError, _short, exact_int, load, number  # noqa: F401 (PayloadError re-exported)
+from edge.sensors.payload import PayloadError, _short, exact_int, load, number  # noqa: F401 (PayloadError re-exported)
 
 SCHEMA = "coneracer/detections"
 VERSION = 1
 COLOURS = ("blue", "yellow", "orange", "unknown")
 COLOUR_CODE = {c: i for i, c in enumerate(COLOURS)}
 FIELDS = ("u_left", "v_left", "u_right", "v_right", "confidence")
-# limits checked before and while parsing (edge/payload.py): no message may take the core long
+# limits checked before and while parsing (edge/sensors/payload.py): no message may take the core long
 MAX_BYTES = 64 * 1024  # 256 cones at full precision fit in about 30 KiB
 MAX_CONES = 256  # more than any camera frame of a cone track holds; SLAM takes max_observations of them
 MAX_IMAGE_PX = 16384

@@ -35,17 +35,17 @@ import can
 
 from edge import __version__
 from edge.can.ai_half import PERIOD_S
-from edge.canbus import open_bus
-from edge.config import EdgeConfig
-from edge.core import CoreConfig, EdgeCore
-from edge.drivelog import PAYLOAD_INPUTS, DriveLog, can_doc
-from edge.envelope import parse_setting
-from edge.memory import prefault_heap, slam_bytes
-from edge.policy import load_policy, model_info
+from edge.log.drivelog import PAYLOAD_INPUTS, DriveLog, can_doc
+from edge.planning.envelope import parse_setting
+from edge.policy.runner import load_policy, model_info
 from edge.profile import load_profile
-from edge.sdnotify import Notifier
-from edge.payload import PayloadError
-from edge.zenoh_io import Keys, decode_clock, make_config
+from edge.runtime.canbus import open_bus
+from edge.runtime.config import EdgeConfig
+from edge.runtime.core import CoreConfig, EdgeCore
+from edge.runtime.memory import prefault_heap, slam_bytes
+from edge.runtime.sdnotify import Notifier
+from edge.runtime.zenoh_io import Keys, decode_clock, make_config
+from edge.sensors.payload import PayloadError
 
 TELEMETRY_CHANNELS = {"state/pose": "pose", "state/map": "map", "state/health": "health", "control/action": "action"}
 OVERRUN_S = 0.05
@@ -77,7 +77,7 @@ class EdgeDaemon:
         self.keys = Keys(config.zenoh.car)
         self.inbox: queue.Queue = queue.Queue()
         self.session = None
-        self.ground = None  # the ground station's TLS session (edge/ground.py), if configured
+        self.ground = None  # the ground station's TLS session (edge/runtime/ground.py), if configured
         self.pubs: dict = {}
         self.latest_action: dict | None = None  # not yet published over zenoh
         self.notifier = notifier or Notifier()
@@ -93,7 +93,7 @@ class EdgeDaemon:
             self.log = DriveLog(config.log_dir, meta, segment_s=config.segment_s, name=log_name,
                                 cone_size_m=(2.0 * tr.cone_radius_m, tr.cone_height_m))
         self.ready = False
-        # the memory SLAM's map may need at its cap, touched now, not in a step (edge/memory.py)
+        # the memory SLAM's map may need at its cap, touched now, not in a step (edge/runtime/memory.py)
         sc = self.core.slam.cfg
         want = slam_bytes(sc.particles, sc.max_landmarks) if config.prefault_mb is None else config.prefault_mb << 20
         self.prefaulted_mb = round(want / 2**20) if prefault_heap(want) else 0
@@ -111,7 +111,7 @@ class EdgeDaemon:
         import numpy as np
 
         from edge.can.ai_half import AS_DRIVING
-        from edge.detections import DetectionFrame
+        from edge.sensors.detections import DetectionFrame
 
         scratch = EdgeCore(self.profile, self.policy, CoreConfig(laps=1, particles=self.core.cfg.particles, seed=0))
         c = scratch.codec
@@ -136,7 +136,7 @@ class EdgeDaemon:
     def _open_zenoh(self) -> None:
         z = self.cfg.zenoh
         if self.cfg.ground.listen is not None:
-            from edge.ground import GroundLink
+            from edge.runtime.ground import GroundLink
 
             # its e-stop is an input like the local one: through the inbox, into the drive log
             self.ground = GroundLink(self.cfg.ground, self.keys, TELEMETRY_CHANNELS,

@@ -20,9 +20,9 @@ steering angle, and the profile (for scale and limits).
   left the track there at the end of its lap). The chain still starts from a cone of the side's own colour, and its turning
   limit keeps it from stepping across the track to the other side's orange cones.
 - `boundary/4`: version 3 and the car's planner's suggestion: the steering angle and the speed
-  that pure pursuit on the same SLAM map (edge/map_pursuit.py, at the envelope's lateral budget
+  that pure pursuit on the same SLAM map (edge/planning/map_pursuit.py, at the envelope's lateral budget
   `HINT_AGGRESSIVENESS`) would ask for now, as steer / steer_max and v_ref / v_max. Shape (4K + 5,).
-  The runner computes the hint (`hint=(steer_rad, v_ref_mps)`, edge/envelope.py `SpeedEnvelope.plan`)
+  The runner computes the hint (`hint=(steer_rad, v_ref_mps)`, edge/planning/envelope.py `SpeedEnvelope.plan`)
   and passes it in; the encoder itself keeps no state. Why (measured, docs/training.md): the
   boundary/3 models lost real layouts in hairpins by steering too little at the apex, where the
   planner, rounded to the action table and held as the network's actions are, lapped 14 of 15.
@@ -34,14 +34,13 @@ steering angle, and the profile (for scale and limits).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-import math
-
-from edge.detections import COLOUR_CODE
-from edge.polyline import to_car_frame
+from edge.planning.polyline import to_car_frame
+from edge.sensors.detections import COLOUR_CODE
 
 BLUE, YELLOW, ORANGE = COLOUR_CODE["blue"], COLOUR_CODE["yellow"], COLOUR_CODE["orange"]
 

@@ -13,11 +13,11 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from edge.canbus import open_bus
-from edge.drivelog import doc_message
 from edge.errors import ConeracerError
-from edge.replay import read_log
-from edge.zenoh_io import Keys, make_config
+from edge.log.drivelog import doc_message
+from edge.log.replay import read_log
+from edge.runtime.canbus import open_bus
+from edge.runtime.zenoh_io import Keys, make_config, open_session
 
 REINJECTED = ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop")
 
@@ -37,9 +37,7 @@ def reinject(log: str | Path, can_spec: str, *, realtime: bool = True, speed: fl
     key_of = {"/perception/cones": keys.cones, "/sensors/imu": keys.imu, "/control/estop": keys.estop}
     session = None
     if any(ch != "/can/rx" for _, ch, _ in todo) and (zenoh_listen or zenoh_connect):
-        import zenoh
-
-        session = zenoh.open(make_config(listen=zenoh_listen, connect=zenoh_connect))
+        session = open_session(make_config(listen=zenoh_listen, connect=zenoh_connect))
     bus = open_bus(can_spec)
     sent = {"can": 0, "zenoh": 0, "skipped_zenoh": 0}
     late_max = 0.0

@@ -4,8 +4,8 @@ Key expressions live under `car/<name>/`:
 
 | key | payload | who publishes |
 |---|---|---|
-| `car/<name>/perception/cones` | `coneracer/detections` v1 (edge/detections.py) | perception (the HIL's stereo rig) |
-| `car/<name>/sensors/imu` | `coneracer/imu` v1 (edge/imu.py) | the IMU (the HIL, 100 Hz) |
+| `car/<name>/perception/cones` | `coneracer/detections` v1 (edge/sensors/detections.py) | perception (the HIL's stereo rig) |
+| `car/<name>/sensors/imu` | `coneracer/imu` v1 (edge/sensors/imu.py) | the IMU (the HIL, 100 Hz) |
 | `car/<name>/state/pose` | JSON `{t, x, y, yaw, speed_mps, cov_xy}` (map frame, 10 Hz) | the edge daemon |
 | `car/<name>/state/map` | JSON `{t, x[], y[], colour[], seen[]}` (1 Hz) | the edge daemon |
 | `car/<name>/health` | JSON `{t, ok, fault, as_state, laps, slam, counters}` (10 Hz) | the edge daemon |
@@ -23,7 +23,7 @@ import json
 from dataclasses import dataclass
 
 from edge.errors import ConeracerError
-from edge.payload import PayloadError, exact_int, load
+from edge.sensors.payload import PayloadError, exact_int, load
 
 ESTOP_SCHEMA = "coneracer/estop"
 ESTOP_VERSION = 1
@@ -117,6 +117,14 @@ def make_config(listen: list[str] | None = None, connect: list[str] | None = Non
     for ep in list(listen or []) + list(connect or []):
         check_endpoint(ep)
     return peer_config(listen, connect)
+
+
+def open_session(config):
+    """A zenoh session on `config` (`make_config`, or the ground station's TLS one): in edge, sessions
+    are opened here and in the daemon only (tests/test_boundaries.py)."""
+    import zenoh
+
+    return zenoh.open(config)
 
 
 def encode_estop(pressed: bool = True, source: str = "cli") -> bytes:

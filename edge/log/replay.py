@@ -26,12 +26,12 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from edge.core import CoreConfig, EdgeCore
-from edge.drivelog import INPUT_CHANNELS, PAYLOAD_INPUTS, can_doc, doc_message
-from edge.envelope import parse_setting
 from edge.errors import ConeracerError
-from edge.policy import load_policy
+from edge.log.drivelog import INPUT_CHANNELS, PAYLOAD_INPUTS, can_doc, doc_message
+from edge.planning.envelope import parse_setting
+from edge.policy.runner import load_policy
 from edge.profile import load_profile
+from edge.runtime.core import CoreConfig, EdgeCore
 
 COMPARED = ("/can/tx", "/control/action", "/state/pose", "/state/lap", "/state/as")
 

@@ -29,7 +29,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
-from edge.detections import COLOUR_CODE
+from edge.sensors.detections import COLOUR_CODE
 
 UNKNOWN = COLOUR_CODE["unknown"]
 

@@ -16,10 +16,10 @@ doubling (amortised). No Python loop runs over particles.
   falls below half (systematic, seeded); resampled particles get their own copies of the map.
 - Loop closure: landmarks last matched long ago (`loop_closure_after_m` of driving) are searched
   with the drift accrued since; when several observations agree on one rigid correction, the
-  particle's prior moves onto the old map before the update (`fastslam_kernel._closure_correction`).
+  particle's prior moves onto the old map before the update (`edge.slam.kernels._closure_correction`).
   Two landmarks of compatible colour that one observation matches and that are one point by their
   covariances are the same cone mapped twice: the one seen fewer times is dropped.
-- The back end (`edge/lap_smoother.py`): the filter keeps a history of its frames and, while
+- The back end (`edge/slam/pose_graph.py`): the filter keeps a history of its frames and, while
   exploring and after each loop closure, has a pose graph smooth the path and the map so far (in
   a worker thread); the result is applied a number of frames later that depends on the
   history's length only, so replay is exact.
@@ -38,8 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.detections import COLOUR_CODE
-from edge.fastslam_kernel import associate, closure_correction_py, existence, near_slots, update_landmarks
+from edge.sensors.detections import COLOUR_CODE
+from edge.slam.kernels import associate, closure_correction_py, existence, near_slots, update_landmarks
 
 UNKNOWN = COLOUR_CODE["unknown"]
 
@@ -71,11 +71,11 @@ class SlamConfig:
     # odometry readings as samples at their stamps: the motion between two integrated with their mean
     # (trapezoid), not the later one held over the interval before it (which runs the heading r dt / 2 ahead)
     odometry_trapezoid: bool = False
-    # loop closure (edge/fastslam_kernel.py `_closure_correction`): landmarks last seen more than
+    # loop closure (edge/slam/kernels.py `_closure_correction`): landmarks last seen more than
     # loop_closure_after_m of driving ago (0: off) are searched with the drift accrued since added to
     # the pose covariance (position sd drift_pos_frac * d, heading sd drift_heading_radpm * d, capped);
     # when at least loop_closure_min_obs observations agree on one rigid correction that this drift
-    # could have made (fastslam_kernel.CLOSURE_CHI2), the particle's prior moves onto the old map
+    # could have made (kernels.CLOSURE_CHI2), the particle's prior moves onto the old map
     loop_closure_after_m: float = 30.0
     drift_pos_frac: float = 0.002
     drift_heading_radpm: float = 5e-5
@@ -83,7 +83,7 @@ class SlamConfig:
     drift_max_heading_rad: float = 0.015
     loop_closure_min_obs: int = 3
     merge_chi2: float = 6.0  # two landmarks one observation matches, closer than this by their covariances: one cone
-    # the pose-graph back end (edge/lap_smoother.py): once the car is back on old ground (a loop
+    # the pose-graph back end (edge/slam/pose_graph.py): once the car is back on old ground (a loop
     # closure) and has driven smooth_after_m further, the path and map so far are smoothed (in a
     # worker thread) and the result is applied smooth_apply_frames frames later, whenever it finished,
     # so that a replay reproduces the drive exactly. A closure counts when the car comes back after
@@ -118,7 +118,7 @@ class SlamConfig:
     # finished with mark_ready(); the report is a logged input, so replay applies it at the same frame)
     smooth_apply: str = "frames"
     seed: int = 0
-    use_numba: bool = True  # the compiled association (edge/fastslam_kernel.py); False: the numpy reference
+    use_numba: bool = True  # the compiled association (edge/slam/kernels.py); False: the numpy reference
 
     @classmethod
     def for_profile(cls, profile, **over) -> "SlamConfig":
@@ -145,8 +145,8 @@ class SlamConfig:
         type is a ConeracerError naming it."""
         from dataclasses import fields
 
-        from edge.config import parse_assignment
         from edge.errors import ConeracerError
+        from edge.runtime.config import parse_assignment
 
         types = {f.name: type(f.default) for f in fields(cls)}
         pairs = items.items() if isinstance(items, dict) else [
@@ -182,7 +182,7 @@ class Health:
     peak_pairs: int = 0  # the most observation x near-landmark pairs of one frame (against max_pairs)
     # what the cameras keep correcting in the motion the odometry predicted, per second (averaged
     # over FIX_TAU_S; loop-closure frames left out): heading (a gyro's bias shows here) and travel
-    # along the heading (a wheel-speed bias). The supervisor watches them (edge/supervisor.py)
+    # along the heading (a wheel-speed bias). The supervisor watches them (edge/runtime/supervisor.py)
     heading_fix_radps: float = 0.0
     travel_fix_mps: float = 0.0
     new_landmarks_ps: float = 0.0  # new landmarks a second (a particle's), averaged over FIX_TAU_S: false cones
@@ -218,8 +218,8 @@ def _executor():
 
 def _smooth_job(est, odo, odo_cov, obs, lm, lm_cov, lm_colour, every, cfg):
     """The back end's solve (run in the worker thread): the frames' observations packed, then
-    `edge.lap_smoother.smooth_frames`."""
-    from edge.lap_smoother import smooth_frames
+    `edge.slam.pose_graph.smooth_frames`."""
+    from edge.slam.pose_graph import smooth_frames
 
     frame_of = np.concatenate([np.full(len(o[0]), i, np.int64) for i, o in enumerate(obs)])
     z = np.concatenate([o[0] for o in obs]).reshape(-1, 2)
@@ -277,7 +277,7 @@ class FastSlam:
         self._jobs = 0  # smoothings submitted so far (the id of the last one)
         self._map_full = False  # this update dropped new landmarks for want of room
         if config.smooth:
-            import edge.lap_smoother  # noqa: F401  (now, not in the step of the first smoothing: scipy takes 0.1 s)
+            import edge.slam.pose_graph  # noqa: F401  (now, not in the step of the first smoothing: scipy takes 0.1 s)
         if config.smooth_apply not in ("frames", "ready"):
             from edge.errors import ConeracerError
 
@@ -604,7 +604,7 @@ class FastSlam:
 
     def _closure_reference(self, mu, sig, xy, cov, colour, slots, kk, closures) -> None:
         """Loop closure for the numpy reference path: the kernel's own per-particle search
-        (`edge.fastslam_kernel._closure_correction` run as Python), for the particles that have a
+        (`edge.slam.kernels._closure_correction` run as Python), for the particles that have a
         landmark near the car last seen more than `loop_closure_after_m` ago. This is the reference
         path's one loop over particles; the compiled path is the one the car runs."""
         c = self.cfg
@@ -769,7 +769,7 @@ class FastSlam:
         cumulative[-1] = 1.0
         return np.searchsorted(cumulative, positions)
 
-    # -- the back end (edge/lap_smoother.py) ------------------------------------------------
+    # -- the back end (edge/slam/pose_graph.py) ------------------------------------------------
     def _back_end(self, xy, cov, colour, closed: bool, exploring: bool) -> None:
         """Record the frame; after a loop closure, and while exploring every smooth_every_m, submit
         a smoothing of the whole history; apply a submitted one when its frame comes."""
@@ -883,7 +883,7 @@ class FastSlam:
 
     def _submit_smoothing(self) -> None:
         """Smooth the history (its first frame held where it is) in the worker."""
-        from edge.lap_smoother import SmootherConfig
+        from edge.slam.pose_graph import SmootherConfig
 
         c = self.cfg
         n = len(self._hist_obs)

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from edge.detections import DetectionFrame
 from edge.profile import Profile
+from edge.sensors.detections import DetectionFrame
 
 
 @dataclass
@@ -40,7 +40,7 @@ class Observations:
     stamp_s: float
     xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (K, 2) metres
     cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))  # (K, 2, 2)
-    colour: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))  # codes into edge.detections.COLOURS
+    colour: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))  # codes into edge.sensors.detections.COLOURS
     confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))
     index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # the frame's row each came from
 

@@ -14,7 +14,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
 
-from edge.polyline import normals, resample_closed
+from edge.planning.polyline import normals, resample_closed
 
 
 def racing_line(centre: np.ndarray, width_left: np.ndarray, width_right: np.ndarray, margin_m: float,

@@ -50,7 +50,7 @@ SCHEMAS = {
 CHANNELS = {"/foxglove/tf": "foxglove.FrameTransform", "/foxglove/pose": "foxglove.PoseInFrame",
             "/foxglove/cones": "foxglove.SceneUpdate"}
 
-# coneracer colour codes (edge/detections.py) -> RGBA
+# coneracer colour codes (edge/sensors/detections.py) -> RGBA
 COLOURS = {0: (0.1, 0.3, 1.0, 1.0), 1: (1.0, 0.85, 0.0, 1.0), 2: (1.0, 0.5, 0.0, 1.0)}
 UNKNOWN = (0.6, 0.6, 0.6, 1.0)
 

@@ -16,7 +16,7 @@ import json
 import math
 from dataclasses import dataclass
 
-from edge.payload import PayloadError, exact_int, load, number
+from edge.sensors.payload import PayloadError, exact_int, load, number
 
 SCHEMA = "coneracer/imu"
 VERSION = 1

@@ -25,7 +25,7 @@ Channels (message encoding `json`, schema encoding `jsonschema`; `t` is the core
 | `/state/health` | output | `t`, `ok`, `fault`, `as_state`, `laps`, counters (10 Hz) |
 | `/state/lap`, `/state/as`, `/health/*` | output | events |
 | `/loop/latency` | adapter | `t`, `what` (`tick`, `detections`, `imu`, `can`), `ms`: the core's compute time for that event |
-| `/foxglove/tf`, `/foxglove/pose`, `/foxglove/cones` | derived | Foxglove's FrameTransform, PoseInFrame, SceneUpdate (edge/foxglove.py) |
+| `/foxglove/tf`, `/foxglove/pose`, `/foxglove/cones` | derived | Foxglove's FrameTransform, PoseInFrame, SceneUpdate (edge/log/foxglove.py) |
 
 Inputs are written before the core sees them, outputs right after, so the file's order is the
 order the core consumed and produced them: replay feeds the inputs back in that order.
@@ -39,7 +39,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from edge import foxglove
+from edge.log import foxglove
 
 INPUT_CHANNELS = ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop", "/loop/overrun", "/slam/ready",
                   "/loop/tick")

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import can
 
-from edge.drivelog import doc_message
 from edge.errors import ConeracerError
-from edge.replay import read_log
+from edge.log.drivelog import doc_message
+from edge.log.replay import read_log
 
 
 def export_can(log: str | Path, out: str | Path, channel: str = "can0") -> int:

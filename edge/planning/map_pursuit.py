@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.detections import COLOUR_CODE
-from edge.polyline import to_car_frame, to_map_frame
-from edge.pure_pursuit import PursuitParams, path_curvature
+from edge.planning.polyline import to_car_frame, to_map_frame
+from edge.planning.pure_pursuit import PursuitParams, path_curvature
+from edge.sensors.detections import COLOUR_CODE
 
 BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
 FULL_SIZE_WIDTH_M = 3.0  # nominal FS track width at scale 1
@@ -36,13 +36,13 @@ FULL_SIZE_WIDTH_M = 3.0  # nominal FS track width at scale 1
 # exit (the corner's own vertices were behind the car's rear axle) and jumped from ~2.5 to ~5.6 m/s;
 # the rear-driven rc-1-10 then accelerated at +3.9 m/s^2 with 10 m/s^2 of lateral acceleration and
 # spun (generated hard seeds 12, 31 and 38 with the shipped model). 1.5 x the budget leaves the
-# planner's own corner speeds alone and stops that; speed envelope map-pursuit/2 (edge/envelope.py).
+# planner's own corner speeds alone and stops that; speed envelope map-pursuit/2 (edge/planning/envelope.py).
 STEER_SPEED_SHARE = 1.5
 # A chain step may not cross the boundary: the segment from a cone to one of its two nearest cones of
 # the same colour, where they are at most BOUNDARY_GAP_WIDTHS track widths apart (real layouts space
 # cones up to 10 m on a straight) and the segment passes no cone of the other colour. Without it, in
 # a hairpin the chain stepped between two yellow cones more than 1.2 m apart to the next leg (ads-dv,
-# EUFS comp 2021) and the car ran wide. Part of planner map-pursuit/3 (edge/envelope.py).
+# EUFS comp 2021) and the car ran wide. Part of planner map-pursuit/3 (edge/planning/envelope.py).
 BOUNDARY_GAP_WIDTHS = 3.4
 # A square corner (EUFS rectangle: 90 degrees round one cone) turns the centreline by ~1.5 rad in one
 # step, more than the chain's usual 1 rad: the chain stopped at the corner, the car braked for the
@@ -52,7 +52,7 @@ BOUNDARY_GAP_WIDTHS = 3.4
 # lies within SHARP_PAIR_ALIGN_RAD of the step, and where the boundary segment nearest that pair runs
 # within SHARP_EDGE_ALIGN_RAD of the step: the boundary turns there too. Without the last three, the
 # chain took sideways steps on ordinary corners and the car ran wide (wheels off on 6 of 50 generated
-# hard tracks). Planner map-pursuit/4 (edge/envelope.py).
+# hard tracks). Planner map-pursuit/4 (edge/planning/envelope.py).
 SHARP_TURN_RAD = 0.5 * math.pi
 SHARP_AFTER_STEPS = 2
 SHARP_PAIR_ALIGN_RAD = 0.5

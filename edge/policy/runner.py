@@ -9,10 +9,10 @@
   anything onnxruntime raises is a `PolicyFault` (the supervisor's safe stop). A model whose metadata has
   `decision_period_s` (the trainer's: each action held that long) holds each action that long on
   the car too, so it drives at the rate it was trained at. A model whose metadata names a
-  `speed_envelope` (edge/envelope.py) gets its acceleration capped by that envelope, as in training.
+  `speed_envelope` (edge/planning/envelope.py) gets its acceleration capped by that envelope, as in training.
   A model on the `boundary/4` encoder is fed the car's planner's suggestion (steering and speed of
-  map pursuit on the same map, edge/envelope.py `hint_planner`) with its observation.
-- `PurePursuitPolicy`: pure pursuit on the SLAM map (edge/map_pursuit.py), the fallback and baseline.
+  map pursuit on the same map, edge/planning/envelope.py `hint_planner`) with its observation.
+- `PurePursuitPolicy`: pure pursuit on the SLAM map (edge/planning/map_pursuit.py), the fallback and baseline.
 
 Both answer `decide(view) -> Decision` where `view` is a `PolicyView` (pose, map, motion).
 """
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.actions import ActionTable
-from edge.encoder import VERSIONS, make_encoder
-from edge.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner, planner_overrides
 from edge.errors import ConeracerError
-from edge.map_pursuit import MapPursuit, MapPursuitParams
+from edge.planning.envelope import ENVELOPE_ID, EnvelopeSpec, SpeedEnvelope, hint_planner, planner_overrides
+from edge.planning.map_pursuit import MapPursuit, MapPursuitParams
+from edge.policy.actions import ActionTable
+from edge.policy.encoder import VERSIONS, make_encoder
 
 INPUT_NAME = "obs"
 DECISION_BUDGET_MS = 5.0  # the inference's p99 at warm-up must fit this (a 10 ms loop has other work)
@@ -73,7 +73,7 @@ class PurePursuitPolicy:
     name = "pure-pursuit"
 
     def __init__(self, profile, aggressiveness: float = 0.35, planner: str = ENVELOPE_ID):
-        """`planner`: an envelope id (edge/envelope.py ENVELOPES) naming the planner's version; by
+        """`planner`: an envelope id (edge/planning/envelope.py ENVELOPES) naming the planner's version; by
         default the newest (training's demonstrations use the one their envelope names)."""
         try:
             over = planner_overrides(planner)

@@ -1,4 +1,4 @@
-"""The pose-graph back end (edge/lap_smoother.py) on synthetic loops with known answers, and its
+"""The pose-graph back end (edge/slam/pose_graph.py) on synthetic loops with known answers, and its
 place in FastSLAM: applied after a loop closure, deterministic, refused when it would not help."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from edge.detections import COLOUR_CODE
-from edge.fastslam import FastSlam, SlamConfig
-from edge.lap_smoother import SmootherConfig, associate, merge_twins, smooth_frames, solve
+from edge.sensors.detections import COLOUR_CODE
+from edge.slam.fastslam import FastSlam, SlamConfig
+from edge.slam.pose_graph import SmootherConfig, associate, merge_twins, smooth_frames, solve
 
 BLUE, YELLOW, UNKNOWN = COLOUR_CODE["blue"], COLOUR_CODE["yellow"], COLOUR_CODE["unknown"]
 
@@ -263,7 +263,7 @@ def test_a_refused_smoothing_leaves_the_filter_exactly_as_without_one(circle_run
 
 
 def test_a_failing_solve_is_counted_and_the_drive_goes_on(ads_dv, monkeypatch):
-    import edge.lap_smoother as ls
+    import edge.slam.pose_graph as ls
 
     def broken(*a, **k):
         raise np.linalg.LinAlgError("singular")
@@ -280,8 +280,9 @@ def test_a_smoothing_that_merges_a_twin_drops_it_from_every_particle(ads_dv):
     the particles still own their storage."""
     from concurrent.futures import Future
 
-    from edge.lap_smoother import SmoothResult
     from test_fastslam import drive_circle
+
+    from edge.slam.pose_graph import SmoothResult
 
     slam, _, _, _ = drive_circle(ads_dv, 20.0, 8.0, particles=10, laps=0.2, smooth_every_m=0.0)
     i = int(np.argmax(slam.logw))

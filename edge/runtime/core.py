@@ -30,19 +30,19 @@ import numpy as np
 
 from edge.can.ai_half import AS_DRIVING, AS_NAMES, AiHalf, Request
 from edge.can.codec import Codec
-from edge.detections import COLOUR_CODE, PayloadError
-from edge.detections import decode as decode_detections
-from edge.fastslam import FastSlam, SlamConfig
-from edge.imu import GyroBias, ImuLimits
-from edge.imu import decode as decode_imu
-from edge.odometry import check_slip_model, side_slip
-from edge.laps import LapCounter
-from edge.longitudinal import accel_to_request
-from edge.map_pursuit import beyond_boundary_m
-from edge.policy import PolicyFault, PolicyView
-from edge.stereo import StereoTriangulator
-from edge.supervisor import Supervisor, SupervisorConfig, Vitals
-from edge.zenoh_io import decode_estop
+from edge.planning.longitudinal import accel_to_request
+from edge.planning.map_pursuit import beyond_boundary_m
+from edge.policy.runner import PolicyFault, PolicyView
+from edge.runtime.laps import LapCounter
+from edge.runtime.supervisor import Supervisor, SupervisorConfig, Vitals
+from edge.runtime.zenoh_io import decode_estop
+from edge.sensors.detections import COLOUR_CODE, PayloadError
+from edge.sensors.detections import decode as decode_detections
+from edge.sensors.imu import GyroBias, ImuLimits
+from edge.sensors.imu import decode as decode_imu
+from edge.sensors.stereo import StereoTriangulator
+from edge.slam.fastslam import FastSlam, SlamConfig
+from edge.slam.odometry import check_slip_model, side_slip
 
 STANDSTILL_RPM = 10.0
 ODO_MIN_DT_S = 0.004  # odometry readings closer than this are one (the VCU sends one every 10 ms)
@@ -63,9 +63,9 @@ class CoreConfig:
     runout_m: float = 4.0  # at full scale: keep driving past the line before braking
     finish_brake_pct: float = 50.0
     recent_s: float = 3.0  # the policy sees landmarks matched within this long
-    slip_model: str = "kinematic"  # odometry's side slip: kinematic | single-track (edge/odometry.py)
+    slip_model: str = "kinematic"  # odometry's side slip: kinematic | single-track (edge/slam/odometry.py)
     supervisor: dict = field(default_factory=dict)  # overrides of SupervisorConfig
-    slam: dict = field(default_factory=dict)  # overrides of SlamConfig (edge/fastslam.py), e.g. {"odometry_trapezoid": True}
+    slam: dict = field(default_factory=dict)  # overrides of SlamConfig (edge/slam/fastslam.py), e.g. {"odometry_trapezoid": True}
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
