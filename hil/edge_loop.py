@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from edge.can.ai_half import AS_DRIVING, AS_EMERGENCY, AS_FINISHED, AS_NAMES, MISSIONS
+from edge.log.channels import CAN_RX, DETECTIONS, IMU, TICK, dispatch
 from edge.runtime.core import CoreConfig, EdgeCore
 from edge.sensors.imu import ImuSample
 from hil.lockstep import GO_DELAY_S
@@ -72,9 +73,9 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
         out = vcu.tick(t, world.state, wheels["wheel_rpm"][0], wheels["wheel_pulses"][0])
         for m in out.frames:
             for mm in _deliver(tamper, t, "vcu2ai", m):
-                core.on_can(t, mm)
+                dispatch(core, CAN_RX, t, mm)
         moved = moved or (core.ai.as_state == AS_DRIVING and abs(float(world.state.vx[0])) > 1e-3)
-        o = core.tick(t)
+        o = dispatch(core, TICK, t)
         if moved and core.slam.t is not None:
             est = core.pose  # what the tick drove on: EdgeCore.current_pose at t
             x, y, th = world.state.pose()[0]
@@ -103,11 +104,11 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
         tn = world.t
         if "yaw_rate_radps" in wheels:
             for p in _deliver(tamper, tn, "imu", ImuSample(tn, float(wheels["yaw_rate_radps"][0])).encode()):
-                core.on_imu(tn, p)
+                dispatch(core, IMU, tn, p)
         for _, frame in step.detections:
             for p in _deliver(tamper, tn, "detections", frame.encode()):
                 core.wait_due()  # the world waits for a back-end solve this frame applies, not the core
-                o = core.on_detections(tn, p)
+                o = dispatch(core, DETECTIONS, tn, p)
                 if keep_records:
                     records.extend(o.records)
         trace.append((tn, world.state.x[0], world.state.y[0], world.state.vx[0]))

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.errors import ConeracerError
+from edge.log.channels import ACTION, AS_STATE, HEALTH, LAP, LATENCY, MAP, META, POSE
 from edge.log.replay import read_log
 
 COLOUR = {0: "#1f4fff", 1: "#f0c800", 2: "#ff8000", 3: "#888888"}
@@ -39,20 +40,20 @@ def _series(by, channel, *keys):
 
 def _latency(by) -> dict[str, np.ndarray]:
     out: dict[str, list[float]] = {}
-    for d in by.get("/loop/latency", []):
+    for d in by.get(LATENCY, []):
         out.setdefault(d.get("what"), []).append(d["ms"])
     return {k: np.array(v, float) for k, v in out.items()}
 
 
 def summarise(records, by: dict | None = None) -> dict:
     by = _by_channel(records) if by is None else by
-    meta = (by.get("/meta/drive") or [{}])[0]
+    meta = (by.get(META) or [{}])[0]
     ts = [r.doc["t"] for r in records if isinstance(r.doc, dict) and isinstance(r.doc.get("t"), (int, float))]
-    laps = by.get("/state/lap", [])
-    states = [[round(d["t"], 3), d["as_state"]] for d in by.get("/state/as", [])]
+    laps = by.get(LAP, [])
+    states = [[round(d["t"], 3), d["as_state"]] for d in by.get(AS_STATE, [])]
     faults = [{"t": round(r.doc.get("t", float("nan")), 3), "channel": r.channel, **{k: v for k, v in r.doc.items() if k != "t"}}
               for r in records if r.channel.startswith("/health/")]
-    health = by.get("/state/health", [])
+    health = by.get(HEALTH, [])
     latched = sorted({f for h in health for f in (h.get("faults") or [])} | ({health[-1]["fault"]} if health and health[-1].get("fault") else set()))
     lat = {}
     for what, ms in _latency(by).items():
@@ -90,9 +91,9 @@ def report(log: str | Path, out: str | Path) -> dict:
     by = _by_channel(recs)
     s = summarise(recs, by)
     s["log"], s["truncated"] = str(log), rr.truncated
-    pose = _series(by, "/state/pose", "t", "x", "y", "yaw", "speed_mps")
-    act = _series(by, "/control/action", "t", "steer_rad", "accel_mps2", "torque_front_nm", "torque_rear_nm", "brake_pct")
-    maps = by.get("/state/map", [])
+    pose = _series(by, POSE, "t", "x", "y", "yaw", "speed_mps")
+    act = _series(by, ACTION, "t", "steer_rad", "accel_mps2", "torque_front_nm", "torque_rear_nm", "brake_pct")
+    maps = by.get(MAP, [])
     latency = _latency(by)
     figs = []
 

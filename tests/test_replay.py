@@ -274,3 +274,44 @@ def test_an_open_segment_of_a_killed_drive_is_recovered_into_a_complete_mcap(tmp
 def _write(p, data):
     p.write_bytes(data)
     return p
+
+
+def test_every_channel_of_a_drive_is_in_the_channel_table():
+    """edge/log/channels.py is the one list: a drive's log holds nothing the table does not name
+    (Foxglove's derived views aside), and its zenoh keys are the documented ones."""
+    from edge.log import channels as chs
+    from edge.log.foxglove import CHANNELS as FOXGLOVE
+    from edge.runtime.zenoh_io import Keys
+
+    seen = {r.channel for r in read_log(DATA / "drive-rc-fsg").records}
+    assert seen - set(chs.BY_NAME) - set(FOXGLOVE) == set()
+    assert {chs.CAN_RX, chs.DETECTIONS, chs.IMU, chs.TICK, chs.CAN_TX, chs.POSE} <= seen
+    k = Keys("sim")
+    assert {k.of(key): ch for key, ch in chs.SUBSCRIBED.items()} == {
+        k.cones: chs.DETECTIONS, k.imu: chs.IMU, k.estop: chs.ESTOP, k.clock: chs.CLOCK}
+    assert {k.of(key) for key in chs.TELEMETRY.values()} == {k.pose, k.map, k.health, k.action}
+    assert set(chs.COMPARED) <= {c.name for c in chs.CHANNELS if c.kind == "output"}
+    assert set(chs.REINJECTED) <= set(chs.INPUTS)
+
+
+def test_dispatch_hands_inputs_to_the_core_and_refuses_anything_else():
+    from edge.log.channels import CAN_TX, OVERRUN, TICK, dispatch, input_of
+
+    calls = []
+
+    class Core:
+        def tick(self, t):
+            calls.append(("tick", t))
+            return "out"
+
+        def on_overrun(self, t, seconds):
+            calls.append(("overrun", t, seconds))
+            return "out"
+
+    assert dispatch(Core(), TICK, 1.0) == "out"
+    assert dispatch(Core(), OVERRUN, 2.0, input_of(OVERRUN, {"t": 2.0, "seconds": 0.07})) == "out"
+    assert calls == [("tick", 1.0), ("overrun", 2.0, 0.07)]
+    with pytest.raises(KeyError, match="not an input"):
+        dispatch(Core(), CAN_TX, 3.0, None)
+    with pytest.raises(KeyError, match="not an input"):
+        input_of(CAN_TX, {})

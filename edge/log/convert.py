@@ -11,7 +11,7 @@ from pathlib import Path
 import can
 
 from edge.errors import ConeracerError
-from edge.log.drivelog import doc_message
+from edge.log.channels import CAN_RX, CAN_TX, DETECTIONS, POSE, doc_message
 from edge.log.replay import read_log
 
 
@@ -26,8 +26,8 @@ def export_can(log: str | Path, out: str | Path, channel: str = "can0") -> int:
     n = 0
     try:
         for rec in rr.records:
-            if rec.channel in ("/can/rx", "/can/tx"):
-                writer.on_message_received(doc_message(rec.doc, is_rx=rec.channel == "/can/rx", channel=channel))
+            if rec.channel in (CAN_RX, CAN_TX):
+                writer.on_message_received(doc_message(rec.doc, is_rx=rec.channel == CAN_RX, channel=channel))
                 n += 1
     finally:
         writer.stop()
@@ -45,7 +45,7 @@ def export_csv(log: str | Path, out_dir: str | Path) -> dict:
         wd.writerow(["t", "stamp_s", "seq", "u_left", "v_left", "u_right", "v_right", "colour", "confidence"])
         wp.writerow(["t", "x", "y", "yaw", "speed_mps"])
         for rec in rr.records:
-            if rec.channel == "/perception/cones":
+            if rec.channel == DETECTIONS:
                 try:
                     p = json.loads(rec.doc["payload"])
                     c = p["cones"]
@@ -55,7 +55,7 @@ def export_csv(log: str | Path, out_dir: str | Path) -> dict:
                         nd += 1
                 except (ValueError, KeyError, TypeError, IndexError):
                     continue  # a malformed payload the car counted and dropped
-            elif rec.channel == "/state/pose":
+            elif rec.channel == POSE:
                 d = rec.doc
                 wp.writerow([d["t"], d["x"], d["y"], d["yaw"], d["speed_mps"]])
                 npose += 1

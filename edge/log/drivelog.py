@@ -40,11 +40,8 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from edge.log import foxglove
+from edge.log.channels import MAP, META, POSE
 
-INPUT_CHANNELS = ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop", "/loop/overrun", "/slam/ready",
-                  "/loop/tick")
-# the payload inputs (logged as received) and the core method each goes to
-PAYLOAD_INPUTS = {"/perception/cones": "on_detections", "/sensors/imu": "on_imu", "/control/estop": "on_estop"}
 LOG_VERSION = 1
 
 
@@ -78,7 +75,7 @@ class DriveLog:
         self.channels: dict[str, int] = {}
         self.seg_start_t = t
         self.last_flush_t = t
-        self._write("/meta/drive", dict(self.meta, segment=self.segment), t)
+        self._write(META, dict(self.meta, segment=self.segment), t)
 
     def _channel(self, name: str) -> int:
         cid = self.channels.get(name)
@@ -105,8 +102,8 @@ class DriveLog:
         if self.writer is None or t - self.seg_start_t >= self.segment_s:
             self._open(t)
         self._write(channel, doc, t)
-        if self.cone_size is not None and channel in ("/state/pose", "/state/map"):
-            derived = foxglove.from_pose(doc) if channel == "/state/pose" else foxglove.from_map(doc, *self.cone_size)
+        if self.cone_size is not None and channel in (POSE, MAP):
+            derived = foxglove.from_pose(doc) if channel == POSE else foxglove.from_map(doc, *self.cone_size)
             for ch, m in derived.items():
                 self._write(ch, m, t)
         if t - self.last_flush_t >= self.flush_s:
@@ -123,14 +120,3 @@ class DriveLog:
         self._close()
         self.closed = True
 
-
-def can_doc(t: float, msg) -> dict:
-    return {"t": t, "id": int(msg.arbitration_id), "data": bytes(msg.data).hex(), "dlc": int(msg.dlc)}
-
-
-def doc_message(doc: dict, **kw):
-    """The can.Message a `/can/rx` or `/can/tx` record holds (`can_doc`'s inverse)."""
-    import can
-
-    return can.Message(timestamp=doc["t"], arbitration_id=doc["id"], data=bytes.fromhex(doc["data"]), dlc=doc["dlc"],
-                       is_extended_id=False, check=False, **kw)

@@ -14,12 +14,10 @@ import time
 from pathlib import Path
 
 from edge.errors import ConeracerError
-from edge.log.drivelog import doc_message
+from edge.log.channels import BY_NAME, CAN_RX, REINJECTED, doc_message
 from edge.log.replay import read_log
 from edge.runtime.canbus import open_bus
 from edge.runtime.zenoh_io import Keys, make_config, open_session
-
-REINJECTED = ("/can/rx", "/perception/cones", "/sensors/imu", "/control/estop")
 
 
 def reinject(log: str | Path, can_spec: str, *, realtime: bool = True, speed: float = 1.0, car: str = "sim",
@@ -34,9 +32,9 @@ def reinject(log: str | Path, can_spec: str, *, realtime: bool = True, speed: fl
     t_log0 = todo[0][0] + start_s
     todo = [x for x in todo if x[0] >= t_log0 and (duration_s is None or x[0] < t_log0 + duration_s)]
     keys = Keys(car)
-    key_of = {"/perception/cones": keys.cones, "/sensors/imu": keys.imu, "/control/estop": keys.estop}
+    key_of = {ch: keys.of(BY_NAME[ch].zenoh) for ch in REINJECTED if BY_NAME[ch].zenoh}
     session = None
-    if any(ch != "/can/rx" for _, ch, _ in todo) and (zenoh_listen or zenoh_connect):
+    if any(ch != CAN_RX for _, ch, _ in todo) and (zenoh_listen or zenoh_connect):
         session = open_session(make_config(listen=zenoh_listen, connect=zenoh_connect))
     bus = open_bus(can_spec)
     sent = {"can": 0, "zenoh": 0, "skipped_zenoh": 0}
@@ -51,7 +49,7 @@ def reinject(log: str | Path, can_spec: str, *, realtime: bool = True, speed: fl
                     time.sleep(wait)
                 else:
                     late_max = max(late_max, -wait)
-            if ch == "/can/rx":
+            if ch == CAN_RX:
                 msg = doc_message(d)
                 try:
                     bus.send(msg)

@@ -27,13 +27,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from edge.errors import ConeracerError
-from edge.log.drivelog import INPUT_CHANNELS, PAYLOAD_INPUTS, can_doc, doc_message
+from edge.log.channels import CAN_TX, COMPARED, INPUTS, META, NOT_DIGESTED, PAYLOAD_INPUTS, can_doc, dispatch, input_of
 from edge.planning.envelope import parse_setting
 from edge.policy.runner import load_policy
 from edge.profile import load_profile
 from edge.runtime.core import CoreConfig, EdgeCore
-
-COMPARED = ("/can/tx", "/control/action", "/state/pose", "/state/lap", "/state/as")
 
 
 @dataclass
@@ -148,8 +146,8 @@ def _compare(logged: dict, got: dict, tol: float):
 def replay(path: str | Path, tolerance: float = 1e-9, overrides: dict | None = None) -> ReplayReport:
     rr = read_log(path)
     recs = rr.records
-    if not recs or recs[0].channel != "/meta/drive":
-        raise ConeracerError(f"drive log {path}: does not start with /meta/drive (not a coneracer drive log?)")
+    if not recs or recs[0].channel != META:
+        raise ConeracerError(f"drive log {path}: does not start with {META} (not a coneracer drive log?)")
     core = _core_from_meta(recs[0].doc, overrides)
     ab = overrides is not None
     report = ReplayReport(segments=rr.segments, truncated=rr.truncated)
@@ -179,25 +177,17 @@ def replay(path: str | Path, tolerance: float = 1e-9, overrides: dict | None = N
 
     for rec in recs[1:]:
         ch, d = rec.channel, rec.doc
-        if ch == "/meta/drive":
+        if ch == META:
             continue  # the start of the next segment
         t = d.get("t")
-        if ch in INPUT_CHANNELS:
+        if ch in INPUTS:
             report.inputs += 1
             t_first = t if t_first is None else t_first
             t_last = t
-            if ch == "/can/rx":
-                out = core.on_can(t, doc_message(d))
-            elif ch in PAYLOAD_INPUTS:
+            if ch in PAYLOAD_INPUTS:
                 core.wait_due()  # a back-end solve this frame applies: replay waits for it, the core does not
-                out = getattr(core, PAYLOAD_INPUTS[ch])(t, d["payload"].encode())
-            elif ch == "/loop/overrun":
-                out = core.on_overrun(t, d["seconds"])
-            elif ch == "/slam/ready":
-                out = core.on_slam_ready(t, d["job"])
-            else:
-                out = core.tick(t)
-            produced = [("/can/tx", can_doc(t, m)) for m in out.frames] + [("/" + c, doc) for c, doc in out.records]
+            out = dispatch(core, ch, t, input_of(ch, d))
+            produced = [(CAN_TX, can_doc(t, m)) for m in out.frames] + [("/" + c, doc) for c, doc in out.records]
         else:
             consume(ch, d)
         if report.mismatches and not ab:
@@ -207,10 +197,6 @@ def replay(path: str | Path, tolerance: float = 1e-9, overrides: dict | None = N
     report.x_realtime = round(report.log_duration_s / max(report.wall_s, 1e-9), 1)
     report.differences = dict(sorted(diff_counts.items(), key=lambda kv: -kv[1])[:20])
     return report
-
-
-# adapter measurements and per-run identity: not part of what a drive did
-NOT_DIGESTED = ("/meta/drive", "/loop/latency")
 
 
 def digest(path: str | Path) -> str:

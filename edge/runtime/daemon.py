@@ -35,7 +35,22 @@ import can
 
 from edge import __version__
 from edge.can.ai_half import PERIOD_S
-from edge.log.drivelog import PAYLOAD_INPUTS, DriveLog, can_doc
+from edge.log.channels import (
+    CAN_RX,
+    CAN_TX,
+    CLOCK,
+    DETECTIONS,
+    ESTOP,
+    LATENCY,
+    OVERRUN,
+    SLAM_READY,
+    SUBSCRIBED,
+    TELEMETRY,
+    TICK,
+    can_doc,
+    dispatch,
+)
+from edge.log.drivelog import DriveLog
 from edge.planning.envelope import parse_setting
 from edge.policy.runner import load_policy, model_info
 from edge.profile import load_profile
@@ -47,7 +62,8 @@ from edge.runtime.sdnotify import Notifier
 from edge.runtime.zenoh_io import Keys, decode_clock, make_config
 from edge.sensors.payload import PayloadError
 
-TELEMETRY_CHANNELS = {"state/pose": "pose", "state/map": "map", "state/health": "health", "control/action": "action"}
+# the core's records published over zenoh: record channel (no leading slash) -> zenoh key (edge/log/channels.py)
+TELEMETRY_CHANNELS = {name.lstrip("/"): key for name, key in TELEMETRY.items()}
 OVERRUN_S = 0.05
 
 
@@ -140,7 +156,7 @@ class EdgeDaemon:
 
             # its e-stop is an input like the local one: through the inbox, into the drive log
             self.ground = GroundLink(self.cfg.ground, self.keys, TELEMETRY_CHANNELS,
-                                     lambda payload: self.inbox.put(("/control/estop", payload)))
+                                     lambda payload: self.inbox.put((ESTOP, payload)))
         if not z.connect and not z.listen:
             return
         import zenoh
@@ -149,8 +165,7 @@ class EdgeDaemon:
         # One subscriber for every input key, not one per key: zenoh runs each subscriber's callback
         # on its own, so samples on two keys (a camera frame, then the IMU sample after it) can reach
         # the inbox swapped; through one callback they arrive in the order they were published.
-        channels = {self.keys.cones: "/perception/cones", self.keys.imu: "/sensors/imu",
-                    self.keys.estop: "/control/estop", self.keys.clock: "/sim/clock"}
+        channels = {self.keys.of(key): name for key, name in SUBSCRIBED.items()}
 
         def on_sample(sample) -> None:
             ch = channels.get(str(sample.key_expr))
@@ -158,8 +173,8 @@ class EdgeDaemon:
                 self.inbox.put((ch, sample.payload.to_bytes()))
 
         self.session.declare_subscriber(f"car/{self.keys.car}/**", on_sample)
-        for ch, name in TELEMETRY_CHANNELS.items():
-            self.pubs[ch] = self.session.declare_publisher(getattr(self.keys, name))
+        for ch, key in TELEMETRY_CHANNELS.items():
+            self.pubs[ch] = self.session.declare_publisher(self.keys.of(key))
 
     # -- the loop ---------------------------------------------------------------------------
     def _now(self) -> float:
@@ -175,7 +190,7 @@ class EdgeDaemon:
             except can.CanError:
                 pass  # a full TX queue drops this period's frame; the next period sends again
             if self.log:
-                self.log.write("/can/tx", can_doc(t, m), t)
+                self.log.write(CAN_TX, can_doc(t, m), t)
         for ch, doc in out.records:
             if self.log:
                 self.log.write("/" + ch, doc, t)
@@ -213,34 +228,34 @@ class EdgeDaemon:
         t0 = time.perf_counter()
         out = fn(t, *args)
         if self.log:
-            self.log.write("/loop/latency", {"t": t, "what": what, "ms": round((time.perf_counter() - t0) * 1e3, 4)}, t)
+            self.log.write(LATENCY, {"t": t, "what": what, "ms": round((time.perf_counter() - t0) * 1e3, 4)}, t)
         return out
 
     def _handle(self, channel: str, payload: bytes) -> None:
-        if channel == "/sim/clock":
+        if channel == CLOCK:
             return  # a lock-step HIL's clock, taken by _run_lockstep only
         t = self._now()
-        if self.cfg.clock == "vcu" and channel == "/perception/cones":
+        if self.cfg.clock == "vcu" and channel == DETECTIONS:
             self.core.wait_due()  # lock-step: the world waits for a back-end solve this frame applies
         self._input(channel, {"t": t, "payload": payload.decode("utf-8", "replace")}, t)
-        what = "detections" if channel == "/perception/cones" else channel.rsplit("/", 1)[-1]
-        self._emit(self._timed(what, getattr(self.core, PAYLOAD_INPUTS[channel]), t, payload), t)
+        what = "detections" if channel == DETECTIONS else channel.rsplit("/", 1)[-1]
+        self._emit(self._timed(what, lambda t_, p: dispatch(self.core, channel, t_, p), t, payload), t)
 
     def _can(self, t: float, msg: can.Message) -> None:
-        self._input("/can/rx", can_doc(t, msg), t)
-        self._emit(self.core.on_can(t, msg), t)
+        self._input(CAN_RX, can_doc(t, msg), t)
+        self._emit(dispatch(self.core, CAN_RX, t, msg), t)
 
     def _tick(self, t: float) -> None:
-        self._input("/loop/tick", {"t": t}, t)
-        self._emit(self._timed("tick", self.core.tick, t), t)
+        self._input(TICK, {"t": t}, t)
+        self._emit(self._timed("tick", lambda t_: dispatch(self.core, TICK, t_), t), t)
 
     def _report_slam(self, t: float) -> None:
         """Wall clock: a back-end solve that has finished is an input like any other (logged, so replay
         applies it at the same frame); the core applies it at its next detection frame, never waiting."""
         job = self.core.slam.poll_ready()
         if job is not None:
-            self._input("/slam/ready", {"t": t, "job": job}, t)
-            self._emit(self.core.on_slam_ready(t, job), t)
+            self._input(SLAM_READY, {"t": t, "job": job}, t)
+            self._emit(dispatch(self.core, SLAM_READY, t, job), t)
 
     def run(self, duration_s: float | None = None, until=None) -> DaemonResult:
         """Loop until stopped (`stop()`, `until()` true, or `duration_s` of wall time)."""
@@ -284,8 +299,8 @@ class EdgeDaemon:
             if now >= next_tick:
                 late = now - next_tick
                 if late > OVERRUN_S:
-                    self._input("/loop/overrun", {"t": now, "seconds": round(late, 4)}, now)
-                    self._emit(self.core.on_overrun(now, late), now)
+                    self._input(OVERRUN, {"t": now, "seconds": round(late, 4)}, now)
+                    self._emit(dispatch(self.core, OVERRUN, now, late), now)
                     next_tick = now
                 self._tick(now)
                 next_tick += PERIOD_S
@@ -314,7 +329,7 @@ class EdgeDaemon:
                     ch, payload = self.inbox.get(timeout=0.05)
                 except queue.Empty:
                     continue
-                if ch != "/sim/clock":
+                if ch != CLOCK:
                     waiting.append((ch, payload))
                     continue
                 try:

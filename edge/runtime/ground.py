@@ -132,7 +132,7 @@ class GroundLink:
             self.session = zenoh.open(car_config(g))
         except Exception as e:  # noqa: BLE001 - zenoh's own error (a bad certificate, the port taken)
             raise ConeracerError(f"[ground] listen {g.listen}: zenoh could not open the TLS listener ({e})") from None
-        self.pubs = {ch: self.session.declare_publisher(getattr(keys, name)) for ch, name in channels.items()}
+        self.pubs = {ch: self.session.declare_publisher(keys.of(key)) for ch, key in channels.items()}
         self.session.declare_subscriber(keys.estop, lambda s: on_estop(s.payload.to_bytes()))
 
     def publish(self, ch: str, payload: bytes) -> None:

@@ -33,6 +33,10 @@ ESTOP_VERSION = 1
 class Keys:
     car: str
 
+    def of(self, key: str) -> str:
+        """The full zenoh key of a channel's key (`edge.log.channels`): car/<car>/<key>."""
+        return f"car/{self.car}/{key}"
+
     @property
     def cones(self) -> str:
         return f"car/{self.car}/perception/cones"
