@@ -62,11 +62,11 @@ def cmd_edge_run(args) -> int:
     from edge.runtime.daemon import EdgeDaemon
 
     cfg = config_from_args(args)
-    daemon = EdgeDaemon(cfg, can_spec=args.can)
-    signal.signal(signal.SIGTERM, lambda *_: daemon.stop())
-    print(f"edge: policy {daemon.policy.name}, profile {daemon.profile.name}, clock {cfg.clock}, "
-          f"log {daemon.log.dir if daemon.log else 'off'}", flush=True)
-    res = daemon.run(duration_s=args.duration)
+    with EdgeDaemon(cfg, can_spec=args.can) as daemon:  # closed however the run ends
+        signal.signal(signal.SIGTERM, lambda *_: daemon.stop())
+        print(f"edge: policy {daemon.policy.name}, profile {daemon.profile.name}, clock {cfg.clock}, "
+              f"log {daemon.log.dir if daemon.log else 'off'}", flush=True)
+        res = daemon.run(duration_s=args.duration)
     summary = {"ticks": res.ticks, "frames_sent": res.frames_sent, "log": res.log, "as_state": res.health["as_state"],
                "laps": res.health["laps"], "lap_times_s": res.health["lap_times_s"], "fault": res.health["fault"],
                "counters": res.health["counters"]}

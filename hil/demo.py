@@ -91,13 +91,15 @@ def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | N
     finally:
         daemon.stop()
         thread.join(timeout=10)
+        if not thread.is_alive():
+            daemon.close()  # run() closed it already, unless the HIL failed before the daemon started
     if errors:
         raise errors[0]
     res = hil.result
     core = daemon.core
     res.update(policy=daemon.policy.name, model=getattr(daemon.policy, "path", None) and str(daemon.policy.path),
                log=str(daemon.log.dir) if daemon.log else None, edge=core.health(round(hil.world.t, 3)),
-               edge_laps=core.laps.laps, edge_lap_times_s=core.laps.lap_times, edge_fault=core.sup.fault,
+               edge_laps=core.laps.laps, edge_lap_times_s=core.laps.lap_times, edge_fault=core.fault,
                edge_fault_t=core.sup.fault_t)
     start = hil.world.geometry.start_pose
     res["_plot"] = {"path": hil.path, "map": core.slam.best_map(), "start": start}

@@ -112,7 +112,7 @@ def run_edge_direct(track, profile, policy, *, laps: int = 2, seed: int = 0, mis
                 if keep_records:
                     records.extend(o.records)
         trace.append((tn, world.state.x[0], world.state.y[0], world.state.vx[0]))
-    core.slam.settle()  # an end-of-drive solve still in flight: done here, not behind the next run's
+    core.close()  # an end-of-drive solve still in flight: done here, not behind the next run's
     res = world.race.result(0)
     res.update(final_state=AS_NAMES[vcu.state], state_log=[list(e) for e in vcu.log], faults=sorted(vcu.faults),
                sim_time_s=round(world.t, 3), edge_fault=core.sup.fault, edge_faults=list(core.sup.faults),

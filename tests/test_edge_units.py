@@ -397,3 +397,12 @@ def test_off_track_trips_when_the_centre_stays_outside_the_mapped_boundary():
     assert drive(lambda t: out if 3.0 <= t < 3.4 else 0.0) == (None, None)  # a brief excursion, back in
     fault, at = drive(lambda t: out if t >= 3.0 else 0.0)
     assert fault == "off_track" and at == pytest.approx(3.0 + cfg.off_track_s, abs=0.02)
+
+
+def test_the_daemon_is_a_context_manager_and_closes_once():
+    from edge.runtime.daemon import EdgeDaemon
+
+    with EdgeDaemon(EdgeConfig(profile="rc-1-10", log_dir=None, particles=20), can_spec="virtual:ctx-test") as d:
+        assert not d._closed
+    assert d._closed
+    d.close()  # a second close does nothing

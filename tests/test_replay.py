@@ -315,3 +315,14 @@ def test_dispatch_hands_inputs_to_the_core_and_refuses_anything_else():
         dispatch(Core(), CAN_TX, 3.0, None)
     with pytest.raises(KeyError, match="not an input"):
         input_of(CAN_TX, {})
+
+
+def test_the_table_names_every_record_the_core_makes():
+    import ast
+
+    from edge.log.channels import BY_NAME
+
+    src = (Path(__file__).resolve().parents[1] / "edge" / "runtime" / "core.py").read_text()
+    made = {n.value for n in ast.walk(ast.parse(src)) if isinstance(n, ast.Constant) and isinstance(n.value, str)
+            and n.value.split("/")[0] in ("state", "health", "control") and n.value.count("/") == 1}
+    assert len(made) >= 8 and {"/" + m for m in made} - set(BY_NAME) == set()

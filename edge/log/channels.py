@@ -51,6 +51,8 @@ CHANNELS = (
     Channel(AS_STATE, "output", "each AS state change", compared=True),
     Channel(MAP, "output", "1 Hz", zenoh="state/map"),
     Channel(HEALTH, "output", "10 Hz", zenoh="health"),
+    Channel("/health/bad_payload", "output", "each input dropped as malformed (counted, with why)"),
+    Channel("/health/overrun", "output", "each overrun input"),
     Channel("/health/policy_fault", "output", "when the policy raised"),
 )
 BY_NAME = {c.name: c for c in CHANNELS}

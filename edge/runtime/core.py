@@ -253,6 +253,24 @@ class EdgeCore:
             self.count.stale_slam_ready += 1
         return Out()
 
+    def on_exception(self, t: float, why: str = "daemon_exception") -> None:
+        """The adapter around the core failed: latch the supervisor's safe stop (the ticks that
+        follow brake, zero torque, steering held)."""
+        self.sup.trip(t, why)
+
+    def slam_ready(self) -> int | None:
+        """A back-end solve that has finished in its worker (the adapter logs it as `/slam/ready`)."""
+        return self.slam.poll_ready()
+
+    @property
+    def fault(self) -> str | None:
+        """The supervisor's latched fault, None while healthy."""
+        return self.sup.fault
+
+    def close(self) -> None:
+        """The drive is over: finish a back-end solve still in flight, so nothing is left running."""
+        self.slam.settle()
+
     def wait_due(self) -> None:
         """For a harness whose world waits (lock-step, replay, the deterministic loop): wait for any worker
         result the next input will apply, so that no step of the core itself waits."""

@@ -78,6 +78,7 @@ class DaemonResult:
 class EdgeDaemon:
     def __init__(self, config: EdgeConfig, can_spec: str | None = None, bus: can.BusABC | None = None,
                  notifier: Notifier | None = None, log_name: str | None = None):
+        self._closed = False
         self.cfg = config
         self.profile = load_profile(config.profile)
         # refuses a mismatch, warms up; the envelope setting is in the log's config, so replay applies it too
@@ -252,7 +253,7 @@ class EdgeDaemon:
     def _report_slam(self, t: float) -> None:
         """Wall clock: a back-end solve that has finished is an input like any other (logged, so replay
         applies it at the same frame); the core applies it at its next detection frame, never waiting."""
-        job = self.core.slam.poll_ready()
+        job = self.core.slam_ready()
         if job is not None:
             self._input(SLAM_READY, {"t": t, "job": job}, t)
             self._emit(dispatch(self.core, SLAM_READY, t, job), t)
@@ -281,7 +282,7 @@ class EdgeDaemon:
     def _watchdog(self, healthy: bool) -> None:
         if self._wd is not None and time.monotonic() >= self._next_wd:
             self._next_wd = time.monotonic() + self._wd
-            if healthy and self.core.sup.fault is None:
+            if healthy and self.core.fault is None:
                 self.notifier.notify("WATCHDOG=1")
 
     def _run_wall(self, stopped) -> None:
@@ -364,7 +365,7 @@ class EdgeDaemon:
     def _safe_frames(self, periods: int = 20) -> None:
         """After a crash in the loop: brake, zero torque, steering held, for a few periods."""
         try:
-            self.core.sup.trip(self._now(), "daemon_exception")
+            self.core.on_exception(self._now())
             for _ in range(periods):
                 for m in self.core.tick(self._now()).frames:
                     self.bus.send(m)
@@ -375,10 +376,20 @@ class EdgeDaemon:
     def stop(self) -> None:
         self.stop_event.set()
 
+    def __enter__(self) -> "EdgeDaemon":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def close(self) -> None:
+        """Stop: finish SLAM's solve, close the log, zenoh and the bus. Safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
         self.notifier.notify("STOPPING=1")
         try:
-            self.core.slam.settle()  # the end-of-drive solve, if still in flight: not left to the next run
+            self.core.close()  # the end-of-drive solve, if still in flight: not left to the next run
         except Exception:  # noqa: BLE001 - a failed solve is refused when applied; nothing to save here
             pass
         if self.log:
