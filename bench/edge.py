@@ -25,9 +25,9 @@ import numpy as np
 from edge.policy.runner import PurePursuitPolicy
 from edge.profile import load_profile
 from edge.runtime.core import CoreConfig
-from hil.cli import DEFAULT_TRACK
 from hil.edge_loop import run_edge_direct
 from hil.trackio import load_track
+from hil.tracks import DEFAULT_TRACK
 
 
 def main() -> None:

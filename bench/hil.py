@@ -13,7 +13,6 @@ median over repeats; alternating with those runs, the same over python-can's pla
 from __future__ import annotations
 
 import _path  # noqa: F401  (first: import path and one-core pinning)
-
 import argparse  # noqa: E402
 import json  # noqa: E402
 import statistics  # noqa: E402
@@ -22,9 +21,9 @@ import can  # noqa: E402
 
 import hil.lockstep as lockstep  # noqa: E402
 from edge.profile import load_profile  # noqa: E402
-from hil.cli import DEFAULT_TRACK  # noqa: E402
 from hil.lockstep import run_lockstep  # noqa: E402
 from hil.trackio import load_track  # noqa: E402
+from hil.tracks import DEFAULT_TRACK  # noqa: E402
 
 
 def main() -> None:

@@ -49,9 +49,9 @@ from pathlib import Path
 import numpy as np
 
 from edge.profile import load_profile
-from hil.cli import DEFAULT_TRACK
 from hil.demo import run_demo
 from hil.trackio import load_track
+from hil.tracks import DEFAULT_TRACK
 
 WINDOW_S = 600.0  # the first and last ten minutes (halves of a shorter drive)
 PAGE = resource.getpagesize()

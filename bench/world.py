@@ -16,7 +16,6 @@ cars weaving along the centreline.
 from __future__ import annotations
 
 import _path  # noqa: F401  (first: import path and one-core pinning)
-
 import argparse  # noqa: E402
 import json  # noqa: E402
 import statistics  # noqa: E402
@@ -25,10 +24,10 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from edge.profile import load_profile  # noqa: E402
-from hil.cli import DEFAULT_TRACK  # noqa: E402
 from hil.race import RaceControl  # noqa: E402
 from hil.sensors import WheelSensors  # noqa: E402
 from hil.trackio import load_track  # noqa: E402
+from hil.tracks import DEFAULT_TRACK  # noqa: E402
 from hil.vehicle import CarState, Command, VehicleModel  # noqa: E402
 
 

@@ -9,9 +9,9 @@ from pathlib import Path
 
 from edge.cli import count, seconds
 from edge.errors import ConeracerError
+from hil.tracks import DEFAULT_TRACK
 
 GENERATORS = ("seed", "seed-simple", "hard", "tight", "twisty")
-DEFAULT_TRACK = Path(__file__).parent / "tracks" / "FSG.yaml"
 
 
 def _add_track_source(p: argparse.ArgumentParser, required: bool = True) -> None:

@@ -16,9 +16,9 @@ from mcap.stream_reader import StreamReader
 from edge.profile import load_profile
 from edge.runtime.config import EdgeConfig, ZenohConfig
 from edge.runtime.daemon import EdgeDaemon
-from hil.cli import DEFAULT_TRACK
 from hil.demo import free_port, run_demo
 from hil.trackio import load_track
+from hil.tracks import DEFAULT_TRACK
 
 
 def read_log(folder: Path) -> dict:

@@ -11,9 +11,9 @@ from edge.can.ai_half import AS_DRIVING
 from edge.policy.runner import Decision, PurePursuitPolicy
 from edge.profile import load_profile
 from edge.runtime.core import CoreConfig
-from hil.cli import DEFAULT_TRACK
 from hil.edge_loop import run_edge_direct
 from hil.trackio import load_track
+from hil.tracks import DEFAULT_TRACK
 
 T_FAULT = 8.0  # GO is at ~5.2 s: the car is well under way
 

@@ -283,9 +283,9 @@ def test_slam_eval_on_fsg_meets_the_pose_goals(ads_dv):
     reckoning and meets the issue's goals, 0.2 m pose and 0.15 m map RMSE (measured with the
     back end: 0.089 / 0.073, 0.073 / 0.056, 0.066 / 0.057 m; without it the medians were 0.21 m;
     the 20-seed tables are in the docs/slam.md)."""
-    from hil.cli import DEFAULT_TRACK
     from hil.slam_eval import run_slam_eval
     from hil.trackio import load_track
+    from hil.tracks import DEFAULT_TRACK
 
     runs = [run_slam_eval(load_track(DEFAULT_TRACK), ads_dv, laps=2, particles=100, seed=s, record=False)
             for s in range(3)]

@@ -7,11 +7,11 @@ import socket
 import numpy as np
 import pytest
 
+from edge.errors import ConeracerError
 from hil.generate import hard_track
 from hil.lockstep import open_bus, run_lockstep
 from hil.trackio import load_track
-from hil.cli import DEFAULT_TRACK
-from edge.errors import ConeracerError
+from hil.tracks import DEFAULT_TRACK
 
 
 @pytest.mark.slow

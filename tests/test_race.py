@@ -190,8 +190,8 @@ def test_the_compiled_race_control_agrees_with_numpy_step_by_step(which):
     if which == "ring":
         track = ring()
     else:
-        from hil.cli import DEFAULT_TRACK
         from hil.trackio import load_track
+        from hil.tracks import DEFAULT_TRACK
         track = load_track(DEFAULT_TRACK)
     n = 10
     fast, ref = _race_pair(track, n, max_time_s=40.0)

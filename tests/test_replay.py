@@ -10,9 +10,9 @@ import pytest
 from edge.errors import ConeracerError
 from edge.log.replay import read_log, replay
 from edge.profile import load_profile
-from hil.cli import DEFAULT_TRACK
 from hil.demo import run_demo
 from hil.trackio import load_track
+from hil.tracks import DEFAULT_TRACK
 
 
 @pytest.fixture(scope="module")

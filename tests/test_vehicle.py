@@ -209,9 +209,9 @@ def test_compiled_pure_pursuit_matches_its_numpy_reference(profile):
     """`PurePursuit.command` (the kernel) against `command_reference` along a drive on the FSG
     racing line with the car thrown off it now and then (the global search), and on a path shorter
     than the local window: the same steer, acceleration and nearest index, bit for bit."""
-    from hil.cli import DEFAULT_TRACK
     from hil.sim import TruthDriver
     from hil.trackio import load_track
+    from hil.tracks import DEFAULT_TRACK
 
     track = load_track(DEFAULT_TRACK).scaled(profile.track.scale)
     line = TruthDriver(track, profile).line

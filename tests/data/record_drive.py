@@ -30,9 +30,9 @@ def build_id() -> dict:
 
 def main() -> None:
     from edge.profile import load_profile
-    from hil.cli import DEFAULT_TRACK
     from hil.demo import run_demo
     from hil.trackio import load_track
+    from hil.tracks import DEFAULT_TRACK
 
     prof = load_profile("rc-1-10")
     track = load_track(DEFAULT_TRACK).scaled(prof.track.scale)
