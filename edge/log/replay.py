@@ -144,6 +144,9 @@ def _compare(logged: dict, got: dict, tol: float):
 
 
 def replay(path: str | Path, tolerance: float = 1e-9, overrides: dict | None = None) -> ReplayReport:
+    """Run the car's core on a drive log's inputs and compare what it produces with what was logged
+    (`overrides`: a `model`, an `envelope` or `core` settings to try instead: an A/B replay, which
+    does not stop at the first mismatch)."""
     rr = read_log(path)
     recs = rr.records
     if not recs or recs[0].channel != META:

@@ -54,6 +54,7 @@ MIN_SEEN_BOUNDARY = 2  # landmarks seen fewer times do not draw the boundary (as
 
 @dataclass(frozen=True)
 class CoreConfig:
+    """The core's settings (the daemon's `[loop]`/`[slam]`/`[supervisor]` sections and flags end here)."""
     laps: int = 2
     particles: int = 100
     seed: int = 0
@@ -73,12 +74,14 @@ class CoreConfig:
 
 @dataclass
 class Out:
+    """What one step of the core produced: CAN frames to send and (channel, record) pairs to log."""
     frames: list = field(default_factory=list)
     records: list = field(default_factory=list)  # (channel, dict)
 
 
 @dataclass
 class Counters:
+    """Inputs seen, dropped and acted on, by kind: the health record's `counters`."""
     can_rx: int = 0
     can_unknown: int = 0
     detections: int = 0
@@ -97,6 +100,7 @@ class Counters:
 
 
 class EdgeCore:
+    """The car between its inputs and its AI2VCU frames: one method per input, `tick` every 10 ms."""
     def __init__(self, profile, policy, cfg: CoreConfig = CoreConfig()):
         self.profile = profile
         self.policy = policy
@@ -137,6 +141,7 @@ class EdgeCore:
 
     # -- inputs ----------------------------------------------------------------------------
     def on_can(self, t: float, msg: can.Message) -> Out:
+        """A VCU2AI frame received at t; anything that is not one is counted and ignored."""
         self.count.can_rx += 1
         try:
             f = self.codec.decode(msg)
@@ -203,6 +208,7 @@ class EdgeCore:
         return Out(records=[("health/bad_payload", {"t": t, "source": source, "error": err[:200]})])
 
     def on_imu(self, t: float, payload: bytes) -> Out:
+        """An IMU sample's payload (edge/sensors/imu.py); a bad one is counted, logged and dropped."""
         try:
             s = decode_imu(payload, self.imu_limits)
         except Exception as e:  # noqa: BLE001 - counted and dropped, never fatal
@@ -213,6 +219,7 @@ class EdgeCore:
         return Out()
 
     def on_detections(self, t: float, payload: bytes) -> Out:
+        """A camera frame's cone detections: triangulated, then a FastSLAM update; a bad one is dropped."""
         try:
             return self._detections(t, payload)
         except Exception as e:  # noqa: BLE001 - counted and dropped, never fatal
@@ -238,6 +245,7 @@ class EdgeCore:
         return Out()
 
     def on_estop(self, t: float, payload: bytes) -> Out:
+        """An operator's e-stop message: pressed latches `remote_estop`."""
         try:
             pressed = decode_estop(payload)
         except Exception as e:  # noqa: BLE001 - counted and dropped, never fatal
@@ -303,6 +311,7 @@ class EdgeCore:
         return np.array([x, y, th]), cov
 
     def tick(self, t: float) -> Out:
+        """The 10 ms step: pose, policy, supervisor, the AI half; returns the five AI2VCU frames."""
         out = Out()
         self.count.ticks += 1
         driving = self.ai.as_state == AS_DRIVING
@@ -413,6 +422,7 @@ class EdgeCore:
         return self._map_cache[1]
 
     def health(self, t: float) -> dict:
+        """The `/state/health` record: fault, AS state, laps, SLAM's health, counters."""
         return {"t": t, "ok": self.sup.fault is None and self.slam.health.healthy, "fault": self.sup.fault,
                 "faults": self.sup.faults[-5:], "as_state": AS_NAMES.get(self.ai.as_state, str(self.ai.as_state)),
                 "mission_status": self.ai.mission_status,

@@ -138,6 +138,7 @@ class Limited:
 
 
 class Supervisor:
+    """The watchdogs and limits of the module docstring; `fault` latches the first trip."""
     def __init__(self, cfg: SupervisorConfig):
         self.cfg = cfg
         self.fault: str | None = None
@@ -153,12 +154,14 @@ class Supervisor:
         self.map_max = (0, 0.0)  # (largest map so far, odometer when it grew)
 
     def trip(self, t: float, why: str) -> None:
+        """Latch a fault (the first one stays `fault`; every trip is kept in `faults`)."""
         if self.fault is None:
             self.fault, self.fault_t = why, t
         self.faults.append((round(t, 3), why))
 
     def watch(self, t: float, *, driving: bool, last_vcu_t: float | None, last_detection_t: float | None,
               slam_healthy: bool, vitals: Vitals | None = None, oldest_needed_vcu_t: float | None = None) -> None:
+        """One tick's check of every watchdog (the motion ones only while driving, with `vitals`)."""
         if not driving:
             self.driving_since = None
             self.since.clear()
@@ -252,6 +255,7 @@ class Supervisor:
 
     def limit(self, t: float, steer_rad: float, torque_f: float, torque_r: float, brake_pct: float,
               speed_mps: float) -> Limited:
+        """The request made safe: limits always, and the safe stop once a fault has latched."""
         c = self.cfg
         dt = 0.0 if self.last_t is None else max(t - self.last_t, 0.0)
         self.last_t = t
