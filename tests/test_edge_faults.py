@@ -267,3 +267,26 @@ def test_the_end_of_the_mission_solves_the_whole_drive_once_more(setup, monkeypa
     # process's one SLAM worker for the next drive to wait behind
     assert run.core.slam.health.smoothings == calls[0][0] + 1 + calls[0][2]
     assert run.core.slam._pending is None and not run.core.slam._finish_asked
+
+
+def test_the_core_measures_how_far_outside_its_mapped_boundary_a_pose_is(setup):
+    """The wiring of `off_track`: the core's vitals carry the distance past SLAM's mapped boundary,
+    0 at the pose the car drives on, over off_track_m for the same pose a track width to its left."""
+    prof, track = setup
+    got = {}
+
+    def stop_when(w, core, v):
+        if w.t >= T_FAULT and not got:
+            pose, cov = core.current_pose()
+            core._beyond = (None, -math.inf, 0.0)  # measure now, whatever was measured last
+            got["on"] = core._vitals(w.t, pose, cov).beyond_boundary_m
+            width = 3.0 * prof.track.scale
+            out = pose + np.array([-math.sin(pose[2]), math.cos(pose[2]), 0.0]) * width
+            core._beyond = (None, -math.inf, 0.0)
+            got["out"] = core._vitals(w.t, out, cov).beyond_boundary_m
+            got["limit"] = core.sup.cfg.off_track_m
+        return bool(got)
+
+    run_edge_direct(track, prof, PurePursuitPolicy(prof), laps=1, stop_when=stop_when)
+    assert got["on"] == 0.0
+    assert got["out"] > 2 * got["limit"], got

@@ -50,6 +50,9 @@ NEEDED_VCU = ("VCU2AI_Status", "VCU2AI_Speeds", "VCU2AI_Steer")  # the car canno
 
 ORANGE = COLOUR_CODE["orange"]
 MIN_SEEN_BOUNDARY = 2  # landmarks seen fewer times do not draw the boundary (as the planner's min_seen)
+# how often the off-track distance is measured (~0.3 ms a time on a lap's map: at every SLAM update
+# it was ~10 ms a simulated second on the tick's path); off_track holds for 0.5 s, so 10 Hz is enough
+BOUNDARY_CHECK_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -132,7 +135,7 @@ class EdgeCore:
         self.prev_as = 0
         self.pose = np.zeros(3)
         self._map_cache = None
-        self._beyond = (None, 0.0)  # (SLAM update, metres beyond the mapped boundary)
+        self._beyond = (None, -math.inf, 0.0)  # (SLAM update, core time, metres beyond the mapped boundary)
         self.vcu_seen: dict[str, float] = {}  # VCU2AI message -> when it last came
         self.torque_echo = [0.0, 0.0]  # the VCU's applied axle torques (VCU2AI_Drive_F/R), protocol N m
         self.torque_max = [0.0, 0.0]
@@ -394,11 +397,11 @@ class EdgeCore:
         m = self.best_map()
         xy = m["xy"]
         near = float(np.min(np.hypot(xy[:, 0] - pose[0], xy[:, 1] - pose[1]))) if len(xy) >= 4 else None
-        v = self.slam.health.updates  # how far outside the mapped boundary: once per SLAM update
-        if self._beyond[0] != v:
+        v = self.slam.health.updates  # how far outside the mapped boundary: on a new map, at most at 10 Hz
+        if self._beyond[0] != v and t - self._beyond[1] >= BOUNDARY_CHECK_S - 1e-9:
             trusted = m["seen"] >= MIN_SEEN_BOUNDARY
-            self._beyond = (v, beyond_boundary_m(xy[trusted], m["colour"][trusted], self.profile.track.scale,
-                                                 np.array(pose[:2], float)))
+            self._beyond = (v, t, beyond_boundary_m(xy[trusted], m["colour"][trusted], self.profile.track.scale,
+                                                    np.array(pose[:2], float)))
         sent = self.ai.sent  # the last tick's frames (what the VCU has received and applies now)
         torque_req = None if sent is None else sent[1] + sent[2]
         h = self.slam.health
@@ -412,7 +415,7 @@ class EdgeCore:
                       first_lap_s=self.laps.lap_times[0] if self.laps.lap_times else None,
                       lap_elapsed_s=None if self.laps.timing_t is None else t - self.laps.timing_t,
                       heading_fix_radps=h.heading_fix_radps, travel_fix_mps=h.travel_fix_mps,
-                      new_landmarks_ps=h.new_landmarks_ps, beyond_boundary_m=self._beyond[1])
+                      new_landmarks_ps=h.new_landmarks_ps, beyond_boundary_m=self._beyond[2])
 
     def best_map(self) -> dict:
         """The most likely particle's map, rebuilt only when SLAM has changed it."""

@@ -224,10 +224,10 @@ class EdgeDaemon:
             except queue.Empty:
                 return
 
-    def _timed(self, what: str, fn, t: float, *args):
-        """Run one core step and log its compute time (`/loop/latency`, for the drive report)."""
+    def _timed(self, what: str, channel: str, t: float, item=None):
+        """Hand one input to the core (`dispatch`) and log its compute time (`/loop/latency`, for the drive report)."""
         t0 = time.perf_counter()
-        out = fn(t, *args)
+        out = dispatch(self.core, channel, t, item)
         if self.log:
             self.log.write(LATENCY, {"t": t, "what": what, "ms": round((time.perf_counter() - t0) * 1e3, 4)}, t)
         return out
@@ -240,7 +240,7 @@ class EdgeDaemon:
             self.core.wait_due()  # lock-step: the world waits for a back-end solve this frame applies
         self._input(channel, {"t": t, "payload": payload.decode("utf-8", "replace")}, t)
         what = "detections" if channel == DETECTIONS else channel.rsplit("/", 1)[-1]
-        self._emit(self._timed(what, lambda t_, p: dispatch(self.core, channel, t_, p), t, payload), t)
+        self._emit(self._timed(what, channel, t, payload), t)
 
     def _can(self, t: float, msg: can.Message) -> None:
         self._input(CAN_RX, can_doc(t, msg), t)
@@ -248,7 +248,7 @@ class EdgeDaemon:
 
     def _tick(self, t: float) -> None:
         self._input(TICK, {"t": t}, t)
-        self._emit(self._timed("tick", lambda t_: dispatch(self.core, TICK, t_), t), t)
+        self._emit(self._timed("tick", TICK, t), t)
 
     def _report_slam(self, t: float) -> None:
         """Wall clock: a back-end solve that has finished is an input like any other (logged, so replay
