@@ -1,4 +1,8 @@
-"""Command line of the world: `coneracer sim` and `coneracer track {show,generate}`."""
+"""The HIL's commands: `sim`, `track`, `hil`, `slam eval`, `demo`, `report` and `faults`.
+
+Argument parsing and printing only; the work is in the module each command calls (hil/sim.py,
+hil/lockstep.py, hil/slam_eval.py, hil/demo.py, hil/report.py, hil/fault_matrix.py).
+"""
 
 from __future__ import annotations
 
@@ -257,8 +261,8 @@ def register_hil(sub) -> None:
                           description="Press the remote emergency stop (RES) of a HIL run started with --zenoh.")
     est.add_argument("--zenoh", required=True, metavar="ENDPOINT", help="the HIL's zenoh endpoint, tcp/127.0.0.1:PORT")
     est.add_argument("--car", default="sim", help="car name (default sim)")
-    est.add_argument("--repeat", type=int, default=3, help="send the press this many times (default 3)")
-    est.add_argument("--settle", type=float, default=0.5, help="seconds to wait for the session to connect (default 0.5)")
+    est.add_argument("--repeat", type=count(1, 1000), default=3, help="send the press this many times (default 3)")
+    est.add_argument("--settle", type=seconds(0.0, 600.0), default=0.5, help="seconds to wait for the session to connect (default 0.5)")
     est.set_defaults(func=cmd_hil_estop)
 
 
@@ -345,7 +349,7 @@ def register_slam(sub) -> None:
     ev.add_argument("--plot", metavar="PNG", help="true path, SLAM path, dead reckoning, cones, the map, error over time")
     ev.add_argument("--seeds", metavar="A:B", help="run seeds A..B-1 (each its own generated track with --generate) "
                     "and summarise them against the accuracy goals (scaled to the profile); replaces --seed")
-    ev.add_argument("--jobs", type=int, default=1, help="parallel runs with --seeds (default 1)")
+    ev.add_argument("--jobs", type=count(1, 256), default=1, help="parallel runs with --seeds (default 1)")
     from edge.slam.odometry import SLIP_MODELS
 
     ev.add_argument("--slip-model", default="kinematic", choices=SLIP_MODELS,
@@ -353,7 +357,7 @@ def register_slam(sub) -> None:
     ev.add_argument("--slam", metavar="KEY=VALUE", action="append", default=[],
                     help="a SlamConfig setting (edge/slam/fastslam.py), as the car's CoreConfig.slam takes it; repeat for "
                     "more, e.g. --slam odometry_trapezoid=true --slam smooth_yaw_noise_share=0.5")
-    ev.add_argument("--oracle", metavar="N", type=int, default=0,
+    ev.add_argument("--oracle", metavar="N", type=count(0, 10**6), default=0,
                     help="also a bound free of association errors: the back end's pose graph given the true cone of "
                     "every observation, solved over the drive so far at every N-th frame (and once over the whole "
                     "drive for the map); slower (default 0: off)")
@@ -419,8 +423,6 @@ def cmd_slam_eval(args) -> int:
 
     if args.particles < 1 or args.laps < 1:
         raise ConeracerError("--particles and --laps must be at least 1")
-    if args.oracle < 0:
-        raise ConeracerError("--oracle N: N is the frames between bound solves, at least 1 (0: off)")
     if args.oracle and _slam_settings(args).get("smooth") is False:
         raise ConeracerError("--oracle needs the back end's history: drop --slam smooth=false")
     if args.seeds:
@@ -442,3 +444,141 @@ def cmd_slam_eval(args) -> int:
                   *[k for k in res if "oracle" in k]):
             print(f"{k:26s} {res[k]}")
     return 1 if res["diverged"] else 0
+
+
+# -- coneracer demo ----------------------------------------------------------------------------
+
+
+def register_demo(sub) -> None:
+    p = sub.add_parser("demo", help="a HIL trackdrive driven by the edge daemon (the main job)",
+                       description="The HIL on a virtual CAN bus with zenoh on loopback, driven by the edge daemon "
+                                   "(SLAM, the shipped policy, the safety supervisor).")
+    _add_track_source(p, required=False)
+    p.add_argument("--profile", default=None, help="vehicle profile (default: rc-1-10)")
+    p.add_argument("--laps", type=count(1, 1000), default=2)
+    p.add_argument("--policy", choices=("onnx", "pure-pursuit"), default=None,
+                   help="default: the shipped model (models/<profile>.onnx) where the profile has one, else pure-pursuit")
+    p.add_argument("--model", default=None, help="an ONNX model (implies --policy onnx)")
+    p.add_argument("--envelope", default="model", metavar="SETTING",
+                   help="the model's speed envelope: model (its own, default), off, or an aggressiveness in (0, 1]")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault, as `hil run --fault` (KIND:key=value:..., e.g. steering_saturation:limit_rad=0:start=12)")
+    p.add_argument("--faults", metavar="FILE", help="a fault plan: TOML [[fault]] tables or a JSON list (hil/faults.py)")
+    p.add_argument("--max-time", type=seconds(1.0, 1e5), default=None, metavar="S", help="DNF after this many simulated seconds")
+    p.add_argument("--log-dir", default="out/logs", help="drive log folder ('' for none)")
+    p.add_argument("--plot", default="out/demo.png", help="PNG of the drive ('' for none)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo, profile_default="rc-1-10")
+
+
+def cmd_demo(args) -> int:
+    from hil.demo import plot_demo, run_demo
+
+    if args.profile is None:
+        args.profile = args.profile_default
+    profile, track = _drivable(args)
+    policy = "onnx" if args.model else args.policy
+    if args.log_dir:
+        from edge.runtime.config import check_log_dir
+
+        check_log_dir(args.log_dir, "--log-dir")
+        Path(args.log_dir).mkdir(parents=True, exist_ok=True)
+    from hil.faults import FaultPlan, parse_spec
+
+    plan = FaultPlan.load(args.faults) if args.faults else FaultPlan()
+    plan.faults.extend(parse_spec(spec) for spec in args.fault)
+    res = run_demo(track, profile, args.profile, laps=args.laps, policy=policy, model=args.model,
+                   log_dir=args.log_dir or None, seed=args.seed, envelope=args.envelope, faults=plan,
+                   max_time_s=args.max_time)
+    if args.plot:
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        plot_demo(track, res, args.plot)
+    res.pop("_plot")
+    if args.json:
+        keep = ("laps_completed", "lap_times_s", "off_track", "cones_hit", "final_state", "policy", "model", "log",
+                "track", "profile", "state_log", "faults", "x_realtime", "edge_laps", "edge_fault", "sim_time_s",
+                "dnf", "dnf_reason", "completed", "final_speed_mps", "injected", "injected_counts")
+        print(json.dumps({k: res.get(k) for k in keep}, default=float))
+        return 0 if res["completed"] else 1
+    print(f"{track.name} ({profile.name}), policy {res['policy']}: {res['final_state']}")
+    print(" lap   time (s)")
+    for i, lt in enumerate(res["lap_times_s"], 1):
+        print(f" {i:>3}   {float(lt):8.2f}")
+    print(f"off track {res['off_track']}, cones hit {res['cones_hit']}, {res['x_realtime']}x real time")
+    if res["log"]:
+        print(f"drive log: {res['log']}")
+    if args.plot:
+        print(f"plot: {args.plot}")
+    if not res["completed"]:
+        print(f"DNF: {res['dnf_reason']} ({', '.join(res['faults']) or 'no VCU fault'}; edge fault {res['edge_fault']}; "
+              f"final speed {res['final_speed_mps']} m/s)", file=sys.stderr)
+        return 1
+    return 0
+
+
+# -- coneracer report --------------------------------------------------------------------------
+
+
+def register_report(sub) -> None:
+    p = sub.add_parser("report", help="figures and an index page for a drive log",
+                       description="Figures and an index page for a logged drive, from the drive log alone (no simulation truth).")
+    p.add_argument("log", metavar="LOG", help="a drive folder (drive-*/) or one seg-*.mcap file")
+    p.add_argument("--out", required=True, help="folder for the PNGs, report.json and index.html")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_report)
+
+
+def cmd_report(args) -> int:
+    from hil.report import report
+
+    s = report(args.log, args.out)
+    if args.json:
+        print(json.dumps(s, default=str))
+    else:
+        print(f"{args.out}/index.html: {s['laps']} laps {s['lap_times_s']}, {s['final_state']}, "
+              f"{len(s['faults'])} fault events, figures {', '.join(s['figures'])}")
+    return 0
+
+
+# -- coneracer faults --------------------------------------------------------------------------
+
+
+def register_faults(sub) -> None:
+    from hil.fault_matrix import MATRIX
+
+    p = sub.add_parser("faults", help="the fault matrix: every fault with the edge daemon driving, judged for safety",
+                       description="Fault scenarios with the edge daemon driving (hil/fault_matrix.py).")
+    fsub = p.add_subparsers(dest="faults_command", metavar="SUBCOMMAND", required=True)
+    run = fsub.add_parser("run", help="drive every scenario of a matrix and judge it")
+    run.add_argument("matrix", nargs="?", default=str(MATRIX), metavar="MATRIX",
+                     help="a matrix TOML (default: the shipped hil/fault_matrix.toml)")
+    run.add_argument("--jobs", type=count(1, 64), default=1, help="scenarios in parallel (processes)")
+    run.add_argument("--only", action="append", default=[], metavar="NAME", help="run only these scenarios")
+    run.add_argument("--json", action="store_true")
+    run.set_defaults(func=cmd_faults_run)
+
+
+def cmd_faults_run(args) -> int:
+    from hil.fault_matrix import load_matrix, run_matrix
+
+    rows = load_matrix(args.matrix)
+    if args.only:
+        unknown = set(args.only) - {r["name"] for r in rows}
+        if unknown:
+            raise ConeracerError(f"--only: no scenario named {sorted(unknown)[0]!r} in {args.matrix}")
+        rows = [r for r in rows if r["name"] in args.only]
+
+    def show(r):
+        if not args.json:
+            mark = "safe  " if r["safe"] else "UNSAFE"
+            how = "completed" if r["completed"] else f"{r['emergency']} after {r['time_to_safe_s']} s"
+            print(f"{mark} {r['name']}: {how}; edge fault {r['edge_fault']}" + (f" -- {r['why']}" if r["why"] else ""),
+                  flush=True)
+
+    summary = run_matrix(rows, args.jobs, show)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{summary['safe']} of {summary['scenarios']} safe ({summary['completed']} completed); "
+              f"worst time to safe {summary['worst_time_to_safe_s']} s", file=sys.stdout)
+    return 0 if not summary["unsafe"] else 1

@@ -9,17 +9,14 @@ plot of the drive with the SLAM map.
 
 from __future__ import annotations
 
-import json
 import os
 import socket
-import sys
 import threading
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from edge.errors import ConeracerError
 from edge.runtime.config import EdgeConfig, ZenohConfig
 
 MODELS = Path(__file__).resolve().parent.parent / "models"  # the shipped models, <profile>.onnx
@@ -142,73 +139,3 @@ def plot_demo(track, res: dict, out: str | Path) -> Path:
     fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return Path(out)
-
-
-def register_demo(sub) -> None:
-    from edge.cli import count, seconds
-    from hil.cli import _add_track_source
-
-    p = sub.add_parser("demo", help="a HIL trackdrive driven by the edge daemon (the main job)",
-                       description="The HIL on a virtual CAN bus with zenoh on loopback, driven by the edge daemon "
-                                   "(SLAM, the shipped policy, the safety supervisor).")
-    _add_track_source(p, required=False)
-    p.add_argument("--profile", default=None, help="vehicle profile (default: rc-1-10)")
-    p.add_argument("--laps", type=count(1, 1000), default=2)
-    p.add_argument("--policy", choices=("onnx", "pure-pursuit"), default=None,
-                   help="default: the shipped model (models/<profile>.onnx) where the profile has one, else pure-pursuit")
-    p.add_argument("--model", default=None, help="an ONNX model (implies --policy onnx)")
-    p.add_argument("--envelope", default="model", metavar="SETTING",
-                   help="the model's speed envelope: model (its own, default), off, or an aggressiveness in (0, 1]")
-    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="inject a fault, as `hil run --fault` (KIND:key=value:..., e.g. steering_saturation:limit_rad=0:start=12)")
-    p.add_argument("--faults", metavar="FILE", help="a fault plan: TOML [[fault]] tables or a JSON list (hil/faults.py)")
-    p.add_argument("--max-time", type=seconds(1.0, 1e5), default=None, metavar="S", help="DNF after this many simulated seconds")
-    p.add_argument("--log-dir", default="out/logs", help="drive log folder ('' for none)")
-    p.add_argument("--plot", default="out/demo.png", help="PNG of the drive ('' for none)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_demo, profile_default="rc-1-10")
-
-
-def cmd_demo(args) -> int:
-    from hil.cli import _drivable
-
-    if args.profile is None:
-        args.profile = args.profile_default
-    profile, track = _drivable(args)
-    policy = "onnx" if args.model else args.policy
-    if args.log_dir:
-        from edge.runtime.config import check_log_dir
-
-        check_log_dir(args.log_dir, "--log-dir")
-        Path(args.log_dir).mkdir(parents=True, exist_ok=True)
-    from hil.faults import FaultPlan, parse_spec
-
-    plan = FaultPlan.load(args.faults) if args.faults else FaultPlan()
-    plan.faults.extend(parse_spec(spec) for spec in args.fault)
-    res = run_demo(track, profile, args.profile, laps=args.laps, policy=policy, model=args.model,
-                   log_dir=args.log_dir or None, seed=args.seed, envelope=args.envelope, faults=plan,
-                   max_time_s=args.max_time)
-    if args.plot:
-        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
-        plot_demo(track, res, args.plot)
-    res.pop("_plot")
-    if args.json:
-        keep = ("laps_completed", "lap_times_s", "off_track", "cones_hit", "final_state", "policy", "model", "log",
-                "track", "profile", "state_log", "faults", "x_realtime", "edge_laps", "edge_fault", "sim_time_s",
-                "dnf", "dnf_reason", "completed", "final_speed_mps", "injected", "injected_counts")
-        print(json.dumps({k: res.get(k) for k in keep}, default=float))
-        return 0 if res["completed"] else 1
-    print(f"{track.name} ({profile.name}), policy {res['policy']}: {res['final_state']}")
-    print(" lap   time (s)")
-    for i, lt in enumerate(res["lap_times_s"], 1):
-        print(f" {i:>3}   {float(lt):8.2f}")
-    print(f"off track {res['off_track']}, cones hit {res['cones_hit']}, {res['x_realtime']}x real time")
-    if res["log"]:
-        print(f"drive log: {res['log']}")
-    if args.plot:
-        print(f"plot: {args.plot}")
-    if not res["completed"]:
-        print(f"DNF: {res['dnf_reason']} ({', '.join(res['faults']) or 'no VCU fault'}; edge fault {res['edge_fault']}; "
-              f"final speed {res['final_speed_mps']} m/s)", file=sys.stderr)
-        return 1
-    return 0

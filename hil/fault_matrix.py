@@ -19,8 +19,6 @@ prints `{scenarios, safe, unsafe: [...], worst_time_to_safe_s, rows}` and exits 
 
 from __future__ import annotations
 
-import json
-import sys
 import tomllib
 from pathlib import Path
 
@@ -157,42 +155,3 @@ def run_matrix(rows: list[dict], jobs: int = 1, progress=None) -> dict:
             "unsafe": [f"{r['name']}: {r['why']}" for r in out if not r["safe"]],
             "worst_time_to_safe_s": max(times) if times else None,
             "completed": sum(r["completed"] for r in out), "rows": out}
-
-
-def register_faults(sub) -> None:
-    from edge.cli import count
-
-    p = sub.add_parser("faults", help="the fault matrix: every fault with the edge daemon driving, judged for safety",
-                       description="Fault scenarios with the edge daemon driving (hil/fault_matrix.py).")
-    fsub = p.add_subparsers(dest="faults_command", metavar="SUBCOMMAND", required=True)
-    run = fsub.add_parser("run", help="drive every scenario of a matrix and judge it")
-    run.add_argument("matrix", nargs="?", default=str(MATRIX), metavar="MATRIX",
-                     help="a matrix TOML (default: the shipped hil/fault_matrix.toml)")
-    run.add_argument("--jobs", type=count(1, 64), default=1, help="scenarios in parallel (processes)")
-    run.add_argument("--only", action="append", default=[], metavar="NAME", help="run only these scenarios")
-    run.add_argument("--json", action="store_true")
-    run.set_defaults(func=cmd_faults_run)
-
-
-def cmd_faults_run(args) -> int:
-    rows = load_matrix(args.matrix)
-    if args.only:
-        unknown = set(args.only) - {r["name"] for r in rows}
-        if unknown:
-            raise ConeracerError(f"--only: no scenario named {sorted(unknown)[0]!r} in {args.matrix}")
-        rows = [r for r in rows if r["name"] in args.only]
-
-    def show(r):
-        if not args.json:
-            mark = "safe  " if r["safe"] else "UNSAFE"
-            how = "completed" if r["completed"] else f"{r['emergency']} after {r['time_to_safe_s']} s"
-            print(f"{mark} {r['name']}: {how}; edge fault {r['edge_fault']}" + (f" -- {r['why']}" if r["why"] else ""),
-                  flush=True)
-
-    summary = run_matrix(rows, args.jobs, show)
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(f"{summary['safe']} of {summary['scenarios']} safe ({summary['completed']} completed); "
-              f"worst time to safe {summary['worst_time_to_safe_s']} s", file=sys.stdout)
-    return 0 if not summary["unsafe"] else 1

@@ -168,22 +168,3 @@ def report(log: str | Path, out: str | Path) -> dict:
         f"<h1>Drive report</h1><table>{rows}</table><h2>AS states</h2><ul>{states}</ul>"
         f"<h2>Faults</h2><ul>{faults}</ul>{imgs}\n")
     return s
-
-
-def register_report(sub) -> None:
-    p = sub.add_parser("report", help="figures and an index page for a drive log",
-                       description=__doc__.split("\n\n")[0])
-    p.add_argument("log", metavar="LOG", help="a drive folder (drive-*/) or one seg-*.mcap file")
-    p.add_argument("--out", required=True, help="folder for the PNGs, report.json and index.html")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_report)
-
-
-def cmd_report(args) -> int:
-    s = report(args.log, args.out)
-    if args.json:
-        print(json.dumps(s, default=str))
-    else:
-        print(f"{args.out}/index.html: {s['laps']} laps {s['lap_times_s']}, {s['final_state']}, "
-              f"{len(s['faults'])} fault events, figures {', '.join(s['figures'])}")
-    return 0

@@ -52,7 +52,7 @@ ROLES = ("can", "sensors", "slam", "planning", "policy", "runtime", "log")
 def test_edge_is_in_role_subpackages_each_saying_what_it_holds():
     """edge/ keeps only its face at the top (CLI, errors, profiles); the rest lives by role."""
     top = sorted(p.stem for p in (REPO / "edge").glob("*.py"))
-    assert [m for m in top if not (m in ("__init__", "__main__", "cli", "errors", "profile") or m.endswith("_cli"))] == []
+    assert [m for m in top if m not in ("__init__", "__main__", "cli", "errors", "profile")] == []
     subs = sorted(p.parent.name for p in (REPO / "edge").glob("*/__init__.py"))
     assert subs == sorted(ROLES)
     for role in ROLES:
@@ -74,3 +74,16 @@ def test_only_edge_runtime_opens_sockets():
     assert offenders == []
     # and the check sees them where they are
     assert any(c == "zenoh.open" for p in (REPO / "edge" / "runtime").rglob("*.py") for c in _calls(p))
+
+
+def test_every_command_is_registered_from_its_packages_cli_module():
+    """One CLI convention: each package's commands live in `<package>/cli.py`."""
+    import tomllib
+
+    eps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["entry-points"]["coneracer.commands"]
+    assert len(eps) >= 10
+    assert sorted(name for name, target in eps.items() if target.split(":")[0].split(".")[1:] != ["cli"]) == []
+    registrars = [(str(p.relative_to(REPO)), n.name) for pkg in ("edge", "hil", "training") for p in (REPO / pkg).rglob("*.py")
+                  for n in ast.parse(p.read_text()).body if isinstance(n, ast.FunctionDef) and n.name.startswith("register_")]
+    assert [r for r in registrars if not r[0].endswith("/cli.py")] == []
+    assert {f"{p[:-len('/cli.py')].replace('/', '.')}.cli:{n}" for p, n in registrars} == set(eps.values())

@@ -161,7 +161,7 @@ def test_slam_eval_oracle_bounds_the_filter_with_the_true_associations():
     assert o["pose_goal_met"] == sum(r["oracle_pose_rmse_m"] <= 0.06 for r in res["runs"])
     assert o["worst_map_rmse_m"] == max(r["oracle_map_rmse_m"] for r in res["runs"])
     p = run("edge", "slam", "eval", "--oracle", "-1", check=2)
-    assert "--oracle N" in p.stderr
+    assert "--oracle: -1 is outside" in p.stderr
     p = run("edge", "slam", "eval", "--oracle", "30", "--slam", "smooth=false", check=2)
     assert "--oracle needs the back end's history" in p.stderr
     # a drive longer than the history the back end keeps has no bound, and says so

@@ -241,7 +241,7 @@ def test_an_open_segment_of_a_killed_drive_is_recovered_into_a_complete_mcap(tmp
     from mcap.reader import make_reader
 
     from edge.log.drivelog import DriveLog
-    from edge.log_cli import recover
+    from edge.log.recover import recover
 
     log = DriveLog(tmp_path / "logs", {"profile": "rc-1-10"}, segment_s=1000.0, flush_s=0.1, name="d")
     for i in range(3000):

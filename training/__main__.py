@@ -3,11 +3,7 @@
 import sys
 
 from edge.cli import build_parser, run
-
-from training.cli import register_train
-from training.evaluate import register_eval
-from training.export import register_export
-from training.select import register_select
+from training.cli import register_eval, register_export, register_select, register_train
 
 parser = build_parser([register_train, register_export, register_eval, register_select])
 parser.prog = "python -m training"

@@ -13,9 +13,6 @@ start at training.env.TRAIN_SEED_BASE); `generated:KIND:N@FIRST` takes seeds FIR
 
 from __future__ import annotations
 
-import json
-import os
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -162,55 +159,3 @@ def evaluate(model: str, specs: list[str], profile_name: str, *, laps: int = 1, 
         res["groups"][g] = entry
     res["per_track"] = rows
     return res
-
-
-def register_eval(sub) -> None:
-    p = sub.add_parser("eval", help="a model through the car's own runner with SLAM in the loop, on many tracks",
-                       description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", required=True, help="the ONNX model (exported with `coneracer export`)")
-    p.add_argument("--tracks", nargs="+", default=["generated:hard:50"],
-                   help="track files, folders, or generated:KIND:N (default generated:hard:50)")
-    p.add_argument("--profile", default="rc-1-10")
-    p.add_argument("--laps", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0, help="the simulation's noise seed")
-    p.add_argument("--jobs", type=int, default=max(1, min(os.cpu_count() or 1, 4)), help="parallel drives")
-    p.add_argument("--no-baseline", action="store_true", help="skip the pure-pursuit drives")
-    p.add_argument("--envelope", default="model", type=parse_envelope,
-                   help="speed envelope: model (the one the model was trained with, default), off, or an "
-                        "aggressiveness such as 0.35 (an A/B under an envelope it was not trained with)")
-    p.add_argument("--slam", metavar="KEY=VALUE", action="append", default=[],
-                   help="a SlamConfig setting for the car's SLAM in every drive (as `coneracer slam eval --slam`)")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--out", default=None, help="also write the JSON to this file")
-    p.set_defaults(func=cmd_eval)
-
-
-def cmd_eval(args) -> int:
-    def tick(r):
-        print(f"  {r['policy']:>12} {r['track']:<28} laps {r['laps_completed']} {r['lap_times_s']} off {r['off_track']} "
-              f"cones {r['cones_hit']} SLAM {r['slam_pose_rmse_m']} m {r['dnf_reason'] or ''}", file=sys.stderr, flush=True)
-    res = evaluate(args.model, args.tracks, args.profile, laps=args.laps, seed=args.seed, jobs=args.jobs,
-                   baseline=not args.no_baseline, progress=tick, envelope=args.envelope, slam=args.slam)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
-    if args.json:
-        print(json.dumps(res))
-        return 0
-    b = res.get("baseline", {})
-    print(f"{res['model']} on {res['tracks']} tracks ({args.profile}, {args.laps} lap(s), SLAM in the loop)")
-    print(f"  model:        completion {res['completion_rate']:.1%}, mean lap {res['mean_lap_time_s']} s, "
-          f"off-track {res['off_track']}, cones hit {res['cones_hit']}, "
-          f"SLAM pose RMSE median {res['median_slam_pose_rmse_m']} m")
-    if b:
-        print(f"  pure pursuit: completion {b['completion_rate']:.1%}, mean lap {b['mean_lap_time_s']} s, "
-              f"off-track {b['off_track']}, cones hit {b['cones_hit']}, "
-              f"SLAM pose RMSE median {b['median_slam_pose_rmse_m']} m")
-    if len(res["groups"]) > 1:
-        for spec, g in res["groups"].items():
-            m, gb = g["model"], g.get("baseline")
-            line = f"  {spec}: model {m['completed']} / {m['tracks']}, mean lap {m['mean_lap_time_s']} s"
-            if gb:
-                line += f"; pure pursuit {gb['completed']} / {gb['tracks']}, mean lap {gb['mean_lap_time_s']} s"
-            print(line)
-    return 0

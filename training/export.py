@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -187,41 +186,3 @@ def set_planner(model_path, planner: str, out) -> dict:
         raise
     tmp.replace(out)
     return {"model": str(out), "trained_under": trained, "planner": planner, "bytes": out.stat().st_size}
-
-
-def register_export(sub) -> None:
-    p = sub.add_parser("export", help="a training checkpoint to the ONNX model the car runs (with a parity check)",
-                       description=__doc__.split("\n\n")[0])
-    p.add_argument("checkpoint", nargs="+", help="checkpoint.pt (or the run folder that holds it) or a snapshot; "
-                                                 "several: their mean-Q ensemble, one model")
-    p.add_argument("--out", required=True, help="the .onnx file to write")
-    p.add_argument("--parity", type=int, default=1000, help="observations for the parity check (default 1000)")
-    p.add_argument("--planner", default=None, metavar="ID",
-                   help="with one exported MODEL.onnx as the input: write a copy that drives under this planner "
-                        "(edge/planning/envelope.py, e.g. map-pursuit/4) instead of the one it was trained under; needs no torch")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_export)
-
-
-def cmd_export(args) -> int:
-    from training.cli import need_torch
-
-    if args.planner is not None:
-        if len(args.checkpoint) != 1 or not args.checkpoint[0].endswith(".onnx"):
-            raise ConeracerError("--planner takes one exported model (MODEL.onnx), not checkpoints")
-        res = set_planner(args.checkpoint[0], args.planner, args.out)
-        print(json.dumps(res) if args.json else
-              f"wrote {res['model']}: trained under {res['trained_under']}, drives under {res['planner']}")
-        return 0
-    need_torch("export")
-    cks = [Path(c) / "checkpoint.pt" if Path(c).is_dir() else Path(c) for c in args.checkpoint]
-    res = export(cks if len(cks) > 1 else cks[0], args.out, parity_n=args.parity)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        print(f"wrote {res['model']} ({res['bytes']} bytes): {res['metadata']['encoder']}, {res['metadata']['profile']}, "
-              f"{res['metadata']['trained_steps']} steps")
-        print(f"parity over {res['parity_observations']} observations: max |onnxruntime - torch| = {res['max_abs_diff']:.2e} "
-              f"(limit {PARITY_TOL:g}), same action on {res['argmax_agreement']:.1%}")
-    sys.stdout.flush()
-    return 0

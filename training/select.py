@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
-import sys
 import tempfile
 from pathlib import Path
 
@@ -134,47 +132,3 @@ def select(runs, out: str | Path, specs: list[str] | None = None, *, profile: st
               "max_abs_diff": final["max_abs_diff"], "snapshots": rows}
     rp.write_text(json.dumps(result, indent=1) + "\n")
     return result
-
-
-def register_select(sub) -> None:
-    p = sub.add_parser("select", help="export a run's best policy snapshot, ranked on validation tracks",
-                       description=__doc__.split("\n\n")[0])
-    p.add_argument("run", nargs="+", help="run folders (runs/NAME, with their snapshots/), ranked together")
-    p.add_argument("--out", required=True, help="the .onnx file to write for the chosen snapshot")
-    p.add_argument("--tracks", nargs="+", default=None,
-                   help=f"validation tracks (default {' '.join(DEFAULT_TRACKS)}); generated:KIND:N@FIRST takes "
-                        "seeds FIRST..FIRST+N-1, below training's")
-    p.add_argument("--from-step", type=int, default=0, help="only snapshots at or after this step")
-    p.add_argument("--ensemble", type=int, default=1, metavar="K",
-                   help="export the mean-Q ensemble of the K best snapshots (default 1: the best alone)")
-    p.add_argument("--every", type=int, default=1, help="every K-th snapshot, counted back from the last")
-    p.add_argument("--profile", default=None, help="the profile to drive (default: the model's own)")
-    p.add_argument("--seed", type=int, default=0, help="the simulation's noise seed")
-    p.add_argument("--jobs", type=int, default=max(1, min(os.cpu_count() or 1, 4)), help="parallel drives")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.set_defaults(func=cmd_select)
-
-
-def cmd_select(args) -> int:
-    from training.cli import need_torch
-
-    need_torch("select")
-
-    def tick(r):
-        print(f"  {r['run']} step {r['step']:>9}{' (earlier report)' if r.get('reused') else ''}: {r['completed']} / {r['tracks']} completed, off-track {r['off_track']}, "
-              f"mean lap {r['mean_lap_time_s']} s {r['groups']}", file=sys.stderr, flush=True)
-
-    res = select(args.run, args.out, args.tracks, profile=args.profile, from_step=args.from_step, every=args.every,
-                 jobs=args.jobs, seed=args.seed, ensemble=args.ensemble, progress=tick)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        best = next(r for r in res["snapshots"] if r["snapshot"] == res["chosen"])
-        if res["ensemble"]:
-            e = res["ensemble"]
-            print(f"ensemble of the {len(e['members'])} best: {e['completed']} / {e['tracks']} validation tracks, "
-                  f"mean lap {e['mean_lap_time_s']} s")
-        print(f"best alone {res['chosen']} of {len(res['snapshots'])} snapshots: {best['completed']} / {best['tracks']} "
-              f"validation tracks, mean lap {best['mean_lap_time_s']} s; wrote {res['model']} "
-              f"(parity {res['max_abs_diff']:.2e}); table in {report_path(args.out)}")
-    return 0

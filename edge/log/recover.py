@@ -1,16 +1,12 @@
-"""`coneracer log`: tools for drive logs (edge/log/drivelog.py) on the car or off it.
+"""A segment left open by a killed drive, rewritten as a complete MCAP (`coneracer log recover`).
 
-- `coneracer log recover SEG [--out FILE]`: a segment left open by a killed drive (no MCAP summary
-  or footer, perhaps a half-written chunk at its end) rewritten as a complete MCAP file that
-  `mcap.reader.make_reader` (and Foxglove) read: every schema, channel and message up to the last
-  complete chunk, in order. The original is left as it is. Default output: `SEG.recovered.mcap`.
-- `coneracer log digest DRIVE`: the drive's SHA-256 over every record but the adapter's own
-  timing (edge/log/replay.py `digest`): two logs of the same drive give the same digest.
+A killed drive leaves its last segment with no summary or footer, perhaps a half-written chunk at
+its end. `recover` streams every schema, channel and message up to the last complete chunk into a
+new file that `mcap.reader.make_reader` (and Foxglove) read; the original is left as it is.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from edge.errors import ConeracerError
@@ -60,34 +56,3 @@ def recover(seg: str | Path, out: str | Path | None = None) -> dict:
         raise ConeracerError(f"log recover: wrote {n} messages to {out} but make_reader reads {read}")
     return {"segment": str(seg), "out": str(out), "messages": n, "channels": len(channels), "schemas": len(schemas),
             "cut_at": cut}
-
-
-def register_log(sub) -> None:
-    p = sub.add_parser("log", help="drive log tools: recover a killed drive's open segment, digest a drive",
-                       description="Drive log tools (see docs/replay.md).")
-    lsub = p.add_subparsers(dest="log_command", metavar="SUBCOMMAND", required=True)
-    rec = lsub.add_parser("recover", help="rewrite a killed drive's open segment as a complete MCAP")
-    rec.add_argument("segment", metavar="SEG", help="the seg-NNNN.mcap a killed drive left open")
-    rec.add_argument("--out", metavar="FILE", help="default: SEG with .recovered.mcap")
-    rec.add_argument("--json", action="store_true")
-    rec.set_defaults(func=cmd_recover)
-    dig = lsub.add_parser("digest", help="SHA-256 of a drive's records (the adapter's timing left out)")
-    dig.add_argument("drive", metavar="DRIVE", help="a drive folder or one .mcap segment")
-    dig.set_defaults(func=cmd_digest)
-
-
-def cmd_recover(args) -> int:
-    res = recover(args.segment, args.out)
-    if args.json:
-        print(json.dumps(res))
-    else:
-        cut = f", cut at {res['cut_at']}" if res["cut_at"] else ", it was whole"
-        print(f"{res['out']}: {res['messages']} messages on {res['channels']} channels{cut}")
-    return 0
-
-
-def cmd_digest(args) -> int:
-    from edge.log.replay import digest
-
-    print(digest(args.drive))
-    return 0
