@@ -9,6 +9,7 @@ import pytest
 
 from edge.sensors.detections import COLOUR_CODE
 from edge.sensors.stereo import StereoTriangulator
+from edge.slam import kernels as fk
 from edge.slam.fastslam import FastSlam, SlamConfig
 from hil.sensors import StereoRig
 
@@ -96,17 +97,17 @@ def _closure_search(landmarks, observations, fn, odo_now=100.0):
     frame, last seen 100 m ago) and observations (car frame) are given; returns (found, correction)."""
     n = len(landmarks)
     mu, sig = np.zeros((1, 3)), np.tile(np.diag([1e-6, 1e-6, 1e-8]), (1, 1, 1))
-    lm, lm_cov = np.asarray(landmarks, float)[None], np.tile(np.eye(2) * 1e-4, (1, n, 1, 1))
-    lm_odo, slots = np.zeros((1, n)), np.arange(n)
+    lmk = fk.Landmarks(xy=np.asarray(landmarks, float)[None], cov=np.tile(np.eye(2) * 1e-4, (1, n, 1, 1)),
+                       colour=np.full((1, n), UNKNOWN, np.int8), seen=np.ones((1, n), np.int32), exist=np.ones((1, n)),
+                       active=np.ones((1, n), bool), last=np.zeros((1, n)), odo=np.zeros((1, n)))
+    slots = np.arange(n)
     ncol = np.full(n, UNKNOWN, np.int64)
     xy = np.asarray(observations, float)
     cov, col = np.tile(np.eye(2) * 1e-4, (len(xy), 1, 1)), np.full(len(xy), UNKNOWN, np.int8)
     kk, corr = 4, np.zeros(3)
-    c = SlamConfig()
-    found = fn(0, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, col, UNKNOWN, c.gate_chi2, kk, odo_now,
-               c.drift_pos_frac, c.drift_heading_radpm, c.drift_max_pos_m, c.drift_max_heading_rad,
-               c.loop_closure_min_obs, np.empty(n), np.empty(kk, np.int64), np.empty(kk), np.empty((3, 3)),
-               np.empty((len(xy), 2)), np.empty((len(xy), 2)), np.empty(len(xy), np.int64), corr)
+    work = (np.empty(n), np.empty(kk, np.int64), np.empty(kk), np.empty((3, 3)), np.empty((len(xy), 2)),
+            np.empty((len(xy), 2)), np.empty(len(xy), np.int64), corr)
+    found = fn(0, mu, sig, lmk, slots, ncol, xy, cov, col, kk, odo_now, fk.Settings.of(SlamConfig(), UNKNOWN), work)
     return bool(found), corr
 
 
@@ -115,8 +116,6 @@ def test_loop_closure_needs_observations_that_agree_on_one_correction(compiled):
     """Four old landmarks seen from a pose 0.2 m and 10 mrad off the particle's: the correction is
     found exactly. Two of them moved by half a metre in different directions (a match to the wrong
     cone): the two that still agree are fewer than `loop_closure_min_obs`, and no correction."""
-    import edge.slam.kernels as fk
-
     fn = fk._closure_correction if compiled else fk.closure_correction_py
     true = np.array([0.2, -0.1, 0.01])
     lms = np.array([[6.0, 2.0], [7.0, -2.0], [9.0, 2.5], [10.0, -1.5]])
@@ -136,8 +135,6 @@ def test_a_loop_closure_larger_than_the_drift_could_make_is_refused(compiled):
     """A 30 mrad turn agreed by four hits: after ~100 m of driving the drift model's heading sd is
     5 mrad, so the correction is six sd out (a match to the wrong cones) and refused; after 300 m
     (sd at its 15 mrad cap) the same correction is found."""
-    import edge.slam.kernels as fk
-
     fn = fk._closure_correction if compiled else fk.closure_correction_py
     true = np.array([0.1, 0.05, 0.03])
     lms = np.array([[6.0, 2.0], [7.0, -2.0], [9.0, 2.5], [10.0, -1.5]])

@@ -39,7 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.sensors.detections import COLOUR_CODE
-from edge.slam.kernels import associate, closure_correction_py, existence, near_slots, update_landmarks
+from edge.slam.kernels import (Landmarks, Settings, associate, closure_correction_py, existence, near_slots,
+                               update_landmarks)
 
 UNKNOWN = COLOUR_CODE["unknown"]
 
@@ -248,6 +249,7 @@ class FastSlam:
     def __init__(self, config: SlamConfig = SlamConfig(), start_pose=(0.0, 0.0, 0.0)):
         self.cfg = config
         self.kernels = config.use_numba and associate is not None  # else the numpy reference path
+        self.settings = Settings.of(config, UNKNOWN)  # what the kernels read of the config
         n = config.particles
         self.rng = np.random.default_rng(config.seed)
         self.pose = np.tile(np.asarray(start_pose, float), (n, 1))
@@ -307,7 +309,14 @@ class FastSlam:
 
     @property
     def capacity(self) -> int:
+        """Landmark slots each particle has (the map grows by doubling)."""
         return self.lm.shape[1]
+
+    @property
+    def landmarks(self) -> Landmarks:
+        """The maps as the kernels take them (a view: the same arrays, updated in place)."""
+        return Landmarks(self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, self.lm_last,
+                         self.lm_odo)
 
     # -- motion ----------------------------------------------------------------------------
     def predict(self, v: float, yaw_rate: float, t: float, slip_rad: float = 0.0, gyro: bool = False) -> None:
@@ -371,39 +380,187 @@ class FastSlam:
             self._odo_cov += gl @ q @ gl.T
 
     # -- observations ----------------------------------------------------------------------
+    # -- one frame: FastSLAM 2.0's steps after predict() ------------------------------------
     def update(self, xy: np.ndarray, cov: np.ndarray, colour: np.ndarray, t: float | None = None,
                confidence: np.ndarray | None = None) -> None:
-        """One frame of observations in the car frame: xy (K, 2), cov (K, 2, 2), colour (K,)."""
+        """One frame of observations in the car frame: xy (K, 2), cov (K, 2, 2), colour (K,).
+
+        The paper's steps, after `predict`: (1) each particle's proposal, refined by the
+        observations it associates with its landmarks; (2) its pose sampled from that proposal;
+        (3) the landmark EKFs, new landmarks and existence counts; (4) the weights normalised and
+        resampled when degenerate. Then the frame goes to the back end's history."""
         c = self.cfg
-        closures = self.health.loop_closures
+        obs = self._observations(xy, cov, colour, t)
+        if obs is None:
+            return  # refused: time ran backwards
         best = int(np.argmax(self.logw))
         seen_odo = self.lm_odo[best].copy() if c.smooth else None  # odometer when its landmarks were last seen
-        prior = self.estimate()[0]
-        new0 = self.health.new_landmarks
-        kept = self._update(xy, cov, colour, t)
-        if kept is not None and kept[3] is not None:
+        closures, new0 = self.health.loop_closures, self.health.new_landmarks
+        matched = None
+        if len(obs[0]) == 0:  # nothing seen: each particle keeps its prediction
+            self.health.empty_frames += 1
+            self._sample_poses(None, None)
+        else:
+            prior = self.estimate()[0]
+            obs, slots, mu, sig, matched, used = self._associate(*obs)
+            self._sample_poses(mu, sig)
+            self._update_landmarks(*obs, matched, used, slots)
+            self.last_matched = matched  # (K, N): landmark per observation and particle, -1 none, -2 new
+            self._normalise_and_resample()
             self._track_fix(prior, t, self.health.loop_closures > closures, (self.health.new_landmarks - new0) / c.particles)
-        if kept is None or not c.smooth:
-            return
-        xy, cov, colour, matched = kept
-        # back on old ground: a loop closure moved a prior, or the best particle matched landmarks it
-        # last saw more than loop_closure_after_m ago (the drift was small enough to gate them)
-        old = 0
-        if matched is not None and c.loop_closure_after_m > 0:
-            k = matched[:, best]
-            old = int((self.odo_m - seen_odo[k[k >= 0]] > c.loop_closure_after_m).sum())
-        # old landmarks matched over the last smooth_after_m driven (they come into view one or two a frame)
-        if old:
-            self._old_hits.append((self.odo_m, old))
-        while self._old_hits and self.odo_m - self._old_hits[0][0] > c.smooth_after_m:
-            self._old_hits.popleft()
-        closed = self.health.loop_closures > closures or sum(h[1] for h in self._old_hits) >= c.loop_closure_min_obs
-        # a loop is closed when the car comes back after exploring: not while it drives on ground it
-        # keeps re-observing (lap 2 on: every cone ahead was last seen a lap ago)
-        back = closed and self.odo_m - self._revisit_odo > c.smooth_min_gap_m
-        if closed:
-            self._revisit_odo = self.odo_m
-        self._back_end(xy, cov, colour, back, self.odo_m - self._revisit_odo > c.smooth_min_gap_m)
+        if c.smooth:
+            self._record_for_back_end(obs, matched, best, seen_odo, closures)
+
+    def _observations(self, xy, cov, colour, t):
+        """The frame's usable observations (xy, cov, colour): non-finite ones dropped, at most
+        max_observations (the nearest, best measured). None: the frame is refused (time ran backwards)."""
+        c = self.cfg
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        cov = np.asarray(cov, float).reshape(-1, 2, 2)
+        colour = np.asarray(colour).reshape(-1)
+        if t is not None and self.t is not None and t < self.t - 1e-9:
+            self.health.time_backwards += 1
+            return None
+        ok = np.all(np.isfinite(xy), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
+        self.health.non_finite_inputs += int((~ok).sum())
+        xy, cov, colour = xy[ok], cov[ok], colour[ok]
+        if len(xy) > c.max_observations:
+            self.health.capped_observations += len(xy) - c.max_observations
+            order = np.argsort(np.hypot(xy[:, 0], xy[:, 1]))[: c.max_observations]
+            xy, cov, colour = xy[order], cov[order], colour[order]
+        return xy, cov, colour
+
+    def _associate(self, xy, cov, colour):
+        """Step 1: every particle's FastSLAM 2.0 proposal (mu, sig) from its prediction, refined by
+        each observation it associates inside the gate; its weight by their likelihoods. Returns
+        the observations used (the work bound may drop the farthest), the near slots searched,
+        mu, sig, matched (K, N: landmark slot, -1 none, -2 new) and used (N, M)."""
+        c = self.cfg
+        self.health.updates += 1
+        n = c.particles
+        mu = self.pose.copy()  # proposal means (N, 3)
+        sig = np.tile(self.pose_cov + np.diag([1e-6, 1e-6, 1e-8]), (n, 1, 1))  # proposal covariances
+        used = np.zeros_like(self.active)
+        closures = np.zeros(n, bool)  # particles whose prior a loop closure moved this frame
+        merged = np.zeros(n, np.int64)  # landmarks merged into a twin, per particle
+        slots = self._near_slots(mu)
+        m_near = len(slots)
+        pairs = len(xy) * m_near
+        self.health.peak_pairs = max(self.health.peak_pairs, pairs)
+        if pairs > c.max_pairs:
+            keep = max(1, c.max_pairs // m_near)
+            self.health.budget_observations += len(xy) - keep
+            order = np.argsort(np.hypot(xy[:, 0], xy[:, 1]), kind="stable")[:keep]
+            xy, cov, colour = xy[order], cov[order], colour[order]
+        matched = np.full((len(xy), n), -1)
+        kk = min(4, m_near)
+        if self.kernels:
+            associate(mu, sig, self.landmarks, slots, xy, cov, colour.astype(np.int8), kk, self.odo_m, self.settings,
+                      self.logw, matched, used, closures, merged)
+        else:
+            self._associate_reference(mu, sig, xy, cov, colour, slots, kk, matched, used, closures, merged)
+        self.health.loop_closures += int(closures.sum())
+        self.health.merged_landmarks += int(merged.sum())
+        return (xy, cov, colour), slots, mu, sig, matched, used
+
+    def _near_slots(self, mu) -> np.ndarray:
+        """Only landmarks near the car (in some particle) can match this frame: every observation is
+        within range, a match within the gate of it. The rest of the map is left out of the search."""
+        reach = 1.5 * self.cfg.max_range_m + 1.0
+        if self.kernels:
+            buf = np.empty(self.active.shape[1], np.int64)
+            return buf[:near_slots(self.lm, self.active, mu, reach * reach, buf)]
+        # only the slots in use matter (landmarks fill from slot 0; deletions leave holes)
+        in_use = np.flatnonzero(self.active.any(axis=0))
+        m_used = int(in_use[-1]) + 1 if len(in_use) else 0
+        near = ((self.lm[:, :m_used, 0] - mu[:, :1]) ** 2 + (self.lm[:, :m_used, 1] - mu[:, 1:2]) ** 2 < reach * reach)
+        return np.flatnonzero((near & self.active[:, :m_used]).any(axis=0))
+
+    def _associate_reference(self, mu, sig, xy, cov, colour, slots, kk, matched, used, closures, merged) -> None:
+        """The numpy reference of the compiled `associate`: one pass over all particles per observation."""
+        c = self.cfg
+        n = c.particles
+        ar = np.arange(n)
+        m_near = len(slots)
+        self._closure_reference(mu, sig, xy, cov, colour, slots, kk, closures)
+        lm_x, lm_y = self.lm[:, slots, 0], self.lm[:, slots, 1]
+        # availability per observed colour, computed once per frame; a used landmark leaves them all
+        avail = {None: self.active[:, slots].copy()}
+        unknown_lm = self.lm_colour[:, slots] == UNKNOWN
+        for code in np.unique(colour):
+            if code != UNKNOWN:
+                avail[int(code)] = avail[None] & ((self.lm_colour[:, slots] == code) | unknown_lm)
+        for j in range(len(xy)):
+            z, r = xy[j], cov[j]
+            cth, sth = _rot(mu[:, 2])
+            if kk == 0:
+                matched[j, :] = -2
+                _, r_det = _inv2(r)
+                self.logw += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
+                continue
+            # candidates: the few landmarks nearest the observation's world position in each particle
+            zwx = mu[:, 0] + cth * z[0] - sth * z[1]
+            zwy = mu[:, 1] + sth * z[0] + cth * z[1]
+            ok = avail[None if colour[j] == UNKNOWN else int(colour[j])]
+            dx = lm_x - zwx[:, None]
+            dy = lm_y - zwy[:, None]
+            e2 = dx * dx + dy * dy
+            e2[~ok] = np.inf
+            cand = np.argpartition(e2, kk - 1, axis=1)[:, :kk] if kk < m_near else np.tile(np.arange(kk), (n, 1))
+            # nearest first, as the kernel lists them (the twin merge below walks them in order)
+            cand = np.take_along_axis(cand, np.argsort(np.take_along_axis(e2, cand, axis=1), axis=1, kind="stable"), axis=1)
+            cslot = slots[cand]  # candidates' slots in the full map
+            lm = self.lm[ar[:, None], cslot]  # (N, K, 2)
+            lm_cov = self.lm_cov[ar[:, None], cslot]
+            d = lm - mu[:, None, :2]
+            zh = np.stack([cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1],
+                           -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]], axis=-1)
+            nu = z - zh
+            # Jacobians: Hm = R', Hx = [-R' | dR'/dth (m - p)]
+            hm = np.empty((n, 2, 2))
+            hm[:, 0, 0], hm[:, 0, 1], hm[:, 1, 0], hm[:, 1, 1] = cth, sth, -sth, cth
+            s = hm[:, None] @ lm_cov @ np.swapaxes(hm, 1, 2)[:, None] + r
+            # pose uncertainty enters the association through Hx sig Hx'
+            hx = np.zeros((n, kk, 2, 3))
+            hx[..., :2, :2] = -hm[:, None]
+            hx[..., 0, 2] = zh[..., 1]
+            hx[..., 1, 2] = -zh[..., 0]
+            l_cov = s + hx @ sig[:, None] @ np.swapaxes(hx, 2, 3)
+            l_inv, l_det = _inv2(l_cov)
+            d2 = (nu[..., None, :] @ l_inv @ nu[..., :, None])[..., 0, 0]
+            d2 = np.where(np.isfinite(np.take_along_axis(e2, cand, axis=1)), d2, np.inf)
+            best = np.argmin(d2, axis=1)
+            best_d2 = d2[ar, best]
+            hit = best_d2 < c.gate_chi2
+            if hit.any():
+                k = best[hit]  # index among the candidates
+                h = hx[hit, k]  # (H, 2, 3)
+                s_inv, _ = _inv2(s[hit, k])
+                sig_h = sig[hit]
+                # FastSLAM 2.0 proposal: Sigma = (Hx' S^-1 Hx + Sigma^-1)^-1, mu += Sigma Hx' S^-1 nu
+                ht = np.swapaxes(h, 1, 2)
+                new_sig = np.linalg.inv(ht @ s_inv @ h + np.linalg.inv(sig_h))
+                gain = new_sig @ ht @ s_inv
+                mu[hit] += (gain @ nu[hit, k][..., None])[..., 0]
+                sig[hit] = new_sig
+                self.logw[hit] += -0.5 * (best_d2[hit] + np.log((2 * np.pi) ** 2 * l_det[hit, k]))
+                rows = np.flatnonzero(hit)
+                win = self._merge_twins_reference(rows, best[hit], cand[hit], d2[hit], slots, avail, merged)
+                local_idx = cand[rows, win]
+                lm_idx = slots[local_idx]
+                matched[j, hit] = lm_idx
+                used[rows, lm_idx] = True
+                for a in avail.values():
+                    a[rows, local_idx] = False
+                    a[rows, cand[rows, best[hit]]] = False
+            miss = ~hit
+            if miss.any():
+                # the weight of a new landmark: the likelihood at the new-landmark threshold
+                _, r_det = _inv2(r)
+                self.logw[miss] += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
+                # between the gate and the new-landmark threshold it is ambiguous: neither
+                far = miss & (best_d2 > c.new_landmark_chi2)
+                matched[j, far] = -2  # new landmark, placed after the pose is sampled
 
     def _track_fix(self, prior: np.ndarray, t: float | None, closed: bool, new: float) -> None:
         """Average what this frame's observations moved the pose off the odometry's prediction, and
@@ -423,152 +580,28 @@ class FastSlam:
         h.heading_fix_radps += a * (dth / dt - h.heading_fix_radps)
         h.travel_fix_mps += a * (along / dt - h.travel_fix_mps)
 
-    def _update(self, xy, cov, colour, t):
-        """The filter's step; returns the observations it used (None: the frame was refused)."""
+    def _record_for_back_end(self, obs, matched, best, seen_odo, closures) -> None:
+        """Whether this frame closes a loop, and the frame into the back end's history."""
         c = self.cfg
-        xy = np.asarray(xy, float).reshape(-1, 2)
-        cov = np.asarray(cov, float).reshape(-1, 2, 2)
-        colour = np.asarray(colour).reshape(-1)
-        if t is not None and self.t is not None and t < self.t - 1e-9:
-            self.health.time_backwards += 1
-            return None
-        ok = np.all(np.isfinite(xy), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
-        self.health.non_finite_inputs += int((~ok).sum())
-        xy, cov, colour = xy[ok], cov[ok], colour[ok]
-        if len(xy) == 0:
-            self.health.empty_frames += 1
-            self._resolve_proposal(np.zeros((self.cfg.particles, 3)), None)
-            return xy, cov, colour, None
-        if len(xy) > c.max_observations:
-            self.health.capped_observations += len(xy) - c.max_observations
-            order = np.argsort(np.hypot(xy[:, 0], xy[:, 1]))[: c.max_observations]  # nearest are best measured
-            xy, cov, colour = xy[order], cov[order], colour[order]
-        self.health.updates += 1
-        n = c.particles
-        ar = np.arange(n)
-        mu = self.pose.copy()  # proposal means (N, 3)
-        sig = np.tile(self.pose_cov + np.diag([1e-6, 1e-6, 1e-8]), (n, 1, 1))  # proposal covariances
-        matched = np.full((len(xy), n), -1)
-        used = np.zeros_like(self.active)
-        closures = np.zeros(n, bool)  # particles whose prior a loop closure moved this frame
-        merged = np.zeros(n, np.int64)  # landmarks merged into a twin, per particle
-        # only landmarks near the car (in some particle) can match this frame: every observation is
-        # within range, a match within the gate of it. The rest of the map is left out of the search.
-        reach = 1.5 * c.max_range_m + 1.0
-        if self.kernels:
-            buf = np.empty(self.active.shape[1], np.int64)
-            slots = buf[:near_slots(self.lm, self.active, mu, reach * reach, buf)]
-        else:
-            # only the slots in use matter (landmarks fill from slot 0; deletions leave holes)
-            in_use = np.flatnonzero(self.active.any(axis=0))
-            m_used = int(in_use[-1]) + 1 if len(in_use) else 0
-            near = ((self.lm[:, :m_used, 0] - mu[:, :1]) ** 2 + (self.lm[:, :m_used, 1] - mu[:, 1:2]) ** 2 < reach * reach)
-            slots = np.flatnonzero((near & self.active[:, :m_used]).any(axis=0))
-        m_near = len(slots)
-        pairs = len(xy) * m_near
-        self.health.peak_pairs = max(self.health.peak_pairs, pairs)
-        if pairs > c.max_pairs:
-            keep = max(1, c.max_pairs // m_near)
-            self.health.budget_observations += len(xy) - keep
-            order = np.argsort(np.hypot(xy[:, 0], xy[:, 1]), kind="stable")[:keep]
-            xy, cov, colour = xy[order], cov[order], colour[order]
-            matched = matched[:keep]
-        kk = min(4, m_near)
-        if self.kernels:
-            associate(mu, sig, self.lm, self.lm_cov, self.lm_colour, self.active, slots, xy, cov,
-                      colour.astype(np.int8), UNKNOWN, c.gate_chi2, c.new_landmark_chi2, kk, self.logw, matched, used,
-                      self.lm_odo, self.odo_m, c.loop_closure_after_m, c.drift_pos_frac, c.drift_heading_radpm,
-                      c.drift_max_pos_m, c.drift_max_heading_rad, c.loop_closure_min_obs, closures,
-                      self.lm_seen, c.merge_chi2, merged)
-        else:  # the numpy reference: one pass over all particles per observation
-            self._closure_reference(mu, sig, xy, cov, colour, slots, kk, closures)
-            lm_x, lm_y = self.lm[:, slots, 0], self.lm[:, slots, 1]
-            # availability per observed colour, computed once per frame; a used landmark leaves them all
-            avail = {None: self.active[:, slots].copy()}
-            unknown_lm = self.lm_colour[:, slots] == UNKNOWN
-            for code in np.unique(colour):
-                if code != UNKNOWN:
-                    avail[int(code)] = avail[None] & ((self.lm_colour[:, slots] == code) | unknown_lm)
-            for j in range(len(xy)):
-                z, r = xy[j], cov[j]
-                cth, sth = _rot(mu[:, 2])
-                if kk == 0:
-                    hit = np.zeros(n, bool)
-                    best_d2 = np.full(n, np.inf)
-                    matched[j, :] = -2
-                    _, r_det = _inv2(r)
-                    self.logw += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
-                    continue
-                # candidates: the few landmarks nearest the observation's world position in each particle
-                zwx = mu[:, 0] + cth * z[0] - sth * z[1]
-                zwy = mu[:, 1] + sth * z[0] + cth * z[1]
-                ok = avail[None if colour[j] == UNKNOWN else int(colour[j])]
-                dx = lm_x - zwx[:, None]
-                dy = lm_y - zwy[:, None]
-                e2 = dx * dx + dy * dy
-                e2[~ok] = np.inf
-                cand = np.argpartition(e2, kk - 1, axis=1)[:, :kk] if kk < m_near else np.tile(np.arange(kk), (n, 1))
-                # nearest first, as the kernel lists them (the twin merge below walks them in order)
-                cand = np.take_along_axis(cand, np.argsort(np.take_along_axis(e2, cand, axis=1), axis=1, kind="stable"), axis=1)
-                cslot = slots[cand]  # candidates' slots in the full map
-                lm = self.lm[ar[:, None], cslot]  # (N, K, 2)
-                lm_cov = self.lm_cov[ar[:, None], cslot]
-                d = lm - mu[:, None, :2]
-                zh = np.stack([cth[:, None] * d[..., 0] + sth[:, None] * d[..., 1],
-                               -sth[:, None] * d[..., 0] + cth[:, None] * d[..., 1]], axis=-1)
-                nu = z - zh
-                # Jacobians: Hm = R', Hx = [-R' | dR'/dth (m - p)]
-                hm = np.empty((n, 2, 2))
-                hm[:, 0, 0], hm[:, 0, 1], hm[:, 1, 0], hm[:, 1, 1] = cth, sth, -sth, cth
-                s = hm[:, None] @ lm_cov @ np.swapaxes(hm, 1, 2)[:, None] + r
-                # pose uncertainty enters the association through Hx sig Hx'
-                hx = np.zeros((n, kk, 2, 3))
-                hx[..., :2, :2] = -hm[:, None]
-                hx[..., 0, 2] = zh[..., 1]
-                hx[..., 1, 2] = -zh[..., 0]
-                l_cov = s + hx @ sig[:, None] @ np.swapaxes(hx, 2, 3)
-                l_inv, l_det = _inv2(l_cov)
-                d2 = (nu[..., None, :] @ l_inv @ nu[..., :, None])[..., 0, 0]
-                d2 = np.where(np.isfinite(np.take_along_axis(e2, cand, axis=1)), d2, np.inf)
-                best = np.argmin(d2, axis=1)
-                best_d2 = d2[ar, best]
-                hit = best_d2 < c.gate_chi2
-                if hit.any():
-                    k = best[hit]  # index among the candidates
-                    h = hx[hit, k]  # (H, 2, 3)
-                    s_inv, _ = _inv2(s[hit, k])
-                    sig_h = sig[hit]
-                    # FastSLAM 2.0 proposal: Sigma = (Hx' S^-1 Hx + Sigma^-1)^-1, mu += Sigma Hx' S^-1 nu
-                    ht = np.swapaxes(h, 1, 2)
-                    new_sig = np.linalg.inv(ht @ s_inv @ h + np.linalg.inv(sig_h))
-                    gain = new_sig @ ht @ s_inv
-                    mu[hit] += (gain @ nu[hit, k][..., None])[..., 0]
-                    sig[hit] = new_sig
-                    self.logw[hit] += -0.5 * (best_d2[hit] + np.log((2 * np.pi) ** 2 * l_det[hit, k]))
-                    rows = np.flatnonzero(hit)
-                    win = self._merge_twins_reference(rows, best[hit], cand[hit], d2[hit], slots, avail, merged)
-                    local_idx = cand[rows, win]
-                    lm_idx = slots[local_idx]
-                    matched[j, hit] = lm_idx
-                    used[rows, lm_idx] = True
-                    for a in avail.values():
-                        a[rows, local_idx] = False
-                        a[rows, cand[rows, best[hit]]] = False
-                miss = ~hit
-                if miss.any():
-                    # the weight of a new landmark: the likelihood at the new-landmark threshold
-                    _, r_det = _inv2(r)
-                    self.logw[miss] += -0.5 * (c.new_landmark_chi2 + np.log((2 * np.pi) ** 2 * r_det))
-                    # between the gate and the new-landmark threshold it is ambiguous: neither
-                    far = miss & (best_d2 > c.new_landmark_chi2)
-                    matched[j, far] = -2  # new landmark, placed after the pose is sampled
-        self._resolve_proposal(mu, sig)
-        self.health.loop_closures += int(closures.sum())
-        self.health.merged_landmarks += int(merged.sum())
-        self._update_landmarks(xy, cov, colour, matched, used, slots)
-        self.last_matched = matched  # (K, N): landmark per observation and particle, -1 none, -2 new
-        self._normalise_and_resample()
-        return xy, cov, colour, matched
+        xy, cov, colour = obs
+        # back on old ground: a loop closure moved a prior, or the best particle matched landmarks it
+        # last saw more than loop_closure_after_m ago (the drift was small enough to gate them)
+        old = 0
+        if matched is not None and c.loop_closure_after_m > 0:
+            k = matched[:, best]
+            old = int((self.odo_m - seen_odo[k[k >= 0]] > c.loop_closure_after_m).sum())
+        # old landmarks matched over the last smooth_after_m driven (they come into view one or two a frame)
+        if old:
+            self._old_hits.append((self.odo_m, old))
+        while self._old_hits and self.odo_m - self._old_hits[0][0] > c.smooth_after_m:
+            self._old_hits.popleft()
+        closed = self.health.loop_closures > closures or sum(h[1] for h in self._old_hits) >= c.loop_closure_min_obs
+        # a loop is closed when the car comes back after exploring: not while it drives on ground it
+        # keeps re-observing (lap 2 on: every cone ahead was last seen a lap ago)
+        back = closed and self.odo_m - self._revisit_odo > c.smooth_min_gap_m
+        if closed:
+            self._revisit_odo = self.odo_m
+        self._back_end(xy, cov, colour, back, self.odo_m - self._revisit_odo > c.smooth_min_gap_m)
 
     def _merge_twins_reference(self, rows, best, cand, d2, slots, avail, merged) -> np.ndarray:
         """The kernel's twin merge for the numpy path: for the particles `rows` whose best candidate
@@ -622,14 +655,13 @@ class FastSlam:
             act = self.active[i, slots] & (self.odo_m - self.lm_odo[i, slots] > c.loop_closure_after_m)
             osl = slots[act].astype(np.int64)
             ncol = self.lm_colour[i, osl].astype(np.int64)
-            if fn(i, mu, sig, self.lm, self.lm_cov, self.lm_odo, osl, ncol, xy, cov, col8, UNKNOWN, c.gate_chi2,
-                  min(kk, len(osl)), self.odo_m, c.drift_pos_frac, c.drift_heading_radpm, c.drift_max_pos_m,
-                  c.drift_max_heading_rad, c.loop_closure_min_obs, e2[:len(osl)], cand, cande, sg, hz, hl, hc, corr):
+            if fn(i, mu, sig, self.landmarks, osl, ncol, xy, cov, col8, min(kk, len(osl)), self.odo_m, self.settings,
+                  (e2[:len(osl)], cand, cande, sg, hz, hl, hc, corr)):
                 mu[i] += corr
                 sig[i] += np.diag((0.25 * corr) ** 2)
                 closures[i] = True
 
-    def _resolve_proposal(self, mu, sig) -> None:
+    def _sample_poses(self, mu, sig) -> None:
         """Sample each particle's pose from its proposal (or the prediction when nothing matched)."""
         n = self.cfg.particles
         if sig is None:
@@ -651,13 +683,10 @@ class FastSlam:
                     break
                 self._grow()
                 used = np.pad(used, ((0, 0), (0, self.capacity - used.shape[1])))
-            self.health.new_landmarks += update_landmarks(
-                self.pose, self.lm, self.lm_cov, self.lm_colour, self.lm_seen, self.lm_exist, self.active, used,
-                xy, cov, colour.astype(np.int8), UNKNOWN, matched, c.existence_seen)
-            self.health.deleted_landmarks += existence(
-                self.pose, self.lm, self.active, used, self.lm_exist, self.lm_last, slots, 0.0 if self.t is None else self.t,
-                self.t is not None, 0.9 * c.max_range_m, c.min_range_m, c.half_fov_rad, c.existence_missed, c.existence_min,
-                self.lm_odo, self.odo_m)
+            lmk, st = self.landmarks, self.settings
+            self.health.new_landmarks += update_landmarks(self.pose, lmk, used, xy, cov, colour.astype(np.int8), matched, st)
+            self.health.deleted_landmarks += existence(self.pose, lmk, used, slots, 0.0 if self.t is None else self.t,
+                                                       self.t is not None, self.odo_m, st)
             return
         cth, sth = _rot(self.pose[:, 2])
         rot = np.empty((n, 2, 2))

@@ -16,6 +16,7 @@ a match, a twin of the matched landmark inside the same gate is merged away.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -28,6 +29,49 @@ except ImportError:  # pragma: no cover - the car's base install has it; the num
 
 LOG_2PI_SQ = math.log((2.0 * math.pi) ** 2)
 CLOSURE_CHI2 = 11.34  # 3 dof, 99 %: how far (in drift sd) a loop-closure correction may move the pose
+
+
+class Settings(NamedTuple):
+    """The filter's settings the kernels read (SlamConfig's names), one record numba passes by value.
+    Built once per filter with the types fixed, so a TOML `9` for a float never recompiles a kernel."""
+    unknown: int  # the colour code of an unknown cone
+    gate_chi2: float
+    new_landmark_chi2: float
+    merge_chi2: float
+    loop_closure_after_m: float
+    drift_pos_frac: float
+    drift_heading_radpm: float
+    drift_max_pos_m: float
+    drift_max_heading_rad: float
+    loop_closure_min_obs: int
+    existence_seen: float
+    existence_missed: float
+    existence_min: float
+    max_view_m: float  # existence: a cone nearer than this (and beyond min_range_m, inside half_fov_rad) is in view
+    min_range_m: float
+    half_fov_rad: float
+
+    @classmethod
+    def of(cls, cfg, unknown: int) -> "Settings":
+        """The record for a SlamConfig."""
+        f = float
+        return cls(int(unknown), f(cfg.gate_chi2), f(cfg.new_landmark_chi2), f(cfg.merge_chi2),
+                   f(cfg.loop_closure_after_m), f(cfg.drift_pos_frac), f(cfg.drift_heading_radpm), f(cfg.drift_max_pos_m),
+                   f(cfg.drift_max_heading_rad), int(cfg.loop_closure_min_obs), f(cfg.existence_seen),
+                   f(cfg.existence_missed), f(cfg.existence_min), 0.9 * f(cfg.max_range_m), f(cfg.min_range_m),
+                   f(cfg.half_fov_rad))
+
+
+class Landmarks(NamedTuple):
+    """Every particle's map, (particles, slots, ...) arrays the kernels update in place."""
+    xy: np.ndarray  # (N, M, 2) mean
+    cov: np.ndarray  # (N, M, 2, 2)
+    colour: np.ndarray  # (N, M) int8 colour code
+    seen: np.ndarray  # (N, M) int32 times matched
+    exist: np.ndarray  # (N, M) existence count
+    active: np.ndarray  # (N, M) bool: the slot holds a landmark
+    last: np.ndarray  # (N, M) time last matched or created
+    odo: np.ndarray  # (N, M) odometer when last matched or created
 
 
 def _predict_obs(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11):  # pragma: no cover - compiled
@@ -100,9 +144,8 @@ def _mahalanobis(c, s, px, py, lx, ly, p00, p01, p10, p11, r00, r01, r10, r11, z
     return (nu0 * (L11 * nu0 - L01 * nu1) + nu1 * (-L10 * nu0 + L00 * nu1)) / ldet, ldet
 
 
-def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, colour, unknown, gate, kk,
-                        odo_now, pos_frac, head_per_m, max_pos, max_head, min_obs, e2, cand, cande, sg,
-                        hz, hl, hc, corr):  # pragma: no cover - compiled
+def _closure_correction(i, mu, sig, lmk, slots, ncol, xy, cov, colour, kk, odo_now, st,
+                        work):  # pragma: no cover - compiled
     """Loop closure for particle i: a rigid correction of its pose prior when it comes back to
     landmarks it last saw long ago (`slots`, colours `ncol`: its near landmarks last matched more
     than the configured distance of driving ago, the only ones searched) with more drift than its
@@ -119,7 +162,14 @@ def _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, slots, ncol, xy, cov, co
        evenly spaced cones a single hit could match the neighbouring cone; several hits that agree
        on one rigid correction rarely do. A proposal must also be one the drift could have made:
        inside chi-square CLOSURE_CHI2 (3 dof) of the drift sd at the hits' mean distance since they
-       were last seen. A large turn found among a few hits is a match to the wrong cones."""
+       were last seen. A large turn found among a few hits is a match to the wrong cones.
+
+    `work` holds the caller's scratch arrays (e2, cand, cande, sg, hz, hl, hc, corr)."""
+    lm, lm_cov, lm_odo = lmk.xy, lmk.cov, lmk.odo
+    unknown, gate, min_obs = st.unknown, st.gate_chi2, st.loop_closure_min_obs
+    pos_frac, head_per_m = st.drift_pos_frac, st.drift_heading_radpm
+    max_pos, max_head = st.drift_max_pos_m, st.drift_max_heading_rad
+    e2, cand, cande, sg, hz, hl, hc, corr = work
     ns = slots.shape[0]
     c, s = math.cos(mu[i, 2]), math.sin(mu[i, 2])
     px, py = mu[i, 0], mu[i, 1]
@@ -226,9 +276,14 @@ def _consensus(th, hz, hl, hc, nh, cov, a, b, gate):  # pragma: no cover - compi
     return n_in, t0, t1
 
 
-def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, unknown, gate, new_chi2, kk,
-               logw, matched, used, lm_odo, odo_now, old_after_m, pos_frac, head_per_m, max_pos, max_head, min_obs, closures,
-               lm_seen, merge_chi2, merged):  # pragma: no cover - compiled
+def _associate(mu, sig, lmk, slots, xy, cov, colour, kk, odo_now, st, logw, matched, used, closures,
+               merged):  # pragma: no cover - compiled
+    """FastSLAM 2.0's proposal and data association for every particle (the module docstring):
+    refines mu and sig in place, adds to logw, writes matched (K, N: landmark slot, -1 none, -2 new)
+    and used, marks closures (a loop closure moved the particle's prior) and counts merged twins."""
+    lm, lm_cov, lm_colour, active, lm_odo, lm_seen = lmk.xy, lmk.cov, lmk.colour, lmk.active, lmk.odo, lmk.seen
+    unknown, gate, new_chi2, merge_chi2 = st.unknown, st.gate_chi2, st.new_landmark_chi2, st.merge_chi2
+    old_after_m = st.loop_closure_after_m
     n = mu.shape[0]
     nobs = xy.shape[0]
     ns = slots.shape[0]
@@ -272,9 +327,8 @@ def _associate(mu, sig, lm, lm_cov, lm_colour, active, slots, xy, cov, colour, u
                     old_col[n_old] = ncol[q]
                     n_old += 1
         if n_old > 0:
-            if _closure_correction(i, mu, sig, lm, lm_cov, lm_odo, old_slots[:n_old], old_col[:n_old], xy, cov, colour,
-                                   unknown, gate, min(kk, n_old), odo_now, pos_frac, head_per_m, max_pos, max_head,
-                                   min_obs, e2[:n_old], cand, cande, sg, hz, hl, hc, corr):
+            if _closure_correction(i, mu, sig, lmk, old_slots[:n_old], old_col[:n_old], xy, cov, colour,
+                                   min(kk, n_old), odo_now, st, (e2[:n_old], cand, cande, sg, hz, hl, hc, corr)):
                 # the prior moves onto the old map; its covariance grows by a quarter of the step
                 mu[i, 0] += corr[0]
                 mu[i, 1] += corr[1]
@@ -402,10 +456,11 @@ def _inv3(a, out):  # pragma: no cover - compiled
     out[2, 2] = (a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]) / det
 
 
-def _update_landmarks(pose, lm, lm_cov, lm_colour, lm_seen, lm_exist, active, used, xy, cov, colour, unknown,
-                      matched, existence_seen):  # pragma: no cover - compiled
+def _update_landmarks(pose, lmk, used, xy, cov, colour, matched, st):  # pragma: no cover - compiled
     """Landmark EKFs at the sampled poses (matched >= 0) and new landmarks in the first free slot
     (matched == -2); the caller has made room. Returns the number of new landmarks."""
+    lm, lm_cov, lm_colour, lm_seen, lm_exist, active = lmk.xy, lmk.cov, lmk.colour, lmk.seen, lmk.exist, lmk.active
+    unknown, existence_seen = st.unknown, st.existence_seen
     n = pose.shape[0]
     m = lm.shape[1]
     added = 0
@@ -469,11 +524,13 @@ def _update_landmarks(pose, lm, lm_cov, lm_colour, lm_seen, lm_exist, active, us
     return added
 
 
-def _existence(pose, lm, active, used, lm_exist, lm_last, slots, t, has_t, max_view_m, min_range_m, half_fov_rad,
-               missed_cost, exist_min, lm_odo, odo_now):  # pragma: no cover - compiled
+def _existence(pose, lmk, used, slots, t, has_t, odo_now, st):  # pragma: no cover - compiled
     """Existence counts after a frame: near landmarks in view that nothing matched lose
-    `missed_cost`, those below `exist_min` are deleted (returns how many); matched ones get the
-    frame time and the odometer reading. The same as the numpy lines in `FastSlam._update_landmarks`."""
+    `existence_missed`, those below `existence_min` are deleted (returns how many); matched ones get
+    the frame time and the odometer reading. The same as the numpy lines in `FastSlam._update_landmarks`."""
+    lm, active, lm_exist, lm_last, lm_odo = lmk.xy, lmk.active, lmk.exist, lmk.last, lmk.odo
+    max_view_m, min_range_m, half_fov_rad = st.max_view_m, st.min_range_m, st.half_fov_rad
+    missed_cost, exist_min = st.existence_missed, st.existence_min
     n = pose.shape[0]
     m = lm.shape[1]
     deleted = 0
