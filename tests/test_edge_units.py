@@ -131,14 +131,15 @@ def test_supervisor_limits_steering_rate_and_range_and_latches_a_fault():
     assert s.fault == "vcu_stale"  # latched
 
 
-@pytest.mark.parametrize("name, shape", [("boundary", (35,)), ("bitmap/1", (1, 48, 48))])
+@pytest.mark.parametrize("name, shape", [("boundary", (37,)), ("bitmap/1", (1, 48, 48))])
 def test_encoders_have_their_documented_shape_and_see_the_track(name, shape):
     rc = load_profile("rc-1-10")
     enc = make_encoder(name, rc)
     xs = np.arange(1, 10) * 0.6
     xy = np.concatenate([np.column_stack([xs, np.full(9, 0.45)]), np.column_stack([xs, np.full(9, -0.45)])])
     colour = np.array([0] * 9 + [1] * 9)
-    obs = enc.encode(np.zeros(3), xy, colour, np.full(18, 3), 1.0, 0.1, 0.05)
+    hint = {"hint": (0.0, 1.0)} if name == "boundary" else {}
+    obs = enc.encode(np.zeros(3), xy, colour, np.full(18, 3), 1.0, 0.1, 0.05, **hint)
     assert obs.shape == shape and obs.dtype == np.float32 and np.all(np.isfinite(obs))
     if name == "boundary":
         left, right = obs[:16].reshape(8, 2), obs[16:32].reshape(8, 2)
@@ -149,45 +150,55 @@ def test_encoders_have_their_documented_shape_and_see_the_track(name, shape):
         make_encoder("pixels", rc)
 
 
-def test_boundary_3_continues_a_side_through_orange_cones_and_2_stays_encodable():
-    """At a start/finish line lined with orange cones in place of blue and yellow ones, version 3
-    carries each boundary on through them (each on its own side); version 2 (the older models')
-    stops the boundary at the last blue/yellow cone. Unknown versions are refused, named."""
+def test_boundary_continues_a_side_through_orange_cones_and_retired_versions_are_refused():
+    """At a start/finish line lined with orange cones in place of blue and yellow ones, the encoding
+    carries each boundary on through them (each on its own side); without its orange feature it
+    stops the boundary at the last blue/yellow cone. Retired and unknown versions are refused, named."""
+    import dataclasses
+
+    from edge.policy.encoder import BOUNDARY_VERSIONS, BoundaryVersion
+
     rc = load_profile("rc-1-10")
-    v3, v2 = make_encoder("boundary", rc), make_encoder("boundary/2", rc)
-    assert (v3.name, v2.name) == ("boundary/3", "boundary/2")
+    v4 = make_encoder("boundary", rc)
+    assert v4.name == "boundary/4" and v4.features == BOUNDARY_VERSIONS[4] and v4.features.orange_continues
+    plain = dataclasses.replace(v4, version=99)
+    BOUNDARY_VERSIONS[99] = BoundaryVersion(orange_continues=False, planner_hint=True)  # a feature off, to see it act
     xs = np.arange(0, 12) * 0.5
     left, right = np.column_stack([xs, np.full(12, 0.45)]), np.column_stack([xs, np.full(12, -0.45)])
     colour = np.array([0] * 12 + [1] * 12)
     colour[[3, 4, 5, 6]] = 2  # orange on the left, 1.5-3 m ahead
     colour[[12 + 2, 12 + 3, 12 + 4, 12 + 5, 12 + 6]] = 2  # and on the right, 1-3 m ahead
     xy = np.concatenate([left, right])
-    h = v3.horizon_m * v3.scale
-    for enc, reaches in ((v3, True), (v2, False)):
-        obs = enc.encode(np.zeros(3), xy, colour, np.full(24, 3), 1.0, 0.0, 0.0)
-        lb, rb = obs[:16].reshape(8, 2) * h, obs[16:32].reshape(8, 2) * h
-        assert np.all(lb[:, 1] > 0.3) and np.all(rb[:, 1] < -0.3), "each side stays on its side"
-        assert (lb[-1, 0] > 4.0) == reaches and (rb[-1, 0] > 4.0) == reaches, (enc.name, lb[-1], rb[-1])
-    with pytest.raises(ConeracerError, match="this build has boundary/2, boundary/3, boundary/4"):
-        make_encoder("boundary/9", rc)
+    h = v4.horizon_m * v4.scale
+    try:
+        for enc, reaches in ((v4, True), (plain, False)):
+            obs = enc.encode(np.zeros(3), xy, colour, np.full(24, 3), 1.0, 0.0, 0.0, hint=(0.0, 1.0))
+            lb, rb = obs[:16].reshape(8, 2) * h, obs[16:32].reshape(8, 2) * h
+            assert np.all(lb[:, 1] > 0.3) and np.all(rb[:, 1] < -0.3), "each side stays on its side"
+            assert (lb[-1, 0] > 4.0) == reaches and (rb[-1, 0] > 4.0) == reaches, (enc.name, lb[-1], rb[-1])
+    finally:
+        del BOUNDARY_VERSIONS[99]
+    for gone in ("boundary/2", "boundary/3", "boundary/9"):
+        with pytest.raises(ConeracerError, match="this build has boundary/4$"):
+            make_encoder(gone, rc)
 
 
-def test_boundary_4_carries_the_planners_hint_after_version_3s_features():
-    """boundary/4 is boundary/3's vector and two more: the planner's steering / steer_max and its
-    speed / v_max, clipped to [-1, 1] and [0, 1]. Without a hint it refuses to encode (a runner that
-    forgot it would feed the network zeros); a non-finite hint reads as the planner's own fallback
-    (straight, stop). A bare `boundary` stays version 3, so older configs mean what they meant."""
+def test_boundary_4_carries_the_planners_hint_after_the_map_and_motion():
+    """boundary/4 is the boundaries and the motion (4K + 3) and two more: the planner's steering /
+    steer_max and its speed / v_max, clipped to [-1, 1] and [0, 1]. Without a hint it refuses to
+    encode (a runner that forgot it would feed the network zeros); a non-finite hint reads as the
+    planner's own fallback (straight, stop). A bare `boundary` is version 4."""
     rc = load_profile("rc-1-10")
-    v3, v4 = make_encoder("boundary", rc), make_encoder("boundary/4", rc)
-    assert v3.name == "boundary/3" and not v3.needs_hint and v4.needs_hint
-    assert v4.shape == (v3.shape[0] + 2,)
+    v4 = make_encoder("boundary/4", rc)
+    assert make_encoder("boundary", rc) == v4 and v4.needs_hint
+    assert v4.shape == (4 * v4.k + 5,)
     xs = np.arange(1, 10) * 0.6
     xy = np.concatenate([np.column_stack([xs, np.full(9, 0.45)]), np.column_stack([xs, np.full(9, -0.45)])])
     colour = np.array([0] * 9 + [1] * 9)
     args = (np.zeros(3), xy, colour, np.full(18, 3), 1.0, 0.1, 0.05)
-    base = v3.encode(*args)
+    base = v4.encode(*args, hint=(0.0, 0.0))
     obs = v4.encode(*args, hint=(0.5 * rc.steering.max_rad, 0.25 * rc.max_speed_mps))
-    assert obs.shape == v4.shape and np.array_equal(obs[:-2], base)
+    assert obs.shape == v4.shape and np.array_equal(obs[:-2], base[:-2]), "the hint changes its two inputs only"
     assert obs[-2:] == pytest.approx([0.5, 0.25])
     assert v4.encode(*args, hint=(-9.0, 99.0))[-2:] == pytest.approx([-1.0, 1.0])
     assert list(v4.encode(*args, hint=(np.nan, 1.0))[-2:]) == [0.0, 0.0]

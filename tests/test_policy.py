@@ -1,7 +1,9 @@
 """The policy runner: it refuses models that do not fit the car, and a NaN output is a fault."""
 
+import json
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -39,7 +41,7 @@ def test_a_fitting_model_loads_and_picks_from_the_action_table(tmp_path, rc):
 
 @pytest.mark.parametrize("over, needle", [
     ({"profile": "ads-dv"}, "trained for profile ads-dv, the car runs rc-1-10"),
-    ({"encoder": "boundary/9"}, "model expects encoder boundary/9, this car gives boundary/2, boundary/3, boundary/4"),
+    ({"encoder": "boundary/9"}, "model expects encoder boundary/9, this car gives boundary/4"),
     ({"encoder": "bitmap/1"}, "model input shape"),
     ({"encoder": None}, "metadata has no 'encoder'"),
     ({"action_table": '{"profile": "rc-1-10", "steer_rad": [0.0], "accel_mps2": [1.0]}'}, "action table of 1 actions"),
@@ -120,9 +122,9 @@ def test_a_model_trained_to_hold_its_action_holds_it_on_the_car(tmp_path, rc):
     import dataclasses
 
     table = ActionTable.for_profile(rc)
-    d_in = 4 * 8 + 3
+    d_in = 4 * 8 + 5  # boundary/4: the boundaries, speed, yaw rate, steer, the planner's hint
     w = np.zeros((d_in, len(table)), np.float32)
-    w[d_in - 3, 3] = 10.0  # the speed input picks action 3 ...
+    w[4 * 8, 3] = 10.0  # the speed input picks action 3 ...
     b = np.zeros(len(table), np.float32)
     b[5] = 5.0  # ... over action 5 once speed / v_max > 0.5
     m = linear_q_model(tmp_path / "hold.onnx", rc, w=w, b=b, meta_over={"decision_period_s": "0.05"})
@@ -210,8 +212,9 @@ def test_a_model_trained_under_the_speed_envelope_gets_it_on_the_car(tmp_path, r
     assert plain.envelope is None and plain.decide(fast).accel_mps2 == table[k][1]
     assert OnnxPolicy(tmp_path / "env.onnx", rc, envelope=None).decide(fast).accel_mps2 == table[k][1]
     assert OnnxPolicy(tmp_path / "plain.onnx", rc, envelope=EnvelopeSpec(0.35)).decide(fast).accel_mps2 < 0.0
-    for bad, needle in ((json.dumps({"id": "other/1", "aggressiveness": 0.3}), "map-pursuit/1, map-pursuit/2, map-pursuit/3, map-pursuit/4 only"),
-                        ("{", "not valid"), (json.dumps({"id": "map-pursuit/1", "aggressiveness": 3}), "must be in")):
+    for bad, needle in ((json.dumps({"id": "other/1", "aggressiveness": 0.3}), "map-pursuit/2, map-pursuit/4 only"),
+                        (json.dumps({"id": "map-pursuit/1", "aggressiveness": 0.3}), "map-pursuit/2, map-pursuit/4 only"),
+                        ("{", "not valid"), (json.dumps({"id": "map-pursuit/2", "aggressiveness": 3}), "must be in")):
         with pytest.raises(PolicyError, match=needle):
             OnnxPolicy(linear_q_model(tmp_path / "bad.onnx", rc, b=b, meta_over={"speed_envelope": bad}), rc)
 
@@ -248,7 +251,7 @@ def test_a_boundary_4_model_is_fed_the_planners_suggestion(tmp_path, rc):
 def test_the_planner_slows_for_the_curvature_it_is_steering(rc):
     """Mid-corner the path's own curvature limit can come from the exit (the corner's vertices are
     behind the rear axle): the speed asked for is also held to sqrt(share x a_lat / kappa) of the
-    steering itself (map-pursuit/2). It spun the car before. map-pursuit/1 keeps the old planner."""
+    steering itself (map-pursuit/2 and /4). It spun the car before (docs/decisions/006-kept-versions.md)."""
     import dataclasses
     import math
 
@@ -272,23 +275,24 @@ def test_the_planner_slows_for_the_curvature_it_is_steering(rc):
     assert PurePursuitPolicy(rc).decide(v).info["v_ref"] == pytest.approx(bound, abs=1e-3)
     assert ENVELOPE_ID == "map-pursuit/4" and EnvelopeSpec().id == ENVELOPE_ID
     assert SpeedEnvelope(rc, EnvelopeSpec(0.35)).limit(v) == pytest.approx(bound, abs=1e-3)
-    old = SpeedEnvelope(rc, EnvelopeSpec(0.35, "map-pursuit/1"))
-    assert old.limit(v) == pytest.approx(off["v_ref"], abs=1e-3)
-    assert hint_planner(rc, old) is old and hint_planner(rc, None, "map-pursuit/1").spec == old.spec
+    two = SpeedEnvelope(rc, EnvelopeSpec(0.35, "map-pursuit/2"))
+    assert two.planner.p.steer_speed_share == STEER_SPEED_SHARE
+    assert hint_planner(rc, two) is two and hint_planner(rc, None, "map-pursuit/2").spec == two.spec
 
 
 def test_a_model_names_the_planner_of_its_hint(tmp_path, rc):
-    """A boundary/4 model trained under map-pursuit/1 gets that planner's suggestion, under any
+    """A boundary/4 model trained under map-pursuit/2 gets that planner's suggestion, under any
     envelope a team drives it with."""
     from edge.planning.envelope import ENVELOPE_ID, HINT_AGGRESSIVENESS, EnvelopeSpec
 
-    spec = EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/1").to_json()
+    spec = EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/2").to_json()
     path = linear_q_model(tmp_path / "h1.onnx", rc, encoder="boundary/4", meta_over={"speed_envelope": spec})
     pol = OnnxPolicy(path, rc)
-    assert pol.hinter is pol.envelope and pol.envelope.spec.id == "map-pursuit/1"
+    assert pol.hinter is pol.envelope and pol.envelope.spec.id == "map-pursuit/2"
+    assert ENVELOPE_ID != "map-pursuit/2"
     for env in (EnvelopeSpec(0.3), EnvelopeSpec(HINT_AGGRESSIVENESS), None):
         other = OnnxPolicy(path, rc, envelope=env)
-        assert other.hinter.spec == EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/1")
+        assert other.hinter.spec == EnvelopeSpec(HINT_AGGRESSIVENESS, "map-pursuit/2")
         assert other.envelope is None or other.envelope.spec.id == ENVELOPE_ID
 
 
@@ -459,3 +463,35 @@ def test_a_sharp_turn_needs_a_boundary_that_turns_too():
     # pairs the boundary runs along the old leg, across the step, and the chain stops as /3's does
     flat = edges[(edges[:, :, 1] < -1.0).all(axis=1)]
     assert len(flat) and chain(pts, rear, 1.0, cones=xy, lr=lr, edges=flat, sharp_turn_rad=SHARP_TURN_RAD)[:, 1].max() < 1.0
+
+
+def test_the_kept_versions_are_those_the_shipped_artifacts_name():
+    """The build keeps the encoder and planner versions that the models in models/ and the shipped
+    training configs name, and no others (docs/decisions/006-kept-versions.md)."""
+    import tomllib
+
+    import onnx
+
+    from edge.planning.envelope import ENVELOPE_ID, ENVELOPES
+    from edge.policy.encoder import DEFAULT_VERSION, VERSIONS
+
+    repo = Path(__file__).resolve().parent.parent
+    kept_encoders = {f"{k}/{v}" for k, vs in VERSIONS.items() for v in vs}
+    named_encoders, named_planners = set(), {ENVELOPE_ID}  # pure pursuit drives the newest
+    models = sorted((repo / "models").glob("*.onnx"))
+    assert models, "the shipped model"
+    for path in models:
+        meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+        named_encoders.add(meta["encoder"])
+        if "speed_envelope" in meta:
+            named_planners.add(json.loads(meta["speed_envelope"])["id"])
+        if "planner" in meta:
+            named_planners.add(meta["planner"])
+        OnnxPolicy(path, load_profile(meta["profile"]))  # and each loads
+    for cfg in sorted((repo / "training" / "configs").glob("*.toml")):
+        env = tomllib.loads(cfg.read_text()).get("env", {})
+        name = env.get("encoder", "boundary")
+        named_encoders.add(name if "/" in name else f"{name}/{DEFAULT_VERSION[name]}")
+        named_planners.add(env.get("speed_envelope_id", ENVELOPE_ID))
+    assert named_encoders == kept_encoders
+    assert named_planners == set(ENVELOPES)

@@ -22,7 +22,7 @@ SMALL = {"hidden": [32, 32], "total_steps": 300, "learning_starts": 100, "batch_
          "checkpoint_every_steps": 10_000, "env": {"tracks": "circle", "max_episode_s": 10.0}}
 
 
-@pytest.mark.parametrize("encoder", ["boundary", "boundary/4", "bitmap"])
+@pytest.mark.parametrize("encoder", ["boundary/4", "bitmap"])
 def test_env_passes_gymnasiums_checker(encoder):
     from gymnasium.utils.env_checker import check_env
 
@@ -56,14 +56,14 @@ def test_registered_id_and_vector_env_step_many_tracks():
     register()
     env = gym.make(ENV_ID, tracks="hard", track_pool=5)
     obs, _ = env.reset(seed=0)
-    assert obs.shape == (35,)
+    assert obs.shape == (37,)
     vec = make_vec(3, {"tracks": "hard", "track_pool": 50})
     obs, infos = vec.reset(seed=[1, 2, 3])
-    assert obs.shape == (3, 35)
+    assert obs.shape == (3, 37)
     names = set(infos["track"])
     assert len(names) >= 2, f"each sub-env draws its own track, got {names}"
     obs, r, term, trunc, _ = vec.step(np.array([22, 22, 22]))
-    assert obs.shape == (3, 35) and r.shape == (3,)
+    assert obs.shape == (3, 37) and r.shape == (3,)
 
 
 def test_a_joined_track_spec_draws_from_each_generator():
@@ -370,7 +370,7 @@ def test_export_parity_and_metadata(exported, rc):
     d, res = exported
     assert res["parity_observations"] == 1000 and res["max_abs_diff"] <= 1e-5
     meta = res["metadata"]
-    assert meta["encoder"] == "boundary/3" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
+    assert meta["encoder"] == "boundary/4" and meta["profile"] == "rc-1-10" and len(meta["config_digest"]) == 16
     from edge.planning.envelope import ENVELOPE_ID
 
     assert json.loads(meta["speed_envelope"]) == {"id": ENVELOPE_ID, "aggressiveness": 0.35}
@@ -393,14 +393,15 @@ def test_an_exported_model_can_be_set_to_drive_under_another_planner(exported, t
 
     d, _ = exported
     src = d / "model.onnx"
-    res = set_planner(src, "map-pursuit/1", tmp_path / "p1.onnx")
-    assert res["trained_under"] == ENVELOPE_ID and res["planner"] == "map-pursuit/1"
+    assert ENVELOPE_ID == "map-pursuit/4"
+    res = set_planner(src, "map-pursuit/2", tmp_path / "p1.onnx")
+    assert res["trained_under"] == ENVELOPE_ID and res["planner"] == "map-pursuit/2"
     a, b = onnx.load(str(src)), onnx.load(str(tmp_path / "p1.onnx"))
     assert a.graph.SerializeToString() == b.graph.SerializeToString()
     meta_a, meta_b = ({p.key: p.value for p in m.metadata_props} for m in (a, b))
-    assert meta_b == {**meta_a, "planner": "map-pursuit/1"}
+    assert meta_b == {**meta_a, "planner": "map-pursuit/2"}
     pol = OnnxPolicy(tmp_path / "p1.onnx", rc)
-    assert pol.envelope.spec.id == "map-pursuit/1" and json.loads(pol.metadata["speed_envelope"])["id"] == ENVELOPE_ID
+    assert pol.envelope.spec.id == "map-pursuit/2" and json.loads(pol.metadata["speed_envelope"])["id"] == ENVELOPE_ID
     set_planner(tmp_path / "p1.onnx", ENVELOPE_ID, tmp_path / "back.onnx")
     assert (tmp_path / "back.onnx").read_bytes() == src.read_bytes()
     with pytest.raises(ConeracerError, match="map-pursuit/9.*only"):
@@ -467,7 +468,7 @@ def test_the_car_refuses_an_exported_model_with_another_encoder(exported, rc):
         if p.key == "encoder":
             p.value = "boundary/1"  # the old ordering: same shape, different meaning
     onnx.save(m, str(d / "wrong2.onnx"))
-    with pytest.raises(PolicyError, match="expects encoder boundary/1, this car gives boundary/2, boundary/3"):
+    with pytest.raises(PolicyError, match="expects encoder boundary/1, this car gives boundary/4"):
         OnnxPolicy(d / "wrong2.onnx", rc)
 
 
@@ -631,7 +632,7 @@ def test_the_expert_check_drives_the_demonstrations_round_a_wide_circle():
 def test_follow_check_measures_a_boundary_4_model_against_its_planner(tmp_path, rc):
     """training.follow_check: a boundary/4 model whose Q-values only read the planner's steering
     input (its weights pick the column nearest it) chooses the planner's column on nearly every
-    moving decision; a boundary/3 model is refused, named; the rounded planner laps a hard track."""
+    moving decision; a model without the hint (bitmap/1) is refused, named; the rounded planner laps a hard track."""
     from edge.errors import ConeracerError
     from edge.policy.actions import ActionTable
     from edge.policy.encoder import make_encoder
@@ -648,12 +649,12 @@ def test_follow_check_measures_a_boundary_4_model_against_its_planner(tmp_path, 
     w = np.zeros((d, len(table)), np.float32)
     w[d - 2] = 2.0 * s
     b = (-(s ** 2) + 1e-3 * (table.accel_mps2 == table.accel_mps2.max())).astype(np.float32)  # ties: full throttle
-    spec = '{"aggressiveness": 0.35, "id": "map-pursuit/1"}'
+    spec = '{"aggressiveness": 0.35, "id": "map-pursuit/2"}'
     model = linear_q_model(tmp_path / "follow.onnx", rc, encoder="boundary/4", w=w, b=b, meta_over={"speed_envelope": spec})
     track = generate("hard", 0).scaled(rc.track.scale)
     r = follow(str(model), track, rc)
     assert r["decisions"] > 200 and r["same_column"] >= 0.95 * r["decisions"], r["same_column"] / r["decisions"]
-    plain = linear_q_model(tmp_path / "v3.onnx", rc, encoder="boundary")
+    plain = linear_q_model(tmp_path / "bitmap.onnx", rc, encoder="bitmap/1")
     with pytest.raises(ConeracerError, match="carries no planner suggestion"):
         follow(str(plain), track, rc)
     assert run_edge_direct(track, rc, RoundedPlanner(rc), laps=1, seed=0).result["laps_completed"] == 1

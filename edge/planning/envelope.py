@@ -12,11 +12,7 @@ The network is trained with the same envelope in its environment (training/env.p
 `env.speed_envelope`): it learns Q-values of actions as they are carried out. The exported model
 names it in its metadata (`speed_envelope`: JSON `{"id": "map-pursuit/2", "aggressiveness": a}`)
 and the car's runner (edge/policy/runner.py) applies exactly that one; a model without the key drives
-without an envelope, as it was trained.
-
-Why it exists (measured, docs/training.md): the boundary/2 model, trained without it, arrived at the
-tight generator's hairpins too fast and left the track (0 of 10 tight tracks, 16 of 20 hard); with
-the envelope at run time only, the same network lapped 7 of 10 and 19 of 20.
+without an envelope, as it was trained. Why it exists, measured: docs/training.md.
 """
 
 from __future__ import annotations
@@ -28,17 +24,15 @@ from dataclasses import dataclass
 from edge.errors import ConeracerError
 from edge.planning.map_pursuit import SHARP_TURN_RAD, STEER_SPEED_SHARE, MapPursuit, MapPursuitParams
 
-# Each envelope id is one planner (edge/planning/map_pursuit.py MapPursuitParams): map-pursuit/1 without the
-# limit on the speed for the curvature being steered (STEER_SPEED_SHARE), map-pursuit/2 with it,
-# map-pursuit/3 also with a centreline chain that does not step across the boundary
-# (BOUNDARY_GAP_WIDTHS), map-pursuit/4 also with a chain that turns square corners
-# (SHARP_TURN_RAD). A model drives under the id it was trained with (metadata `speed_envelope`),
-# or the one its metadata `planner` names (`coneracer export MODEL.onnx --planner ID`), and its
-# boundary/4 hint comes from that planner too.
+# Each planner id is one record of MapPursuitParams features (edge/planning/map_pursuit.py). A model
+# drives under the id it was trained with (metadata `speed_envelope`), or the one its metadata
+# `planner` names (`coneracer export MODEL.onnx --planner ID`); its boundary/4 hint comes from that
+# planner too. Only the ids an artifact needs are kept (docs/decisions/006-kept-versions.md):
+# /2, the shipped model's training envelope, and /4, what the car drives.
 ENVELOPES = {
-    "map-pursuit/1": {"steer_speed_share": 0.0, "boundary_edges": False, "sharp_turn_rad": 0.0},
+    # the speed held to what the steered curvature allows (STEER_SPEED_SHARE)
     "map-pursuit/2": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": False, "sharp_turn_rad": 0.0},
-    "map-pursuit/3": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": True, "sharp_turn_rad": 0.0},
+    # and a chain that never steps across the boundary (BOUNDARY_GAP_WIDTHS) and turns square corners (SHARP_TURN_RAD)
     "map-pursuit/4": {"steer_speed_share": STEER_SPEED_SHARE, "boundary_edges": True, "sharp_turn_rad": SHARP_TURN_RAD},
 }
 ENVELOPE_ID = "map-pursuit/4"  # the newest: pure pursuit's, and a training env's unless its config names another
@@ -56,6 +50,7 @@ def planner_overrides(ident) -> dict:
 
 @dataclass(frozen=True)
 class EnvelopeSpec:
+    """Which speed envelope: its planner id and lateral budget (checked however it arrives)."""
     aggressiveness: float = 0.35  # the lateral budget as a share of mu g (the car's pure pursuit: 0.35)
     id: str = ENVELOPE_ID
 
@@ -68,10 +63,12 @@ class EnvelopeSpec:
             raise ConeracerError(f"speed_envelope aggressiveness {self.aggressiveness}: must be in (0, 1]")
 
     def to_json(self) -> str:
+        """The spec as the metadata stores it."""
         return json.dumps({"id": self.id, "aggressiveness": self.aggressiveness}, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> "EnvelopeSpec":
+        """A spec from metadata JSON, or an error naming what is wrong with it."""
         try:
             d = json.loads(text)
             a, ident = float(d["aggressiveness"]), str(d["id"])
@@ -112,17 +109,21 @@ class SpeedEnvelope:
         self.a_min = -1.5 * pp.a_brake_mps2
 
     def reset(self) -> None:
+        """Forget the planner's state (a new drive)."""
         self.planner = MapPursuit(self.planner.p)
 
     def plan(self, view) -> tuple[float, float]:
+        """The planner's steering and v_ref on this view."""
         steer, _, info = self.planner.command(view.pose, view.speed_mps, view.map_xy, view.map_colour,
                                               view.map_seen, view.map_version)
         return float(steer), float(info["v_ref"])
 
     def limit(self, view) -> float:
+        """v_ref alone: the speed the planner would drive here."""
         return self.plan(view)[1]
 
     def cap(self, accel: float, speed: float, v_ref: float) -> float:
+        """`accel` capped at speed_gain x (v_ref - speed), never below the braking limit."""
         top = max(self.gain * (v_ref - speed), self.a_min)
         return accel if accel <= top or not math.isfinite(top) else top
 

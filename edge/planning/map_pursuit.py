@@ -31,28 +31,18 @@ from edge.sensors.detections import COLOUR_CODE
 
 BLUE, YELLOW = COLOUR_CODE["blue"], COLOUR_CODE["yellow"]
 FULL_SIZE_WIDTH_M = 3.0  # nominal FS track width at scale 1
-# The speed for the curvature that the pursuit steering asks for now, tan(steer) / wheelbase, is at
-# most sqrt(STEER_SPEED_SHARE x a_lat / kappa). Without it, mid-corner, v_ref came from the corner's
-# exit (the corner's own vertices were behind the car's rear axle) and jumped from ~2.5 to ~5.6 m/s;
-# the rear-driven rc-1-10 then accelerated at +3.9 m/s^2 with 10 m/s^2 of lateral acceleration and
-# spun (generated hard seeds 12, 31 and 38 with the shipped model). 1.5 x the budget leaves the
-# planner's own corner speeds alone and stops that; speed envelope map-pursuit/2 (edge/planning/envelope.py).
+# The speed for the curvature the pursuit steering asks for now, tan(steer) / wheelbase, is at most
+# sqrt(STEER_SPEED_SHARE x a_lat / kappa): mid-corner the path's own limit can come from the exit.
+# Why 1.5 (the spins it stopped): docs/decisions/006-kept-versions.md.
 STEER_SPEED_SHARE = 1.5
 # A chain step may not cross the boundary: the segment from a cone to one of its two nearest cones of
-# the same colour, where they are at most BOUNDARY_GAP_WIDTHS track widths apart (real layouts space
-# cones up to 10 m on a straight) and the segment passes no cone of the other colour. Without it, in
-# a hairpin the chain stepped between two yellow cones more than 1.2 m apart to the next leg (ads-dv,
-# EUFS comp 2021) and the car ran wide. Part of planner map-pursuit/3 (edge/planning/envelope.py).
+# the same colour, at most BOUNDARY_GAP_WIDTHS track widths apart (real layouts space cones up to
+# 10 m on a straight), that passes no cone of the other colour.
 BOUNDARY_GAP_WIDTHS = 3.4
-# A square corner (EUFS rectangle: 90 degrees round one cone) turns the centreline by ~1.5 rad in one
-# step, more than the chain's usual 1 rad: the chain stopped at the corner, the car braked for the
-# chain's end and, with the speed controller's lag, ran on into the corner. A step may turn up to
-# SHARP_TURN_RAD only where no ordinary step is left, from the chain's third point on (the car's own
-# heading is not the track's), onto a cone pair whose own direction (yellow -> blue turned right)
-# lies within SHARP_PAIR_ALIGN_RAD of the step, and where the boundary segment nearest that pair runs
-# within SHARP_EDGE_ALIGN_RAD of the step: the boundary turns there too. Without the last three, the
-# chain took sideways steps on ordinary corners and the car ran wide (wheels off on 6 of 50 generated
-# hard tracks). Planner map-pursuit/4 (edge/planning/envelope.py).
+# At a square corner a step may turn up to SHARP_TURN_RAD, only where no ordinary step is left, from
+# the chain's third point on (the car's own heading is not the track's), onto a cone pair whose own
+# direction (yellow -> blue turned right) lies within SHARP_PAIR_ALIGN_RAD of the step, where the
+# boundary segment nearest that pair runs within SHARP_EDGE_ALIGN_RAD of it (the boundary turns too).
 SHARP_TURN_RAD = 0.5 * math.pi
 SHARP_AFTER_STEPS = 2
 SHARP_PAIR_ALIGN_RAD = 0.5
@@ -61,6 +51,7 @@ SHARP_EDGE_ALIGN_RAD = 0.35
 
 @dataclass(frozen=True)
 class MapPursuitParams:
+    """Map pursuit's settings: the pursuit's, the planning horizon and the planner version's features."""
     pursuit: PursuitParams
     scale: float  # track scale of the profile (1.0 full size)
     horizon_m: float  # plan this far around the car
@@ -68,17 +59,18 @@ class MapPursuitParams:
     stop_margin_m: float = 1.0  # keep this much chain in hand when braking for its end
     first_step_m: float | None = None  # the chain's first step may reach this far (the cameras' range)
     # the speed for the curvature the car is steering now: at most sqrt(share x a_lat / kappa_steer)
-    # (0: no such limit, speed envelope map-pursuit/1). See STEER_SPEED_SHARE.
+    # (0: no such limit). See STEER_SPEED_SHARE.
     steer_speed_share: float = STEER_SPEED_SHARE
-    # the chain does not step across a boundary segment (False: map-pursuit/1 and /2). See BOUNDARY_GAP_WIDTHS.
+    # the chain does not step across a boundary segment (False: map-pursuit/2). See BOUNDARY_GAP_WIDTHS.
     boundary_edges: bool = True
     # the most the chain turns in one step at a square corner (0: never past the usual 1 rad,
-    # map-pursuit/1 to /3). See SHARP_TURN_RAD.
+    # map-pursuit/2). See SHARP_TURN_RAD.
     sharp_turn_rad: float = SHARP_TURN_RAD
 
     @classmethod
     def for_profile(cls, profile, aggressiveness: float = 0.45, steer_speed_share: float = STEER_SPEED_SHARE,
                     boundary_edges: bool = True, sharp_turn_rad: float = SHARP_TURN_RAD) -> "MapPursuitParams":
+        """The settings for a profile at a lateral budget `aggressiveness` (share of mu g)."""
         s = profile.track.scale
         return cls(pursuit=PursuitParams.for_profile(profile, aggressiveness), scale=s,
                    horizon_m=max(2.0 * profile.sensors.max_range_m, 25.0 * s), stop_margin_m=1.0 * s,

@@ -1,31 +1,22 @@
 """Observation encoders: the SLAM map and the car's motion as the Q-network's input.
 
-Versioned; the id and version travel in the ONNX metadata (`encoder`, e.g. `boundary/2`) and the
+Versioned; the id and version travel in the ONNX metadata (`encoder`, e.g. `boundary/4`) and the
 car refuses a model trained on another encoding. Both take the same inputs: the SLAM pose, the
 most likely particle's map (positions, colours, sighting counts), speed, yaw rate and the measured
-steering angle, and the profile (for scale and limits).
+steering angle, and the profile (for scale and limits). What each kept version carries is one
+record (`BOUNDARY_VERSIONS`); retired versions and why: docs/decisions/006-kept-versions.md.
 
-- `boundary/2` (the seed report's own future-work idea): the left (blue) and right (yellow) track
-  boundaries ahead, each ordered from the car and resampled to K points at a fixed spacing, in the
-  car frame, divided by the horizon; then speed / v_max, yaw rate / 2 rad/s, steer / steer_max.
-  Shape (4K + 3,), float32. A boundary that is mapped for less than K points repeats its last one.
-  Each side is ordered on its own cones (`order_boundary`): from the one nearest the car (one just
-  behind it allowed), then cone to cone along the boundary, each step at most ~1.2 rad off the last,
-  so the inner boundary of a hairpin stays one boundary. (Version 1 chained from a fixed point
-  beside the car within a cone of its heading and lost a side whenever the car was turning hard.)
-- `boundary/3` (what a bare `boundary` means): as version 2, but orange cones may continue either side's chain.
-  Real layouts line the start/finish line with orange cones in place of blue and yellow ones
-  (QUT's have a 3.3 m gap on the right there), and version 2 ended both boundaries a metre ahead
-  of a car coming round to the line (followed on QUT's B-shape layout, where the boundary/2 model
-  left the track there at the end of its lap). The chain still starts from a cone of the side's own colour, and its turning
-  limit keeps it from stepping across the track to the other side's orange cones.
-- `boundary/4`: version 3 and the car's planner's suggestion: the steering angle and the speed
-  that pure pursuit on the same SLAM map (edge/planning/map_pursuit.py, at the envelope's lateral budget
-  `HINT_AGGRESSIVENESS`) would ask for now, as steer / steer_max and v_ref / v_max. Shape (4K + 5,).
-  The runner computes the hint (`hint=(steer_rad, v_ref_mps)`, edge/planning/envelope.py `SpeedEnvelope.plan`)
-  and passes it in; the encoder itself keeps no state. Why (measured, docs/training.md): the
-  boundary/3 models lost real layouts in hairpins by steering too little at the apex, where the
-  planner, rounded to the action table and held as the network's actions are, lapped 14 of 15.
+- `boundary/4`: the left (blue) and right (yellow) track boundaries ahead, each ordered from the
+  car and resampled to K points at a fixed spacing, in the car frame, divided by the horizon; then
+  speed / v_max, yaw rate / 2 rad/s, steer / steer_max; then the car's planner's suggestion: the
+  steering angle and the speed that pure pursuit on the same SLAM map (edge/planning/map_pursuit.py,
+  at the envelope's lateral budget `HINT_AGGRESSIVENESS`) would ask for now, as steer / steer_max
+  and v_ref / v_max. Shape (4K + 5,), float32. Each side is ordered on its own cones
+  (`order_boundary`): from the one nearest the car (one just behind it allowed), then cone to cone,
+  each step at most ~1.2 rad off the last, so the inner boundary of a hairpin stays one boundary;
+  orange cones (a start/finish line) may continue either side's chain. A side mapped for fewer
+  than K points repeats its last one. The runner computes the hint (`hint=(steer_rad, v_ref_mps)`,
+  edge/planning/envelope.py `SpeedEnvelope.plan`) and passes it in; the encoder keeps no state.
 - `bitmap/1` (the seed's input, at a size a small network can use): an egocentric raster, the car
   at the bottom centre facing up, 0.5 m cells at full scale; blue cones 1, yellow 2, car 3.
   Shape (1, H, W), float32.
@@ -91,7 +82,18 @@ def order_boundary(pts: np.ndarray, scale: float, max_turn_rad: float = 1.2, n_o
 
 
 @dataclass(frozen=True)
+class BoundaryVersion:
+    """What one version of the boundary encoding carries."""
+    orange_continues: bool  # orange cones may continue either side's chain (start/finish lines)
+    planner_hint: bool  # the car's planner's steering and speed as two more inputs
+
+
+BOUNDARY_VERSIONS = {4: BoundaryVersion(orange_continues=True, planner_hint=True)}  # the versions this build encodes
+
+
+@dataclass(frozen=True)
 class BoundaryEncoder:
+    """The boundary encoding (module docstring): the mapped boundaries ahead, motion and the planner's hint."""
     scale: float
     v_max: float
     steer_max: float
@@ -100,26 +102,36 @@ class BoundaryEncoder:
     horizon_m: float = 20.0  # at full scale
     min_seen: int = 2
     id: str = "boundary"
-    version: int = 3
+    version: int = 4
+
+    @property
+    def features(self) -> BoundaryVersion:
+        """What this version carries (BOUNDARY_VERSIONS)."""
+        return BOUNDARY_VERSIONS[self.version]
 
     @classmethod
     def for_profile(cls, profile, **kw) -> "BoundaryEncoder":
+        """The encoder at a profile's scale and limits."""
         return cls(scale=profile.track.scale, v_max=profile.max_speed_mps, steer_max=profile.steering.max_rad, **kw)
 
     @property
     def name(self) -> str:
+        """`id/version`, as the metadata names it."""
         return f"{self.id}/{self.version}"
 
     @property
     def shape(self) -> tuple[int, ...]:
+        """The observation's shape, (4K + 5,) with the hint."""
         return (4 * self.k + (5 if self.needs_hint else 3),)
 
     @property
     def needs_hint(self) -> bool:
-        return self.version >= 4
+        """The encoding carries the planner's suggestion: the runner must pass `hint`."""
+        return self.features.planner_hint
 
     def encode(self, pose, xy, colour, seen, speed_mps: float, yaw_rate_radps: float, steer_rad: float,
                hint: tuple[float, float] | None = None) -> np.ndarray:
+        """The observation of the map from the pose, with the car's motion (and the planner's hint)."""
         h = self.horizon_m * self.scale
         local = to_car_frame(pose, xy)
         colour = np.asarray(colour)
@@ -128,7 +140,7 @@ class BoundaryEncoder:
             keep &= np.asarray(seen) >= self.min_seen
         out = []
         w = 1.5 * self.scale
-        orange = local[keep & (colour == ORANGE)] if self.version >= 3 else local[:0]
+        orange = local[keep & (colour == ORANGE)] if self.features.orange_continues else local[:0]
         for code, default in ((BLUE, (0.0, w)), (YELLOW, (0.0, -w))):
             pts = local[keep & (colour == code)]
             side = order_boundary(np.vstack([pts, orange]), self.scale, n_own=len(pts)) if len(pts) \
@@ -148,6 +160,7 @@ class BoundaryEncoder:
 
 @dataclass(frozen=True)
 class BitmapEncoder:
+    """The bitmap encoding: an egocentric raster of the mapped cones (the seed's input)."""
     scale: float
     height: int = 48
     width: int = 48
@@ -159,20 +172,24 @@ class BitmapEncoder:
 
     @classmethod
     def for_profile(cls, profile, **kw) -> "BitmapEncoder":
+        """The encoder at a profile's scale."""
         return cls(scale=profile.track.scale, **kw)
 
     @property
     def name(self) -> str:
+        """`id/version`, as the metadata names it."""
         return f"{self.id}/{self.version}"
 
     @property
     def shape(self) -> tuple[int, ...]:
+        """The raster's shape, (1, H, W)."""
         return (1, self.height, self.width)
 
     needs_hint = False
 
     def encode(self, pose, xy, colour, seen, speed_mps: float = 0.0, yaw_rate_radps: float = 0.0,
                steer_rad: float = 0.0, hint=None) -> np.ndarray:
+        """The raster of the map around the pose (the motion inputs are not part of it)."""
         img = np.zeros(self.shape, np.float32)
         local = to_car_frame(pose, xy)
         colour = np.asarray(colour)
@@ -188,13 +205,13 @@ class BitmapEncoder:
 
 
 ENCODERS = {"boundary": BoundaryEncoder, "bitmap": BitmapEncoder}
-VERSIONS = {"boundary": (2, 3, 4), "bitmap": (1,)}  # the versions this build can encode
-DEFAULT_VERSION = {"boundary": 3, "bitmap": 1}  # what a bare `boundary` or `bitmap` means
+VERSIONS = {"boundary": tuple(BOUNDARY_VERSIONS), "bitmap": (1,)}  # the versions this build can encode
+DEFAULT_VERSION = {"boundary": 4, "bitmap": 1}  # what a bare `boundary` or `bitmap` means
 
 
 def make_encoder(name: str, profile):
-    """`boundary` (its default version), `boundary/2`, `boundary/3`, `boundary/4`, `bitmap` or `bitmap/1` for this
-    profile. An older version stays encodable so that a model trained on it still runs."""
+    """`boundary` / `boundary/4` or `bitmap` / `bitmap/1` for this profile; a retired or unknown
+    version is refused, naming the ones this build has."""
     from edge.errors import ConeracerError
 
     ident, _, ver = name.partition("/")
