@@ -32,6 +32,7 @@ class Parser(argparse.ArgumentParser):
     """argparse, with a bad flag reported in one line (prog: error: ...) and exit 2, no usage dump."""
 
     def error(self, message: str):
+        """One line naming the bad flag, exit 2."""
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
@@ -69,6 +70,7 @@ def seconds(lo: float, hi: float):
 
 
 def build_parser(registrars=None) -> argparse.ArgumentParser:
+    """The `coneracer` parser with every registered command (or the given registrars')."""
     parser = Parser(
         prog="coneracer",
         description="Autonomous Formula Student runtime, HIL simulator and trainer.",
@@ -82,6 +84,7 @@ def build_parser(registrars=None) -> argparse.ArgumentParser:
 
 
 def run(parser: argparse.ArgumentParser, argv=None) -> int:
+    """Parse `argv` and run its command: bad input is one line and exit 2, a harness error exit 3."""
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
@@ -97,6 +100,7 @@ def run(parser: argparse.ArgumentParser, argv=None) -> int:
 
 
 def main(argv=None) -> int:
+    """`coneracer` itself."""
     return run(build_parser(), argv)
 
 
@@ -104,6 +108,7 @@ def main(argv=None) -> int:
 
 
 def register_edge(sub) -> None:
+    """`coneracer edge run`."""
     p = sub.add_parser("edge", help="the car's runtime (edge daemon)", description="The car's runtime.")
     esub = p.add_subparsers(dest="edge_command", metavar="SUBCOMMAND", required=True)
     run = esub.add_parser("run", help="run the edge daemon",
@@ -129,6 +134,7 @@ def register_edge(sub) -> None:
 
 
 def config_from_args(args):
+    """The edge config from `--config` with the flags on top, checked against one schema."""
     cfg = load_config(args.config)
     over = {k: v for k, v in (("profile", args.profile), ("policy", args.policy), ("model", args.model), ("envelope", args.envelope),
                               ("laps", args.laps), ("particles", args.particles), ("seed", args.seed),
@@ -152,6 +158,7 @@ def config_from_args(args):
 
 
 def cmd_edge_run(args) -> int:
+    """Run the edge daemon until stopped (SIGTERM, e-stop, --duration) and print its summary."""
     from edge.runtime.daemon import EdgeDaemon
 
     cfg = config_from_args(args)
@@ -172,6 +179,7 @@ def cmd_edge_run(args) -> int:
 
 
 def register_replay(sub) -> None:
+    """`coneracer replay LOG`."""
     p = sub.add_parser("replay", help="replay a drive log through the edge core and compare every output",
                        description="Feed a logged drive's inputs to a fresh edge core in log order and compare its "
                                    "frames, actions and poses with the logged ones. Exit 1 on any mismatch.")
@@ -195,6 +203,7 @@ def register_replay(sub) -> None:
 
 
 def cmd_replay(args) -> int:
+    """Replay, A/B, export or re-inject a drive log; exit 1 on a mismatch of a plain replay."""
     from edge.errors import ConeracerError
     from edge.log.replay import replay
 
@@ -254,8 +263,9 @@ def cmd_replay(args) -> int:
 
 
 def register_log(sub) -> None:
+    """`coneracer log recover` and `coneracer log digest`."""
     p = sub.add_parser("log", help="drive log tools: recover a killed drive's open segment, digest a drive",
-                       description="Drive log tools (see docs/replay.md).")
+                       description="Drive log tools (docs/replay.md).")
     lsub = p.add_subparsers(dest="log_command", metavar="SUBCOMMAND", required=True)
     rec = lsub.add_parser("recover", help="rewrite a killed drive's open segment as a complete MCAP")
     rec.add_argument("segment", metavar="SEG", help="the seg-NNNN.mcap a killed drive left open")
@@ -268,6 +278,7 @@ def register_log(sub) -> None:
 
 
 def cmd_recover(args) -> int:
+    """Rewrite a killed drive's open segment as a complete MCAP."""
     from edge.log.recover import recover
 
     res = recover(args.segment, args.out)
@@ -280,6 +291,7 @@ def cmd_recover(args) -> int:
 
 
 def cmd_digest(args) -> int:
+    """Print a drive's digest."""
     from edge.log.replay import digest
 
     print(digest(args.drive))
@@ -314,6 +326,7 @@ def _open(args):
 
 
 def cmd_watch(args) -> int:
+    """Print the car's health and pose (and map) as they come."""
     from edge.runtime.zenoh_io import Keys
 
     keys = Keys(args.car)
@@ -351,6 +364,7 @@ def cmd_watch(args) -> int:
 
 
 def cmd_estop(args) -> int:
+    """Press the car's remote e-stop; exit 0 once its subscriber took it."""
     from edge.runtime.zenoh_io import Keys, encode_estop
 
     session = _open(args)
@@ -372,6 +386,7 @@ def cmd_estop(args) -> int:
 
 
 def register_ground(sub) -> None:
+    """`coneracer ground watch` and `coneracer ground estop`."""
     p = sub.add_parser("ground", help="the ground station: watch the car, press its e-stop (TLS link)",
                        description="The ground station's side of the car's TLS link (docs/ground-station.md).")
     gsub = p.add_subparsers(dest="ground_command", metavar="SUBCOMMAND", required=True)

@@ -28,6 +28,7 @@ class ProfileError(ConeracerError):
 
 @dataclass(frozen=True)
 class Vehicle:
+    """The car's geometry and mass."""
     wheelbase_m: float
     cg_to_front_m: float
     track_width_m: float
@@ -40,11 +41,13 @@ class Vehicle:
 
     @property
     def cg_to_rear_m(self) -> float:
+        """Centre of gravity to the rear axle."""
         return self.wheelbase_m - self.cg_to_front_m
 
 
 @dataclass(frozen=True)
 class Steering:
+    """The steering's limit, rate and lag."""
     max_rad: float
     rate_radps: float
     lag_s: float
@@ -52,6 +55,7 @@ class Steering:
 
 @dataclass(frozen=True)
 class Drive:
+    """Motors, gearing and brakes."""
     max_axle_torque_nm: float
     front_torque_share: float
     gear_ratio: float
@@ -63,6 +67,7 @@ class Drive:
 
 @dataclass(frozen=True)
 class Tyre:
+    """Friction and cornering stiffnesses."""
     mu: float
     cornering_stiffness_front: float
     cornering_stiffness_rear: float
@@ -70,6 +75,7 @@ class Tyre:
 
 @dataclass(frozen=True)
 class Resistance:
+    """Drag and rolling resistance."""
     drag_area_m2: float
     air_density_kgpm3: float
     rolling_coeff: float
@@ -77,6 +83,7 @@ class Resistance:
 
 @dataclass(frozen=True)
 class Sim:
+    """The simulator's step and its kinematic/dynamic blend speeds."""
     dt_s: float
     substeps: int
     kinematic_below_mps: float
@@ -85,11 +92,13 @@ class Sim:
 
 @dataclass(frozen=True)
 class Encoder:
+    """The wheel encoders."""
     pulses_per_rev: int
 
 
 @dataclass(frozen=True)
 class Sensors:
+    """Cameras, range, latency and the sensors' noise."""
     stereo_calibration: str
     camera_rate_hz: float
     latency_s: float
@@ -111,6 +120,7 @@ class Sensors:
 
 @dataclass(frozen=True)
 class TrackScale:
+    """The car's track scale: width, cone size."""
     scale: float
     min_width_m: float
     cone_radius_m: float
@@ -133,6 +143,7 @@ class StereoCalibration:
 
     @property
     def baseline_m(self) -> float:
+        """Distance between the two cameras."""
         return float(np.linalg.norm(self.T))
 
     def car_to_left_camera(self) -> tuple[np.ndarray, np.ndarray]:
@@ -147,6 +158,7 @@ class StereoCalibration:
 
 @dataclass(frozen=True)
 class Profile:
+    """A vehicle profile (edge/profiles/*.toml): every number the car and the HIL need of one car."""
     name: str
     description: str
     vehicle: Vehicle
@@ -175,6 +187,7 @@ class Profile:
 
     @property
     def max_accel_mps2(self) -> float:
+        """The drive's full force over the mass."""
         return self.max_drive_force_n / self.vehicle.mass_kg
 
 
@@ -192,10 +205,12 @@ _SECTIONS = {
 
 
 def available_profiles() -> list[str]:
+    """The names of the shipped profiles."""
     return sorted(p.stem for p in PROFILE_DIR.glob("*.toml"))
 
 
 def resolve_profile_path(name_or_path: str | Path) -> Path:
+    """A profile TOML path from a path or a shipped profile's name."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return p
@@ -236,6 +251,7 @@ def _section(cls, raw: dict, where: str):
 
 
 def load_stereo(path: Path) -> StereoCalibration:
+    """The stereo calibration (OpenCV YAML) at `path`."""
     import cv2
 
     if not path.exists():

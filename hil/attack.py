@@ -150,6 +150,7 @@ def can_frames(rng: np.random.Generator, n: int, codec):
 
 @dataclass
 class FuzzReport:
+    """What a fuzz run sent and what escaped the core's count-and-drop path (bench/fuzz.py)."""
     can_frames: int = 0
     payloads: int = 0
     escaped: int = 0

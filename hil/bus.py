@@ -24,6 +24,8 @@ from edge.runtime.canbus import open_bus as edge_open_bus
 
 
 class InProcessBus(VirtualBus):
+    """python-can's virtual bus with cheaper frame copies and a SimpleQueue receive queue (module docstring)."""
+
     def __init__(self, channel, **kw) -> None:
         super().__init__(channel=channel, **kw)
         if kw.get("rx_queue_size", 0):
@@ -66,6 +68,7 @@ class InProcessBus(VirtualBus):
 
 
 def open_bus(spec: str | None = None, **kw) -> can.BusABC:
+    """`virtual:NAME` as an InProcessBus; anything else as the car opens it."""
     if spec and spec.partition(":")[0] == "virtual":
         return InProcessBus(channel=spec.partition(":")[2] or "coneracer", receive_own_messages=False)
     return edge_open_bus(spec, **kw)

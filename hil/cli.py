@@ -69,6 +69,7 @@ def _emit(obj: dict) -> None:
 
 
 def register_sim(sub) -> None:
+    """`coneracer sim`."""
     p = sub.add_parser(
         "sim",
         help="drive K laps with the ground-truth pure-pursuit driver (no CAN)",
@@ -88,6 +89,7 @@ def register_sim(sub) -> None:
 
 
 def cmd_sim(args) -> int:
+    """Drive the laps with the ground-truth driver and print (or emit) the result."""
     from hil.sim import run_sim
 
     if args.laps < 1:
@@ -119,6 +121,7 @@ def cmd_sim(args) -> int:
 
 
 def register_track(sub) -> None:
+    """`coneracer track show` and `coneracer track generate`."""
     p = sub.add_parser("track", help="inspect, validate and generate tracks",
                        description="Inspect, validate and generate tracks.")
     tsub = p.add_subparsers(dest="track_command", metavar="ACTION", required=True)
@@ -139,6 +142,7 @@ def register_track(sub) -> None:
 
 
 def track_summary(track, min_width_m: float | None) -> dict:
+    """A track's size, width, spacing and validation errors, as `track show` prints them."""
     import numpy as np
 
     from hil.validate import validate_track
@@ -173,6 +177,7 @@ def track_summary(track, min_width_m: float | None) -> dict:
 
 
 def cmd_track_show(args) -> int:
+    """Print a track's summary (validated against a profile's rules when given)."""
     from hil.validate import FsRules
 
     track = _load_source(args)
@@ -203,6 +208,7 @@ def cmd_track_show(args) -> int:
 
 
 def cmd_track_generate(args) -> int:
+    """Write a generated track as an EUFS CSV."""
     from hil.generate import generate
     from hil.trackio import write_eufs_csv
 
@@ -218,6 +224,7 @@ def cmd_track_generate(args) -> int:
 
 
 def register_hil(sub) -> None:
+    """`coneracer hil run`, `hil ai` and `hil estop`."""
     p = sub.add_parser("hil", help="the HIL simulator: the virtual car on a CAN bus",
                        description="The HIL simulator: the world and a virtual VCU speaking ADS-DV on CAN.")
     hsub = p.add_subparsers(dest="hil_command", metavar="ACTION", required=True)
@@ -267,6 +274,7 @@ def register_hil(sub) -> None:
 
 
 def cmd_hil_ai(args) -> int:
+    """A minimal AI peer on the bus (holds the car still), for bench tests."""
     from hil.ai_peer import run_ai_peer
     from hil.lockstep import open_bus
 
@@ -283,6 +291,7 @@ def cmd_hil_ai(args) -> int:
 
 
 def cmd_hil_estop(args) -> int:
+    """Press the car's remote e-stop over zenoh."""
     import time
 
     import zenoh
@@ -304,6 +313,7 @@ def cmd_hil_estop(args) -> int:
 
 
 def cmd_hil_run(args) -> int:
+    """Run the lock-step HIL (world and virtual VCU) against an AI on the bus; exit 1 on a DNF."""
     from hil.lockstep import run_lockstep
 
     profile, track = _drivable(args)
@@ -334,6 +344,7 @@ def cmd_hil_run(args) -> int:
 
 
 def register_slam(sub) -> None:
+    """`coneracer slam eval`."""
     p = sub.add_parser("slam", help="SLAM tools: evaluate the car's FastSLAM against the world's truth",
                        description="SLAM tools.")
     ssub = p.add_subparsers(dest="slam_command", metavar="ACTION", required=True)
@@ -381,6 +392,7 @@ def _slam_settings(args) -> dict:
 
 
 def cmd_slam_eval_seeds(args) -> int:
+    """SLAM against the truth over many noise seeds, summarised."""
     from hil.slam_eval import run_seeds, summarise
 
     if args.plot:
@@ -419,6 +431,7 @@ def cmd_slam_eval_seeds(args) -> int:
 
 
 def cmd_slam_eval(args) -> int:
+    """SLAM against the truth on one drive (and its bound with the true associations)."""
     from hil.slam_eval import run_slam_eval
 
     if args.particles < 1 or args.laps < 1:
@@ -450,6 +463,7 @@ def cmd_slam_eval(args) -> int:
 
 
 def register_demo(sub) -> None:
+    """`coneracer demo`, the main job."""
     p = sub.add_parser("demo", help="a HIL trackdrive driven by the edge daemon (the main job)",
                        description="The HIL on a virtual CAN bus with zenoh on loopback, driven by the edge daemon "
                                    "(SLAM, the shipped policy, the safety supervisor).")
@@ -472,6 +486,7 @@ def register_demo(sub) -> None:
 
 
 def cmd_demo(args) -> int:
+    """Run the demo, print its lap table and write its log and plot; exit 1 on a DNF."""
     from hil.demo import plot_demo, run_demo
 
     if args.profile is None:
@@ -520,6 +535,7 @@ def cmd_demo(args) -> int:
 
 
 def register_report(sub) -> None:
+    """`coneracer report LOG --out DIR`."""
     p = sub.add_parser("report", help="figures and an index page for a drive log",
                        description="Figures and an index page for a logged drive, from the drive log alone (no simulation truth).")
     p.add_argument("log", metavar="LOG", help="a drive folder (drive-*/) or one seg-*.mcap file")
@@ -529,6 +545,7 @@ def register_report(sub) -> None:
 
 
 def cmd_report(args) -> int:
+    """Write a drive log's figures and index page."""
     from hil.report import report
 
     s = report(args.log, args.out)
@@ -544,6 +561,7 @@ def cmd_report(args) -> int:
 
 
 def register_faults(sub) -> None:
+    """`coneracer faults run [MATRIX]`."""
     from hil.fault_matrix import MATRIX
 
     p = sub.add_parser("faults", help="the fault matrix: every fault with the edge daemon driving, judged for safety",
@@ -559,6 +577,7 @@ def register_faults(sub) -> None:
 
 
 def cmd_faults_run(args) -> int:
+    """Drive every scenario of the matrix and judge it; exit 1 if any is unsafe."""
     from hil.fault_matrix import load_matrix, run_matrix
 
     rows = load_matrix(args.matrix)

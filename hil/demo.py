@@ -23,6 +23,7 @@ MODELS = Path(__file__).resolve().parent.parent / "models"  # the shipped models
 
 
 def free_port() -> int:
+    """A TCP port on 127.0.0.1 free right now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -34,6 +35,7 @@ def free_port() -> int:
 
 
 def shipped_model(profile_name: str) -> str | None:
+    """The shipped model of a profile (models/<profile>.onnx), or None."""
     model = MODELS / f"{profile_name}.onnx"
     return str(model) if model.is_file() else None
 
@@ -57,6 +59,7 @@ def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | N
              log_dir: str | None = "out/logs", seed: int = 0, faults=None, max_time_s: float | None = None,
              particles: int = 100, res_at_s: float | None = None, envelope: str = "model", on_daemon=None,
              path_every: int = 1) -> dict:
+    """The HIL in lock-step with the edge daemon on a virtual bus and loopback zenoh; the drive's result."""
     from edge.runtime.daemon import EdgeDaemon
     from hil.lockstep import run_lockstep
 

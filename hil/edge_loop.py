@@ -33,6 +33,7 @@ from hil.world import World
 
 @dataclass
 class EdgeRun:
+    """A deterministic edge-core drive: its result, the core, world and VCU it ran, and the path."""
     result: dict
     core: EdgeCore
     world: World

@@ -122,6 +122,7 @@ def judge(row: dict, res: dict, path) -> dict:
 
 
 def run_scenario(row: dict) -> dict:
+    """Drive one scenario with the edge daemon and judge it safe or not."""
     from edge.profile import load_profile
     from hil.demo import run_demo
     from hil.faults import FaultPlan, parse_spec

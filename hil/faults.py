@@ -43,11 +43,12 @@ COMMON = {"kind", "start_s", "duration_s", "ids", "direction"}
 
 
 class FaultError(ConeracerError):
-    pass
+    """A fault plan or spec that cannot be injected, named."""
 
 
 @dataclass(frozen=True)
 class Fault:
+    """One fault: its kind, when and for how long, on which frames or sensor, and its parameters."""
     kind: str
     start_s: float
     duration_s: float
@@ -73,6 +74,7 @@ def _parse_id(v) -> int:
 
 
 def make_fault(raw: dict, where: str = "fault") -> Fault:
+    """A Fault from a dict (TOML table, JSON object or parsed spec), every key checked."""
     kind = raw.get("kind")
     if kind not in PARAMS:
         raise FaultError(f"{where}: unknown kind {kind!r}; use one of {', '.join(sorted(PARAMS))}")
@@ -111,6 +113,7 @@ def parse_spec(spec: str) -> Fault:
 
 @dataclass
 class FaultPlan:
+    """The faults of one drive, loaded from TOML [[fault]] tables or a JSON list."""
     faults: list[Fault] = field(default_factory=list)
 
     @classmethod

@@ -42,7 +42,7 @@ MAX_ATTEMPTS = 400
 
 
 class GenerationError(ConeracerError):
-    pass
+    """A generator that could not make a valid track."""
 
 
 def _seed_candidate(rng: np.random.Generator, simple: bool, size_m: tuple[float, float], spacing_m: float):

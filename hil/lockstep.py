@@ -167,6 +167,7 @@ class ZenohLink:
 
 @dataclass
 class HilResult:
+    """A lock-step HIL drive: its result, the path and the world."""
     result: dict
     path: np.ndarray
     world: World

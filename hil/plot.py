@@ -24,6 +24,7 @@ def _axes(title: str):
 
 
 def draw_track(ax, track: Track) -> None:
+    """Draw a track's cones on matplotlib axes."""
     ax.scatter(*track.blue.T, s=12, c="tab:blue", label="blue (left)", zorder=3)
     ax.scatter(*track.yellow.T, s=12, c="gold", edgecolors="k", linewidths=0.3, label="yellow (right)", zorder=3)
     if len(track.orange):
@@ -46,6 +47,7 @@ def draw_track(ax, track: Track) -> None:
 
 
 def plot_track(track: Track, out: str | Path, title: str | None = None) -> Path:
+    """A PNG of the track."""
     fig, ax = _axes(title or track.name)
     draw_track(ax, track)
     ax.legend(loc="best", fontsize=8)

@@ -65,6 +65,8 @@ class CarRace:
 
 
 class RaceControl:
+    """The race's judge: laps, lap times, cones hit, off track and DNFs from the true state."""
+
     def __init__(self, track: Track, n: int, laps: int, car_size_m: tuple[float, float],
                  wheel_pos_m: np.ndarray, cone_radius_m: float,
                  max_time_s: float | None = None, stall_s: float = 10.0, dnf_off_s: float = 1.0,

@@ -46,6 +46,7 @@ def _latency(by) -> dict[str, np.ndarray]:
 
 
 def summarise(records, by: dict | None = None) -> dict:
+    """A drive log's summary: laps, states, faults, latency, from the records alone."""
     by = _by_channel(records) if by is None else by
     meta = (by.get(META) or [{}])[0]
     ts = [r.doc["t"] for r in records if isinstance(r.doc, dict) and isinstance(r.doc.get("t"), (int, float))]
@@ -77,6 +78,7 @@ def _markers(ax, summary):
 
 
 def report(log: str | Path, out: str | Path) -> dict:
+    """Figures, report.json and index.html for a drive log under `out`; returns the summary."""
     import matplotlib
 
     matplotlib.use("Agg")

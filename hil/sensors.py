@@ -27,6 +27,8 @@ BLUE, YELLOW, ORANGE, UNKNOWN = (COLOUR_CODE[c] for c in ("blue", "yellow", "ora
 
 
 class StereoRig:
+    """The simulated stereo cameras: the cones in view as pixel detections, with the profile's noise."""
+
     def __init__(self, profile: Profile, rng: np.random.Generator):
         self.p = profile
         self.rng = rng

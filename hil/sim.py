@@ -38,6 +38,7 @@ class TruthDriver:
 
 @dataclass
 class SimRun:
+    """A `coneracer sim` drive: its result, car 0's path and the world."""
     result: dict
     path: np.ndarray  # (T, 4): t, x, y, speed of car 0
     world: World = field(repr=False)
@@ -45,6 +46,7 @@ class SimRun:
 
 def run_sim(track: Track, profile: Profile, laps: int = 2, seed: int = 0, model: str = "dynamic",
             stereo: bool = True, max_time_s: float | None = None, record: bool = True) -> SimRun:
+    """Drive the laps with the ground-truth pure pursuit (no CAN, no SLAM)."""
     world = World(track, profile, n=1, laps=laps, seed=seed, model=model, stereo=stereo, max_time_s=max_time_s)
     driver = TruthDriver(track, profile)
     trace = []

@@ -145,6 +145,7 @@ class Geometry:
 
 @dataclass(frozen=True)
 class Track:
+    """A cone layout: blue, yellow and orange cones, start pose and the centreline."""
     name: str
     blue: np.ndarray  # (B, 2) left boundary cones, file order
     yellow: np.ndarray  # (Y, 2) right boundary cones

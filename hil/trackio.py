@@ -23,6 +23,7 @@ EUFS_TAGS = {"blue", "yellow", "orange", "big_orange", "car_start"}
 
 
 def read_eufs_csv(text: str, name: str = "track") -> Track:
+    """A Track from EUFS CSV text (header checked, every row parsed), or TrackError naming the line."""
     rows = list(csv.reader(io.StringIO(text)))
     if not rows or [c.strip() for c in rows[0]] != EUFS_HEADER:
         got = ",".join(rows[0]) if rows else "an empty file"
@@ -53,6 +54,7 @@ def read_eufs_csv(text: str, name: str = "track") -> Track:
 
 
 def read_fssim_yaml(text: str, name: str = "track") -> Track:
+    """A Track from fssim YAML text, or TrackError naming what is wrong."""
     import yaml
 
     try:

@@ -18,6 +18,7 @@ from hil.track import Track, TrackError
 
 @dataclass(frozen=True)
 class FsRules:
+    """The Formula Student track rules a layout is held to (width, spacing, radius), at full size."""
     min_width_m: float = 3.0
     max_cone_spacing_m: float = 5.0
     min_outer_radius_m: float = 9.0

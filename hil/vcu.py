@@ -77,6 +77,7 @@ class Operator:
 
 @dataclass
 class VcuOutputs:
+    """One VCU period: the frames it sends, the command it applies and its AS state."""
     frames: list
     command: Command
     state: int
@@ -84,6 +85,7 @@ class VcuOutputs:
 
 @dataclass
 class Vcu:
+    """The virtual VCU: the ADS-DV state machine, the handshake and the checks on the AI's requests."""
     profile: Profile
     codec: Codec = field(default_factory=Codec)
     operator: Operator = field(default_factory=Operator)

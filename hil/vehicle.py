@@ -89,6 +89,8 @@ class Command:
 
 
 class VehicleModel:
+    """The car's dynamics: a dynamic bicycle model with tyres, drive and brakes (kinematic at low speed)."""
+
     def __init__(self, profile: Profile, model: str = "dynamic", backend: str = "auto"):
         if model not in ("dynamic", "kinematic"):
             raise ValueError(f"unknown vehicle model {model!r}: use dynamic or kinematic")

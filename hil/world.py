@@ -23,6 +23,7 @@ from hil.vehicle import CarState, Command, VehicleModel
 
 @dataclass
 class StepOutput:
+    """What one world step produced: wheel readings, detections, race events."""
     t: float
     wheels: dict[str, np.ndarray]  # wheel sensor readings of every car at t
     detections: list[tuple[int, DetectionFrame]]  # (car, frame) delivered during this step
@@ -35,6 +36,8 @@ def default_time_limit(track: Track, profile: Profile, laps: int) -> float:
 
 
 class World:
+    """The simulated world: cars, track, sensors and race control, stepped at the profile's rate."""
+
     def __init__(self, track: Track, profile: Profile, *, n: int = 1, laps: int = 1, seed: int = 0,
                  model: str = "dynamic", stereo: bool = True, max_time_s: float | None = None,
                  faults: FaultPlan | None = None):

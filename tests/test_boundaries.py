@@ -87,3 +87,22 @@ def test_every_command_is_registered_from_its_packages_cli_module():
                   for n in ast.parse(p.read_text()).body if isinstance(n, ast.FunctionDef) and n.name.startswith("register_")]
     assert [r for r in registrars if not r[0].endswith("/cli.py")] == []
     assert {f"{p[:-len('/cli.py')].replace('/', '.')}.cli:{n}" for p, n in registrars} == set(eps.values())
+
+
+def _undocumented(pkg: str, methods: bool):
+    for p in sorted((REPO / pkg).rglob("*.py")):
+        for node in ast.parse(p.read_text()).body:
+            if not isinstance(node, (ast.FunctionDef, ast.ClassDef)) or node.name.startswith("_"):
+                continue
+            if not ast.get_docstring(node):
+                yield f"{p.relative_to(REPO)}:{node.name}"
+            if methods and isinstance(node, ast.ClassDef):
+                yield from (f"{p.relative_to(REPO)}:{node.name}.{m.name}" for m in node.body
+                            if isinstance(m, ast.FunctionDef) and not m.name.startswith("_") and not ast.get_docstring(m))
+
+
+def test_every_public_name_says_what_it_is():
+    """A one-line docstring on every public function and class (and, on the car, public method)."""
+    assert list(_undocumented("edge", methods=True)) == []
+    assert list(_undocumented("hil", methods=False)) == []
+    assert list(_undocumented("training", methods=False)) == []

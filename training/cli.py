@@ -17,6 +17,7 @@ from edge.errors import ConeracerError
 
 
 def need_torch(cmd: str) -> None:
+    """Refuse a training command without the training install, saying how to get it."""
     try:
         import gymnasium  # noqa: F401
         import torch  # noqa: F401
@@ -56,6 +57,7 @@ def apply_overrides(cfg, items: list[str]):
 
 
 def register_train(sub) -> None:
+    """`coneracer train`."""
     p = sub.add_parser("train", help="train the Q-network (DQN) in the simulated world",
                        description="DQN on generated tracks with the car's own encoder and action table; "
                                    "metrics and checkpoints under --out. Ctrl-C saves a checkpoint.")
@@ -74,6 +76,7 @@ def register_train(sub) -> None:
 
 
 def cmd_train(args) -> int:
+    """Train (or resume, or fine-tune) a run under --out."""
     need_torch("train")
     from training.dqn import DqnConfig
     from training.train import Trainer
@@ -101,6 +104,7 @@ def cmd_train(args) -> int:
 
 
 def register_export(sub) -> None:
+    """`coneracer export`."""
     p = sub.add_parser("export", help="a training checkpoint to the ONNX model the car runs (with a parity check)",
                        description="A training checkpoint to the ONNX model the car runs, with a parity check against torch.")
     p.add_argument("checkpoint", nargs="+", help="checkpoint.pt (or the run folder that holds it) or a snapshot; "
@@ -115,6 +119,7 @@ def register_export(sub) -> None:
 
 
 def cmd_export(args) -> int:
+    """Export checkpoints to ONNX with a parity check, or re-plan an exported model."""
     from training.export import PARITY_TOL, export, set_planner
 
     if args.planner is not None:
@@ -142,6 +147,7 @@ def cmd_export(args) -> int:
 
 
 def register_select(sub) -> None:
+    """`coneracer select`."""
     from training.select import DEFAULT_TRACKS
 
     p = sub.add_parser("select", help="export a run's best policy snapshot, ranked on validation tracks",
@@ -163,6 +169,7 @@ def register_select(sub) -> None:
 
 
 def cmd_select(args) -> int:
+    """Rank the runs' snapshots on validation tracks and export the best (or their ensemble)."""
     from training.select import report_path, select
 
     need_torch("select")
@@ -191,6 +198,7 @@ def cmd_select(args) -> int:
 
 
 def register_eval(sub) -> None:
+    """`coneracer eval`."""
     from training.evaluate import parse_envelope
 
     p = sub.add_parser("eval", help="a model through the car's own runner with SLAM in the loop, on many tracks",
@@ -214,6 +222,7 @@ def register_eval(sub) -> None:
 
 
 def cmd_eval(args) -> int:
+    """Drive a model (and pure pursuit) on many tracks and print the comparison."""
     from training.evaluate import evaluate
 
     def tick(r):

@@ -25,6 +25,7 @@ from training.train import load_checkpoint
 
 
 def greedy_laps(run: str | Path, n_tracks: int = 20) -> dict:
+    """A run's greedy policy on generated tracks: completion and lap times."""
     from hil.generate import generate
 
     ck = load_checkpoint(Path(run) / "checkpoint.pt" if Path(run).is_dir() else run)
@@ -58,6 +59,7 @@ def greedy_laps(run: str | Path, n_tracks: int = 20) -> dict:
 
 
 def main() -> None:
+    """`python -m training.compare RUN...`."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--tracks", type=int, default=20)

@@ -41,6 +41,7 @@ from edge.errors import ConeracerError
 
 @dataclass
 class DqnConfig:
+    """A training run's settings: the DQN's and the env's (`[env]`), from a TOML config."""
     name: str = "default"
     seed: int = 0
     total_steps: int = 300_000
@@ -273,6 +274,8 @@ class NStep:
 
 # -- the learner -----------------------------------------------------------------------------------
 class Learner:
+    """The DQN learner: online and target Q-networks, the optimiser and the update."""
+
     def __init__(self, cfg: DqnConfig, obs_shape, n_actions: int, device: str = "cpu"):
         self.cfg, self.device = cfg, torch.device(device)
         torch.manual_seed(cfg.seed)

@@ -51,6 +51,7 @@ _TRACKS: dict = {}  # (generator, seed, scale) -> Track with its geometry built,
 
 @dataclass
 class EnvConfig:
+    """The env's settings (`[env]` of a training config)."""
     profile: str = "rc-1-10"
     encoder: str = "boundary"
     reward: str = "progress"  # progress | checkpoint
@@ -117,6 +118,7 @@ def circle_track(radius_m: float = 20.0, width_m: float = 5.0, spacing_m: float 
 
 
 class ConeRacerEnv(gym.Env):
+    """The gymnasium env: the HIL world, the car's SLAM, encoder and action table, one decision a step."""
     metadata = {"render_modes": []}
 
     def __init__(self, config: EnvConfig | dict | None = None, track: Track | None = None, **kw):
@@ -342,6 +344,7 @@ class ConeRacerEnv(gym.Env):
 
 
 def register() -> None:
+    """Register the env with gymnasium under ENV_ID."""
     if ENV_ID not in gym.registry:
         gym.register(ENV_ID, entry_point="training.env:ConeRacerEnv")
 

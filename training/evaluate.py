@@ -84,6 +84,7 @@ def _drive(job) -> dict:
 
 
 def summarise(rows: list[dict], laps: int) -> dict:
+    """Completion, lap times, off-track and SLAM figures over drive rows."""
     done = [r for r in rows if r["laps_completed"] >= laps]
     times = [t for r in rows for t in r["lap_times_s"]]
     slam = [r["slam_pose_rmse_m"] for r in rows if r.get("slam_pose_rmse_m") is not None]

@@ -25,6 +25,7 @@ from training.env import ConeRacerEnv
 
 def expert_laps(period: float = 0.05, tracks: str = "hard+tight", episodes: int = 20,
                 steer_steps: int | None = None) -> dict:
+    """How the rounded, held pure pursuit laps through the env's action table."""
     env = ConeRacerEnv(tracks=tracks, decision_period_s=period, random_start=False)
     if steer_steps:
         half = np.linspace(0.0, 1.0, steer_steps // 2 + 1)[1:]
@@ -46,6 +47,7 @@ def expert_laps(period: float = 0.05, tracks: str = "hard+tight", episodes: int 
 
 
 def main(argv=None) -> int:
+    """`python -m training.expert_check`."""
     p = argparse.ArgumentParser(prog="python -m training.expert_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--period", type=float, default=0.05, help="decision period, s (default 0.05)")
     p.add_argument("--tracks", default="hard+tight", help="env track kinds (default hard+tight)")

@@ -40,6 +40,7 @@ def _commit() -> str:
 
 
 def parity_observations(env_cfg: dict, n: int = 1000, seed: int = 12345) -> np.ndarray:
+    """Observations from the env to compare torch and onnxruntime on."""
     from training.env import ConeRacerEnv
 
     env = ConeRacerEnv(env_cfg)

@@ -84,6 +84,7 @@ def follow(model: str, track, profile, seed: int = 0) -> dict:
 
 
 def main(argv=None) -> int:
+    """`python -m training.follow_check`."""
     from hil.edge_loop import run_edge_direct
     from training.evaluate import resolve_tracks
 

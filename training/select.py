@@ -60,6 +60,7 @@ def rank_key(row: dict) -> tuple:
 
 
 def report_path(out: str | Path) -> Path:
+    """Where select writes its table: MODEL.select.json beside the model."""
     out = Path(out)
     return out.with_name(out.name.removesuffix(".onnx") + ".select.json")
 
@@ -79,6 +80,7 @@ def _drive(model: Path, specs, profile, seed, jobs) -> dict:
 
 def select(runs, out: str | Path, specs: list[str] | None = None, *, profile: str | None = None,
            from_step: int = 0, every: int = 1, jobs: int = 1, seed: int = 0, ensemble: int = 1, progress=None) -> dict:
+    """Rank the runs' snapshots on validation tracks and export the best (or the best K's ensemble) to `out`."""
     from training.export import export
 
     runs = [Path(r) for r in ([runs] if isinstance(runs, (str, Path)) else runs)]

@@ -46,6 +46,8 @@ def _to_toml(d: dict) -> str:
 
 
 class Trainer:
+    """A training run: env, learner, replay buffer, checkpoints and metrics under one folder."""
+
     def __init__(self, cfg: DqnConfig, out: str | Path, device: str | None = None, progress: bool = True):
         self.cfg = cfg
         self.out = Path(out)
@@ -287,6 +289,7 @@ class Trainer:
 
 
 def load_checkpoint(path: str | Path) -> dict:
+    """A checkpoint file, or an error naming why it cannot be read."""
     p = Path(path)
     if not p.is_file():
         raise ConeracerError(f"checkpoint {p}: no such file (a run directory holds checkpoint.pt)")

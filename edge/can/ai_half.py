@@ -42,6 +42,7 @@ PERIOD_S = 0.010
 
 @dataclass
 class Request:
+    """What the AI asks of the car this period: steering, axle torques and brake (SI units)."""
     steer_rad: float = 0.0
     torque_front_nm: float = 0.0
     torque_rear_nm: float = 0.0
@@ -57,6 +58,8 @@ class Request:
 
 
 class AiHalf:
+    """The AI's half of the ADS-DV protocol: VCU frames in, the AI2VCU frames of each period out."""
+
     def __init__(self, codec: Codec | None = None):
         self.codec = codec or Codec()
         self.handshake = 0
@@ -76,6 +79,7 @@ class AiHalf:
 
     # -- inputs ---------------------------------------------------------------------------------
     def on_frame(self, f: Frame, t: float | None = None) -> None:
+        """Take one decoded VCU2AI frame: status, steering echo, torque limits or wheel speeds."""
         v = f.values
         self.vcu_frames += 1
         self.last_vcu_t = f.timestamp if t is None else t
@@ -95,10 +99,12 @@ class AiHalf:
             self.wheel_rpm = (v["fl_wheel_speed_rpm"], v["fr_wheel_speed_rpm"], v["rl_wheel_speed_rpm"], v["rr_wheel_speed_rpm"])
 
     def set_request(self, request: Request) -> None:
+        """The request the next AI2VCU frames carry."""
         self.request = request
 
     @property
     def standstill(self) -> bool:
+        """Every wheel below the standstill speed."""
         return max(self.wheel_rpm) < STANDSTILL_RPM
 
     # -- outputs --------------------------------------------------------------------------------

@@ -91,6 +91,7 @@ class CodecError(ValueError):
 
 @dataclass
 class CodecStats:
+    """Counts of decoded and rejected frames, by why they were rejected."""
     decoded: int = 0
     unknown_id: int = 0
     bad_dlc: int = 0
@@ -99,9 +100,11 @@ class CodecStats:
 
     @property
     def rejected(self) -> int:
+        """Frames rejected for any reason."""
         return self.unknown_id + self.bad_dlc + self.malformed + self.out_of_range
 
     def as_dict(self) -> dict:
+        """The counts as a plain dict (health, logs)."""
         return {"decoded": self.decoded, "unknown_id": self.unknown_id, "bad_dlc": self.bad_dlc,
                 "malformed": self.malformed, "out_of_range": self.out_of_range}
 
@@ -127,6 +130,7 @@ class Frame:
 
 
 def si_name(signal_name: str, unit: str | None) -> str:
+    """A DBC signal's SI name: lower case with its SI unit's suffix (a km/h signal gets `_mps`, deg `_rad`)."""
     base = signal_name.lower()
     suffix, _ = _UNITS.get(unit or "", ("", 1.0))
     if suffix and base.endswith(suffix):
@@ -136,10 +140,13 @@ def si_name(signal_name: str, unit: str | None) -> str:
 
 @lru_cache(maxsize=4)
 def load_database(path: str | Path = DBC_PATH) -> cantools.database.can.Database:
+    """The DBC at `path` as a cantools database."""
     return cantools.database.load_file(str(path))
 
 
 class Codec:
+    """Encode and decode ADS-DV frames by message name, SI values at its edges (cantools over the DBC)."""
+
     def __init__(self, dbc: str | Path = DBC_PATH):
         self.db = load_database(str(dbc))
         self.stats = CodecStats()
@@ -179,9 +186,11 @@ class Codec:
         return str(choices[value]) if choices and value in choices else str(value)
 
     def frame_id(self, name: str) -> int:
+        """The CAN identifier of message `name`."""
         return self._by_name[name].frame_id
 
     def signal_names(self, name: str) -> list[str]:
+        """The SI names of message `name`'s signals."""
         return [s.si for s in self._sigs[name]]
 
     def encode(self, name: str, values: dict, timestamp: float = 0.0) -> can.Message:

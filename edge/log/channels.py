@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class Channel:
+    """One channel of the car: its name, kind, rate, and who logs, compares and re-injects it."""
     name: str
     kind: str  # "input" (to the core, logged as it arrived), "output" (the core's), "adapter", "meta"
     rate: str  # nominal, for the reader

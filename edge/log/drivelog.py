@@ -46,6 +46,8 @@ LOG_VERSION = 1
 
 
 class DriveLog:
+    """A drive log: MCAP segments of JSON messages, one channel per topic, rotated every segment_s."""
+
     def __init__(self, log_dir: str | Path, meta: dict, segment_s: float = 60.0, flush_s: float = 1.0,
                  name: str | None = None, cone_size_m: tuple[float, float] | None = (0.228, 0.325)):
         stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -97,6 +99,7 @@ class DriveLog:
         self.records += 1
 
     def write(self, channel: str, doc: dict, t: float) -> None:
+        """Log `doc` on `channel` at drive time `t` (a closed log drops it)."""
         if self.closed:
             return
         if self.writer is None or t - self.seg_start_t >= self.segment_s:
@@ -117,6 +120,7 @@ class DriveLog:
             self.writer = None
 
     def close(self) -> None:
+        """Finish the open segment; later writes are dropped."""
         self._close()
         self.closed = True
 

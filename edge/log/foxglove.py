@@ -56,6 +56,7 @@ UNKNOWN = (0.6, 0.6, 0.6, 1.0)
 
 
 def schema_bytes(name: str) -> bytes:
+    """The JSON schema of Foxglove message `name`, as MCAP stores it."""
     return json.dumps(SCHEMAS[name]).encode()
 
 

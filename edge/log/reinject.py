@@ -23,6 +23,7 @@ from edge.runtime.zenoh_io import Keys, make_config, open_session
 def reinject(log: str | Path, can_spec: str, *, realtime: bool = True, speed: float = 1.0, car: str = "sim",
              zenoh_listen: list[str] | None = None, zenoh_connect: list[str] | None = None,
              start_s: float = 0.0, duration_s: float | None = None) -> dict:
+    """Send a logged drive's inputs again: VCU2AI frames onto a CAN bus, detections, IMU and e-stop over zenoh."""
     if speed <= 0:
         raise ConeracerError(f"--speed {speed}: must be > 0")
     rr = read_log(log)

@@ -36,12 +36,14 @@ from edge.runtime.core import CoreConfig, EdgeCore
 
 @dataclass
 class LogRecord:
+    """One logged message: its channel and its JSON document."""
     channel: str
     doc: dict
 
 
 @dataclass
 class ReadResult:
+    """A drive log's records in log order, how many segments held them, and where a cut one ended."""
     records: list
     segments: int
     truncated: str | None = None  # where a cut segment ends
@@ -79,6 +81,7 @@ def read_log(path: str | Path) -> ReadResult:
 
 @dataclass
 class Mismatch:
+    """The first output a replay computed differently from the log."""
     t: float
     channel: str
     field: str
@@ -86,11 +89,13 @@ class Mismatch:
     replayed: object
 
     def as_dict(self) -> dict:
+        """As a plain dict (JSON)."""
         return dict(self.__dict__)
 
 
 @dataclass
 class ReplayReport:
+    """What a replay fed, compared and found different."""
     inputs: int = 0
     outputs_compared: int = 0
     mismatches: int = 0
@@ -103,6 +108,7 @@ class ReplayReport:
     differences: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
+        """As a plain dict (JSON)."""
         return dict(self.__dict__)
 
 

@@ -18,6 +18,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class PursuitParams:
+    """Pure pursuit's settings: geometry, limits, lookahead and speed gains."""
     wheelbase_m: float
     cg_to_rear_m: float
     steer_max_rad: float
@@ -168,6 +169,7 @@ class PurePursuit:
                                               p.steer_max_rad, p.speed_gain, p.a_accel_mps2, p.a_brake_mps2))
 
     def command(self, pose, speed: float) -> tuple[float, float]:
+        """Steering and acceleration for the pose and speed (the compiled kernel; same as command_reference)."""
         if self._kernel is None:  # pragma: no cover
             return self.command_reference(pose, speed)
         dx, dy, alpha, accel, k = self._kernel(self.path, self.s, self.v_ref, self.length,
@@ -193,6 +195,7 @@ class PurePursuit:
         return k
 
     def command_reference(self, pose: np.ndarray, speed: float) -> tuple[float, float]:
+        """The numpy reference of `command`."""
         x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
         rx, ry = x - self.p.cg_to_rear_m * math.cos(yaw), y - self.p.cg_to_rear_m * math.sin(yaw)
         k = self._nearest(np.array([rx, ry]))

@@ -22,12 +22,14 @@ ACCEL_FRACS = (-1.0, -0.5, -0.2, 0.0, 0.2, 0.5, 1.0)
 
 @dataclass(frozen=True)
 class ActionTable:
+    """The discrete actions a Q-network picks from: (steering, acceleration) pairs for one profile."""
     steer_rad: np.ndarray  # (K,)
     accel_mps2: np.ndarray  # (K,)
     profile: str
 
     @classmethod
     def for_profile(cls, profile, steer_fracs=STEER_FRACS, accel_fracs=ACCEL_FRACS) -> "ActionTable":
+        """The table for a profile: steering fractions of full lock by acceleration fractions of its limits."""
         a_up = 0.8 * profile.max_accel_mps2
         a_down = min(0.5 * profile.tyre.mu * 9.81, 0.8 * profile.drive.max_brake_decel_mps2)
         st, ac = [], []
@@ -52,14 +54,17 @@ class ActionTable:
         return int(np.argmin(ds * ds + da * da))
 
     def to_json(self) -> str:
+        """The table as the model's metadata stores it."""
         return json.dumps({"profile": self.profile, "steer_rad": self.steer_rad.tolist(),
                            "accel_mps2": self.accel_mps2.tolist()}, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> "ActionTable":
+        """A table from metadata JSON."""
         d = json.loads(text)
         return cls(np.array(d["steer_rad"], float), np.array(d["accel_mps2"], float), d["profile"])
 
     def same_as(self, other: "ActionTable") -> bool:
+        """The same actions, to 1e-6."""
         return (len(self) == len(other) and np.allclose(self.steer_rad, other.steer_rad, atol=1e-6)
                 and np.allclose(self.accel_mps2, other.accel_mps2, atol=1e-6))

@@ -46,6 +46,7 @@ class PolicyFault(RuntimeError):
 
 @dataclass
 class PolicyView:
+    """What a policy sees each tick: SLAM's pose and map, speed, yaw rate and steering."""
     pose: np.ndarray  # (3,) x, y, yaw in the map frame
     map_xy: np.ndarray  # (M, 2)
     map_colour: np.ndarray  # (M,)
@@ -59,6 +60,7 @@ class PolicyView:
 
 @dataclass
 class Decision:
+    """A policy's answer: steering, acceleration, the action index and what it knew."""
     steer_rad: float
     accel_mps2: float
     action: int = -1  # index into the action table (-1: not a table policy)
@@ -66,10 +68,12 @@ class Decision:
 
 
 def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes, hex."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 class PurePursuitPolicy:
+    """Map pursuit as a policy: the car's classical driver."""
     name = "pure-pursuit"
 
     def __init__(self, profile, aggressiveness: float = 0.35, planner: str = ENVELOPE_ID):
@@ -83,14 +87,17 @@ class PurePursuitPolicy:
         self.model_sha256 = None
 
     def reset(self) -> None:
+        """Forget the planner's state (a new drive)."""
         self.pursuit = MapPursuit(self.pursuit.p)
 
     def decide(self, v: PolicyView) -> Decision:
+        """Map pursuit's steering and acceleration on this view."""
         steer, accel, info = self.pursuit.command(v.pose, v.speed_mps, v.map_xy, v.map_colour, v.map_seen, v.map_version)
         return Decision(steer, accel, -1, info)
 
 
 class OnnxPolicy:
+    """A Q-network in ONNX, checked against the car before it drives; its argmax through the action table."""
     name = "onnx"
 
     def __init__(self, path: str | Path, profile, envelope: str | EnvelopeSpec | None = "model",
@@ -216,6 +223,7 @@ class OnnxPolicy:
                               f"{budget_ms:g} ms ([policy] budget_ms): a smaller model, or a larger budget if the loop allows")
 
     def reset(self) -> None:
+        """Forget the held action and the planners' state (a new drive)."""
         self._held: tuple[float, Decision] | None = None
         if self.envelope is not None:
             self.envelope.reset()
@@ -230,6 +238,7 @@ class OnnxPolicy:
             raise PolicyFault(f"onnxruntime failed: {type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}") from None
 
     def decide(self, v: PolicyView) -> Decision:
+        """The network's action on this view, held for its decision period, capped by its envelope."""
         if self._held is not None and v.t is not None and self.period > 0.0:
             t0, d = self._held
             if 0.0 <= v.t - t0 < self.period - 1e-6:
@@ -254,6 +263,7 @@ class OnnxPolicy:
 
 def load_policy(kind: str, profile, model: str | Path | None = None, envelope="model", sha256: str | None = None,
                 budget_ms: float = DECISION_BUDGET_MS):
+    """`pure-pursuit` or `onnx` (with its model, envelope, pin and budget) for a profile."""
     if kind == "pure-pursuit":
         return PurePursuitPolicy(profile)
     if kind == "onnx":
@@ -264,5 +274,6 @@ def load_policy(kind: str, profile, model: str | Path | None = None, envelope="m
 
 
 def model_info(policy) -> dict:
+    """The policy's name, model path, SHA-256 and metadata, for the log and health."""
     return {"policy": policy.name, "model": str(getattr(policy, "path", "")) or None,
             "model_sha256": policy.model_sha256, "metadata": dict(getattr(policy, "metadata", {}))}

@@ -18,6 +18,7 @@ VCAN_HELP = "create it with: modprobe vcan; ip link add dev vcan0 type vcan; ip 
 
 def open_bus(spec: str | None = None, *, interface: str | None = None, channel: str | None = None,
              bitrate: int | None = None) -> can.BusABC:
+    """A python-can bus from `virtual:NAME` / `socketcan:CHANNEL` or interface and channel (else ~/.canrc)."""
     if spec:
         kind, _, chan = spec.partition(":")
         interface, channel = kind, chan or channel

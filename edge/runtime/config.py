@@ -55,6 +55,7 @@ from edge.planning.envelope import parse_setting
 
 @dataclass(frozen=True)
 class CanConfig:
+    """`[can]`: the bus the car's CAN is on."""
     interface: str | None = None
     channel: str | None = None
     bitrate: int | None = 500000
@@ -62,6 +63,7 @@ class CanConfig:
 
 @dataclass(frozen=True)
 class ZenohConfig:
+    """`[zenoh]`: the car's name (key prefix) and its loopback endpoints."""
     car: str = "sim"
     connect: tuple = ()
     listen: tuple = ()
@@ -78,6 +80,7 @@ class GroundConfig:
 
 @dataclass(frozen=True)
 class EdgeConfig:
+    """The edge daemon's config: every section and key of the TOML, typed and ranged at load."""
     can: CanConfig = field(default_factory=CanConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
@@ -97,6 +100,7 @@ class EdgeConfig:
     slam: dict = field(default_factory=dict)  # SlamConfig settings beyond particles and seed (CoreConfig.slam)
 
     def as_dict(self) -> dict:
+        """The config as plain data (the drive log's meta)."""
         return {"can": dict(self.can.__dict__), "zenoh": {k: list(v) if isinstance(v, tuple) else v for k, v in self.zenoh.__dict__.items()},
                 "ground": dict(self.ground.__dict__),
                 **{k: getattr(self, k) for k in ("profile", "policy", "model", "model_sha256", "budget_ms", "envelope", "laps",
@@ -118,6 +122,7 @@ class Key:
     flag: str | None = None
 
     def where(self) -> str:
+        """`[section] name`, as an error names it."""
         return f"[{self.section}] {self.name}"
 
 
@@ -269,6 +274,7 @@ def read_toml(path: str | Path, what: str) -> dict:
 
 
 def load_config(path: str | Path | None) -> EdgeConfig:
+    """The config at `path` (None: the defaults), checked; a bad key is one error naming it."""
     if path is None:
         return EdgeConfig()
     p = Path(path)

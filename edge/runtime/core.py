@@ -72,6 +72,7 @@ class CoreConfig:
     slam: dict = field(default_factory=dict)  # overrides of SlamConfig (edge/slam/fastslam.py), e.g. {"odometry_trapezoid": True}
 
     def as_dict(self) -> dict:
+        """As plain data (the drive log's meta)."""
         return dict(self.__dict__)
 
 
@@ -99,11 +100,13 @@ class Counters:
     policy_runs: int = 0
 
     def as_dict(self) -> dict:
+        """As plain data (health)."""
         return dict(self.__dict__)
 
 
 class EdgeCore:
     """The car between its inputs and its AI2VCU frames: one method per input, `tick` every 10 ms."""
+
     def __init__(self, profile, policy, cfg: CoreConfig = CoreConfig()):
         self.profile = profile
         self.policy = policy
@@ -288,6 +291,7 @@ class EdgeCore:
         self.slam.wait_due()
 
     def on_overrun(self, t: float, seconds: float) -> Out:
+        """The adapter's loop ran `seconds` late: counted, and a trip while driving past the bound."""
         self.count.overruns += 1
         if seconds > self.sup.cfg.overrun_s and self.ai.as_state == AS_DRIVING:
             self.sup.trip(t, "loop_overrun")

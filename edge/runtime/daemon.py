@@ -69,6 +69,7 @@ OVERRUN_S = 0.05
 
 @dataclass
 class DaemonResult:
+    """How a daemon run ended: ticks, frames sent, the log and the last health."""
     ticks: int
     frames_sent: int
     log: str | None
@@ -76,6 +77,8 @@ class DaemonResult:
 
 
 class EdgeDaemon:
+    """The car's process: the core between its CAN bus, zenoh session, drive log and sd_notify."""
+
     def __init__(self, config: EdgeConfig, can_spec: str | None = None, bus: can.BusABC | None = None,
                  notifier: Notifier | None = None, log_name: str | None = None):
         self._closed = False
@@ -374,6 +377,7 @@ class EdgeDaemon:
             pass
 
     def stop(self) -> None:
+        """Ask the loop to end (signal-safe)."""
         self.stop_event.set()
 
     def __enter__(self) -> "EdgeDaemon":

@@ -136,9 +136,11 @@ class GroundLink:
         self.session.declare_subscriber(keys.estop, lambda s: on_estop(s.payload.to_bytes()))
 
     def publish(self, ch: str, payload: bytes) -> None:
+        """Send a telemetry payload to the ground station, if it takes that channel."""
         pub = self.pubs.get(ch)
         if pub is not None:
             pub.put(payload)
 
     def close(self) -> None:
+        """Close the ground station's session."""
         self.session.close()

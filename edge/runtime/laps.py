@@ -14,6 +14,8 @@ import numpy as np
 
 
 class LapCounter:
+    """Laps from the SLAM pose crossing the start line, in the start's direction."""
+
     def __init__(self, start_pose: np.ndarray, scale: float):
         self.start = np.asarray(start_pose, float)[:3].copy()
         self.dir = np.array([math.cos(self.start[2]), math.sin(self.start[2])])
@@ -42,6 +44,7 @@ class LapCounter:
 
     @property
     def laps(self) -> int:
+        """Laps completed (a start behind the line does not count its first crossing)."""
         return max(self.crossings - (1 if self.started_behind else 0), 0)
 
     def update(self, t: float, xy: np.ndarray) -> bool:

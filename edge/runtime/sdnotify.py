@@ -11,6 +11,8 @@ import socket
 
 
 class Notifier:
+    """systemd's sd_notify over $NOTIFY_SOCKET (nothing outside systemd)."""
+
     def __init__(self):
         self.addr = os.environ.get("NOTIFY_SOCKET")
         self.sock = None
@@ -21,6 +23,7 @@ class Notifier:
         self.sent: list[str] = []
 
     def notify(self, state: str) -> None:
+        """Send `state` (READY=1, WATCHDOG=1, STATUS=...) and remember it."""
         self.sent.append(state)
         if self.sock is not None:
             try:
@@ -30,6 +33,7 @@ class Notifier:
 
     @staticmethod
     def watchdog_interval() -> float | None:
+        """Half of $WATCHDOG_USEC in seconds: how often to ping, or None."""
         usec = os.environ.get("WATCHDOG_USEC")
         try:
             return int(usec) / 2e6 if usec else None

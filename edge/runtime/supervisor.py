@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class SupervisorConfig:
+    """The supervisor's limits and watchdog bounds."""
     steer_max_rad: float
     steer_rate_radps: float
     speed_cap_mps: float
@@ -90,6 +91,7 @@ class SupervisorConfig:
 
     @classmethod
     def for_profile(cls, profile, **over) -> "SupervisorConfig":
+        """The bounds for a profile, scaled to its track."""
         st, sc = profile.steering, profile.track.scale
         cfg = dict(steer_max_rad=st.max_rad, steer_rate_radps=st.rate_radps, speed_cap_mps=0.8 * profile.max_speed_mps,
                    no_progress_m=0.15 * sc, lost_sigma_m=1.0 * sc, lost_corridor_m=8.0 * sc, off_track_m=0.3 * sc,
@@ -129,6 +131,7 @@ class Vitals:
 
 @dataclass
 class Limited:
+    """A request after the supervisor's limits, and whether it is a safe stop or an e-stop."""
     steer_rad: float
     torque_front_nm: float
     torque_rear_nm: float
@@ -139,6 +142,7 @@ class Limited:
 
 class Supervisor:
     """The watchdogs and limits of the module docstring; `fault` latches the first trip."""
+
     def __init__(self, cfg: SupervisorConfig):
         self.cfg = cfg
         self.fault: str | None = None

@@ -31,6 +31,7 @@ ESTOP_VERSION = 1
 
 @dataclass(frozen=True)
 class Keys:
+    """The zenoh keys of one car, car/<car>/..."""
     car: str
 
     def of(self, key: str) -> str:
@@ -39,34 +40,42 @@ class Keys:
 
     @property
     def cones(self) -> str:
+        """Detections in."""
         return f"car/{self.car}/perception/cones"
 
     @property
     def estop(self) -> str:
+        """The remote e-stop in."""
         return f"car/{self.car}/control/estop"
 
     @property
     def imu(self) -> str:
+        """IMU samples in."""
         return f"car/{self.car}/sensors/imu"
 
     @property
     def clock(self) -> str:
+        """The lock-step HIL's period clock in."""
         return f"car/{self.car}/sim/clock"
 
     @property
     def pose(self) -> str:
+        """SLAM's pose out."""
         return f"car/{self.car}/state/pose"
 
     @property
     def map(self) -> str:
+        """SLAM's map out (1 Hz)."""
         return f"car/{self.car}/state/map"
 
     @property
     def action(self) -> str:
+        """The policy's action out."""
         return f"car/{self.car}/control/action"
 
     @property
     def health(self) -> str:
+        """The car's health out."""
         return f"car/{self.car}/health"
 
 
@@ -132,6 +141,7 @@ def open_session(config):
 
 
 def encode_estop(pressed: bool = True, source: str = "cli") -> bytes:
+    """An e-stop message (schema coneracer/estop v1)."""
     return json.dumps({"schema": ESTOP_SCHEMA, "version": ESTOP_VERSION, "pressed": bool(pressed), "source": source}).encode()
 
 
@@ -141,6 +151,7 @@ CLOCK_VERSION = 1
 
 
 def encode_clock(period: int, t: float) -> bytes:
+    """A lock-step clock message: the period and its simulated time."""
     return json.dumps({"schema": CLOCK_SCHEMA, "version": CLOCK_VERSION, "period": int(period), "t": round(t, 6)}).encode()
 
 

@@ -45,6 +45,7 @@ MAX_STAMP_S = 1e9  # about 30 years of monotonic clock
 
 @dataclass
 class DetectionFrame:
+    """One stereo frame of cone detections: pixel positions in both images, colours, confidences."""
     seq: int
     stamp_s: float
     image_size: tuple[int, int]
@@ -59,6 +60,7 @@ class DetectionFrame:
         return len(self.u_left)
 
     def encode(self) -> bytes:
+        """The frame as its zenoh payload (schema coneracer/detections)."""
         return json.dumps(
             {
                 "schema": SCHEMA,
@@ -76,6 +78,8 @@ class DetectionFrame:
 
 
 def decode(payload: bytes | str) -> DetectionFrame:
+    """A detection payload, bounded before it is parsed and checked field by field; PayloadError naming what is wrong.
+    """
     doc = load(payload, "detections", MAX_BYTES)
     if not isinstance(doc, dict):
         raise PayloadError("detections: payload must be a JSON object")

@@ -24,12 +24,14 @@ VERSION = 1
 
 @dataclass(frozen=True)
 class ImuSample:
+    """One IMU sample: yaw rate and planar accelerations at a stamp."""
     stamp_s: float
     yaw_rate_radps: float
     accel_x_mps2: float = 0.0
     accel_y_mps2: float = 0.0
 
     def encode(self) -> bytes:
+        """The sample as its zenoh payload (schema coneracer/imu)."""
         return json.dumps({"schema": SCHEMA, "version": VERSION, "stamp_s": round(self.stamp_s, 6),
                            "yaw_rate_radps": round(self.yaw_rate_radps, 7), "accel_x_mps2": round(self.accel_x_mps2, 5),
                            "accel_y_mps2": round(self.accel_y_mps2, 5)}).encode()
@@ -48,6 +50,7 @@ class ImuLimits:
 
     @classmethod
     def for_profile(cls, profile) -> "ImuLimits":
+        """The plausible bounds for a profile: what no such car can do is a bad sample."""
         veh, st = profile.vehicle, profile.steering
         # three times the kinematic yaw rate at full lock and top speed (a spin), at least one turn a second
         kin = profile.max_speed_mps * math.tan(st.max_rad) / veh.wheelbase_m
@@ -84,6 +87,7 @@ class GyroBias:
         self.total = 0.0
 
     def update(self, yaw_rate_radps: float, standstill: bool) -> None:
+        """Learn from a sample taken at standstill (moving ones are ignored)."""
         if not standstill or not math.isfinite(yaw_rate_radps) or abs(yaw_rate_radps) > 100.0:
             return  # (decode's limits keep implausible rates out; this bound keeps the sum finite regardless)
         self.samples.append(yaw_rate_radps)
@@ -93,6 +97,7 @@ class GyroBias:
 
     @property
     def bias(self) -> float:
+        """The learnt bias (0 until enough standstill samples)."""
         return self.total / len(self.samples) if self.learnt else 0.0
 
     @property
@@ -101,4 +106,5 @@ class GyroBias:
         return len(self.samples) >= self.min_samples
 
     def correct(self, yaw_rate_radps: float) -> float:
+        """A yaw rate with the bias taken off."""
         return yaw_rate_radps - self.bias

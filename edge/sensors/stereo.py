@@ -23,6 +23,7 @@ from edge.sensors.detections import DetectionFrame
 
 @dataclass
 class StereoStats:
+    """Counts of triangulated detections and of those dropped, by why."""
     triangulated: int = 0
     non_finite: int = 0
     bad_disparity: int = 0
@@ -30,6 +31,7 @@ class StereoStats:
     too_far: int = 0
 
     def as_dict(self) -> dict:
+        """As plain data (health)."""
         return dict(self.__dict__)
 
 
@@ -49,10 +51,13 @@ class Observations:
 
     @property
     def range_bearing(self) -> np.ndarray:
+        """The observations as (range, bearing) rows."""
         return np.column_stack([np.hypot(self.xy[:, 0], self.xy[:, 1]), np.arctan2(self.xy[:, 1], self.xy[:, 0])])
 
 
 class StereoTriangulator:
+    """Detections to car-frame cone positions with covariances (OpenCV triangulation on the calibration)."""
+
     def __init__(self, profile: Profile, pixel_sigma_px: float | None = None, max_range_m: float | None = None):
         cal = profile.stereo
         self.P1 = cal.K1 @ np.hstack([np.eye(3), np.zeros((3, 1))])
@@ -74,6 +79,7 @@ class StereoTriangulator:
         return car[:, :2]
 
     def observe(self, frame: DetectionFrame) -> Observations:
+        """The frame's cones in the car frame, with a covariance each; implausible ones dropped and counted."""
         n = len(frame)
         obs = Observations(stamp_s=frame.stamp_s)
         if n == 0:

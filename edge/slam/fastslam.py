@@ -47,6 +47,7 @@ UNKNOWN = COLOUR_CODE["unknown"]
 
 @dataclass(frozen=True)
 class SlamConfig:
+    """FastSLAM 2.0's settings: particles, noise, gates, loop closure and the back end."""
     particles: int = 100
     speed_noise_frac: float = 0.05  # odometry noise, fraction of speed
     speed_noise_mps: float = 0.05
@@ -123,6 +124,7 @@ class SlamConfig:
 
     @classmethod
     def for_profile(cls, profile, **over) -> "SlamConfig":
+        """The settings for a profile's sensors and odometry noise."""
         s, cal = profile.sensors, profile.stereo
         half_fov = math.atan2(cal.image_size[0] / 2.0, cal.K1[0, 0])
         cfg = dict(max_range_m=s.max_range_m, min_range_m=0.15 * s.max_range_m, half_fov_rad=0.9 * half_fov,
@@ -173,6 +175,7 @@ class SlamConfig:
 
 @dataclass
 class Health:
+    """What SLAM counts and measures of itself (refused inputs, caps, closures, fix rates)."""
     updates: int = 0
     predicts: int = 0
     non_finite_inputs: int = 0
@@ -199,6 +202,7 @@ class Health:
     healthy: bool = True
 
     def as_dict(self) -> dict:
+        """As plain data (health)."""
         return dict(self.__dict__)
 
 
@@ -246,6 +250,8 @@ def _inv2(a):
 
 
 class FastSlam:
+    """FastSLAM 2.0 (Montemerlo et al.) over cone landmarks, with a pose-graph back end (module docstring)."""
+
     def __init__(self, config: SlamConfig = SlamConfig(), start_pose=(0.0, 0.0, 0.0)):
         self.cfg = config
         self.kernels = config.use_numba and associate is not None  # else the numpy reference path
@@ -1014,6 +1020,7 @@ class FastSlam:
                 "forgotten": self._frames - n}
 
     def weights(self) -> np.ndarray:
+        """The particles' normalised weights."""
         w = np.exp(self.logw - self.logw.max())
         return w / w.sum()
 

@@ -36,6 +36,7 @@ UNKNOWN = COLOUR_CODE["unknown"]
 
 @dataclass(frozen=True)
 class SmootherConfig:
+    """The pose graph's association gate and noise settings."""
     assoc_chi2: float = 9.21  # 2 dof, 99 %: an observation belongs to the map's landmark inside this
     assoc_radius_m: float = 1.0  # candidates within this of the observation's world position
     pose_sd_m: float = 0.05  # the frame pose's own uncertainty, added when associating
@@ -49,6 +50,7 @@ class SmootherConfig:
 
 @dataclass
 class SmoothResult:
+    """A solved pose graph: the smoothed path, map, and which landmarks it constrained or merged."""
     poses: np.ndarray  # (K, 3) the smoothed path
     landmarks: np.ndarray  # (M, 2) the smoothed map, in the order given
     observed: np.ndarray  # (M,) bool: landmarks that any observation constrained (the rest stay put)
