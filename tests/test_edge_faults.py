@@ -255,7 +255,7 @@ def test_the_end_of_the_mission_solves_the_whole_drive_once_more(setup, monkeypa
     orig = FastSlam.finish
 
     def spy(self, wait=False):
-        calls.append((self.health.smoothings, wait, self._pending is not None))
+        calls.append((self.health.smoothings, wait, self.back._pending is not None))
         return orig(self, wait)
 
     monkeypatch.setattr(FastSlam, "finish", spy)
@@ -266,7 +266,7 @@ def test_the_end_of_the_mission_solves_the_whole_drive_once_more(setup, monkeypa
     # the solve applied (after the one in flight at the time, if any), and nothing left in the
     # process's one SLAM worker for the next drive to wait behind
     assert run.core.slam.health.smoothings == calls[0][0] + 1 + calls[0][2]
-    assert run.core.slam._pending is None and not run.core.slam._finish_asked
+    assert run.core.slam.back._pending is None and not run.core.slam.back._finish_asked
 
 
 def test_the_core_measures_how_far_outside_its_mapped_boundary_a_pose_is(setup):

@@ -71,9 +71,9 @@ def test_closing_the_daemon_leaves_no_slam_solve_in_flight():
         slam.predict(1.0, 0.0, 0.04 * k)
         slam.update(np.array([[2.0, 0.5], [2.5, -0.5]]) - [0.04 * k, 0.0], np.tile(np.eye(2) * 1e-3, (2, 1, 1)),
                     np.zeros(2, np.int8), t=0.04 * k)
-    assert slam.finish() and slam._pending is not None
+    assert slam.finish() and slam.back._pending is not None
     d.close()
-    assert slam._pending is None and slam.health.smoothings + slam.health.smoothings_refused >= 1
+    assert slam.back._pending is None and slam.health.smoothings + slam.health.smoothings_refused >= 1
 
 
 def test_the_speed_envelope_setting_is_model_off_or_an_aggressiveness(tmp_path):

@@ -196,7 +196,7 @@ def test_the_back_end_can_take_a_share_of_the_filters_yaw_noise_for_a_learnt_gyr
         slam.predict(0.0, 0.0, 0.0)
         for k in range(1, 11):
             slam.predict(1.0, 0.1, 0.01 * k, gyro=gyro)
-        assert slam._odo_cov[2, 2] == pytest.approx(10 * (share * 0.02 * 0.01) ** 2, rel=1e-9)
+        assert slam.back.odo_cov[2, 2] == pytest.approx(10 * (share * 0.02 * 0.01) ** 2, rel=1e-9)
         assert slam.pose_cov[2, 2] == pytest.approx(10 * (0.02 * 0.01) ** 2, rel=1e-9)
 
 

@@ -275,7 +275,7 @@ def test_a_failing_solve_is_counted_and_the_drive_goes_on(ads_dv, monkeypatch):
 
 
 def test_a_smoothing_that_merges_a_twin_drops_it_from_every_particle(ads_dv):
-    """_apply_smoothing with a result that gave one landmark's observations to another: the twin
+    """BackEnd._apply with a result that gave one landmark's observations to another: the twin
     leaves every particle's map, the landmark it joined takes its count and its last sighting, and
     the particles still own their storage."""
     from concurrent.futures import Future
@@ -287,11 +287,11 @@ def test_a_smoothing_that_merges_a_twin_drops_it_from_every_particle(ads_dv):
     slam, _, _, _ = drive_circle(ads_dv, 20.0, 8.0, particles=10, laps=0.2, smooth_every_m=0.0)
     i = int(np.argmax(slam.logw))
     slots = np.flatnonzero(slam.active[i])
-    assert len(slots) > 4 and slam.health.smoothings == 0 and len(slam._hist_obs) > 10
+    assert len(slots) > 4 and slam.health.smoothings == 0 and len(slam.back._hist_obs) > 10
     a, b = int(slots[1]), int(slots[3])
     seen_a, seen_b = int(slam.lm_seen[i, a]), int(slam.lm_seen[i, b])
     last = max(slam.lm_last[i, a], slam.lm_last[i, b])
-    n = len(slam._hist_obs)
+    n = len(slam.back._hist_obs)
     lm = slam.lm[i, slots].copy()
     into = np.full(len(slots), -1)
     into[3] = 1
@@ -299,10 +299,10 @@ def test_a_smoothing_that_merges_a_twin_drops_it_from_every_particle(ads_dv):
     moved[3] = moved[1]
     observed = into < 0
     done = Future()
-    done.set_result((slam._hist_pose[:n].copy(), SmoothResult(
-        poses=slam._hist_pose[:n].copy(), landmarks=moved, observed=observed, merged_into=into, associations=1,
+    done.set_result((slam.back._hist_pose[:n].copy(), SmoothResult(
+        poses=slam.back._hist_pose[:n].copy(), landmarks=moved, observed=observed, merged_into=into, associations=1,
         iterations=1, cost_before=2.0, cost_after=1.0)))
-    slam._apply_smoothing({"job": done, "frames": n, "est": slam._hist_pose[n - 1].copy(), "slots": slots, "lm": lm})
+    slam.back._apply({"job": done, "frames": n, "est": slam.back._hist_pose[n - 1].copy(), "slots": slots, "lm": lm})
     assert slam.health.smoothings == 1 and slam.health.merged_landmarks == 1
     assert not slam.active[:, b].any() and slam.active[:, a].all()
     assert (slam.lm_seen[:, a] == seen_a + seen_b).all() and (slam.lm_last[:, a] == last).all()
@@ -315,7 +315,7 @@ def test_the_history_is_the_drive_frame_by_frame(circle_runs):
 
     slam = circle_runs["on"][0]
     h = slam.history()
-    assert h["forgotten"] == 0 and len(h["obs"]) == len(h["odo"]) == slam._frames
+    assert h["forgotten"] == 0 and len(h["obs"]) == len(h["odo"]) == slam.back._frames
     # the odometry rows add up to the distance driven
     assert np.hypot(h["odo"][:, 0], h["odo"][:, 1]).sum() == pytest.approx(slam.odo_m, rel=1e-3)
     assert sum(len(o[0]) for o in h["obs"]) > 3 * len(h["obs"])  # 7 a frame on this ring
@@ -351,19 +351,19 @@ def test_finish_solves_the_whole_drive_once_more(ads_dv):
     before, n = _map_error(now), now.health.smoothings
     assert now.finish(wait=True) and now.health.smoothings == n + 1
     assert _map_error(now) < 0.6 * before, (before, _map_error(now))
-    assert later.finish() and later._pending is not None and later.health.smoothings == n
+    assert later.finish() and later.back._pending is not None and later.health.smoothings == n
     _stand(later, 60)
-    assert later.health.smoothings == n + 1 and later._pending is None
+    assert later.health.smoothings == n + 1 and later.back._pending is None
     np.testing.assert_allclose(later.best_map()["xy"], now.best_map()["xy"], atol=1e-9)
     # a smoothing in flight: it is applied first, then the drive is solved once more
     busy, _, _ = _circle(ads_dv, smooth_threaded=False)
-    busy._submit_smoothing()
-    assert busy.finish() and busy._finish_asked
+    busy.back._submit()
+    assert busy.finish() and busy.back._finish_asked
     _stand(busy, 120)
-    assert busy.health.smoothings == n + 2 and busy._pending is None and not busy._finish_asked
+    assert busy.health.smoothings == n + 2 and busy.back._pending is None and not busy.back._finish_asked
     assert not FastSlam(SlamConfig(smooth=False)).finish()
 
 
 def test_the_history_is_bounded(ads_dv):
     slam, _, _ = _circle(ads_dv, smooth_max_frames=200)
-    assert 200 <= len(slam._hist_obs) <= 250 and slam.health.updates > 500 and slam.health.smoothings > 0
+    assert 200 <= len(slam.back._hist_obs) <= 250 and slam.health.updates > 500 and slam.health.smoothings > 0

@@ -19,11 +19,10 @@ doubling (amortised). No Python loop runs over particles.
   particle's prior moves onto the old map before the update (`edge.slam.kernels._closure_correction`).
   Two landmarks of compatible colour that one observation matches and that are one point by their
   covariances are the same cone mapped twice: the one seen fewer times is dropped.
-- The back end (`edge/slam/pose_graph.py`): the filter keeps a history of its frames and, while
-  exploring and after each loop closure, has a pose graph smooth the path and the map so far (in
-  a worker thread); the result is applied a number of frames later that depends on the
-  history's length only, so replay is exact.
-  Every particle then takes the smoothed map and the rigid correction of its pose.
+- The back end (`edge/slam/back_end.py`, solved by `edge/slam/pose_graph.py`): the filter hands
+  it each frame; while exploring and after each loop closure a pose graph smooths the path and
+  the map so far (in a worker thread), applied at a frame a replay reproduces. Every particle
+  then takes the smoothed map and the rigid correction of its pose.
 - Bad input never raises: non-finite values, time going backwards, empty frames and frames over
   `max_observations` are counted in `health`.
 
@@ -33,12 +32,12 @@ Seeded: all randomness comes from the generator made from `seed`.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from edge.sensors.detections import COLOUR_CODE
+from edge.slam.back_end import BackEnd
 from edge.slam.kernels import (Landmarks, Settings, associate, closure_correction_py, existence, near_slots,
                                update_landmarks)
 
@@ -206,31 +205,8 @@ class Health:
         return dict(self.__dict__)
 
 
-_EXECUTOR = None
-FIX_TAU_S = 2.0
-MAP_FIELDS = ("lm", "lm_cov", "lm_colour", "lm_seen", "lm_exist", "active", "lm_last", "lm_odo")  # per particle  # the averaging time of Health.heading_fix_radps / travel_fix_mps
-
-
-def _executor():
-    """One worker thread per process for the back end's solves (scipy releases the GIL in them)."""
-    global _EXECUTOR
-    if _EXECUTOR is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _EXECUTOR = ThreadPoolExecutor(1, thread_name_prefix="slam-smoother")
-    return _EXECUTOR
-
-
-def _smooth_job(est, odo, odo_cov, obs, lm, lm_cov, lm_colour, every, cfg):
-    """The back end's solve (run in the worker thread): the frames' observations packed, then
-    `edge.slam.pose_graph.smooth_frames`."""
-    from edge.slam.pose_graph import smooth_frames
-
-    frame_of = np.concatenate([np.full(len(o[0]), i, np.int64) for i, o in enumerate(obs)])
-    z = np.concatenate([o[0] for o in obs]).reshape(-1, 2)
-    z_cov = np.concatenate([o[1] for o in obs]).reshape(-1, 2, 2)
-    z_col = np.concatenate([o[2] for o in obs]).astype(np.int8)
-    return smooth_frames(est, odo, odo_cov, frame_of, z, z_cov, z_col, lm, lm_cov, lm_colour, every, cfg)
+FIX_TAU_S = 2.0  # the averaging time of Health.heading_fix_radps / travel_fix_mps
+MAP_FIELDS = ("lm", "lm_cov", "lm_colour", "lm_seen", "lm_exist", "active", "lm_last", "lm_odo")  # per particle
 
 
 def _rot(theta):
@@ -267,30 +243,15 @@ class FastSlam:
         self._spare: dict = {}  # resampling's second set of map buffers (MAP_FIELDS), swapped each time
         self.odo_m = 0.0  # distance driven (odometer), m
         self.health = Health()
-        # the back end's history: per frame the estimate, the odometry since the frame before (in
-        # that frame's coordinates, with its covariance) and the observations
-        self._odo = [0.0, 0.0, 0.0]
         self._last_odo: tuple[float, float, float] | None = None  # the odometry reading before (trapezoid)
-        self._odo_cov = np.zeros((3, 3))
-        self._hist_pose = np.zeros((256, 3))
-        self._hist_odo = np.zeros((256, 3))
-        self._hist_odo_cov = np.zeros((256, 3, 3))
-        self._hist_obs: list[tuple] = []  # (xy, cov, colour) per frame
-        self._frames = 0  # frames applied (update calls that were not refused)
-        self._smooth_trigger: float | None = None  # odometer at the loop closure that asks for a smoothing
-        self._revisit_odo = -math.inf  # odometer when the best particle last re-observed old landmarks
-        self._smooth_odo = 0.0  # odometer at the last smoothing submitted
-        self._old_hits: deque = deque()  # (odometer, old landmarks matched) of recent frames
-        self._pending: dict | None = None  # a submitted smoothing: its job and what to apply it against
-        self._jobs = 0  # smoothings submitted so far (the id of the last one)
         self._map_full = False  # this update dropped new landmarks for want of room
+        self.back = BackEnd(self)  # the history and the pose-graph solves (edge/slam/back_end.py)
         if config.smooth:
             import edge.slam.pose_graph  # noqa: F401  (now, not in the step of the first smoothing: scipy takes 0.1 s)
         if config.smooth_apply not in ("frames", "ready"):
             from edge.errors import ConeracerError
 
             raise ConeracerError(f"SLAM setting smooth_apply={config.smooth_apply!r}: use frames or ready")
-        self._finish_asked = False  # finish() came while a smoothing was in flight: submit once it is applied
 
     # -- storage ---------------------------------------------------------------------------
     def _alloc(self, m: int) -> None:
@@ -371,19 +332,7 @@ class FastSlam:
         q = np.diag([sv * sv, sl * sl, sw * sw])
         self.pose_cov += gu @ q @ gu.T
         if c.smooth:  # the same motion in the last frame's coordinates, for the back end
-            o = self._odo
-            tl = o[2] + 0.5 * yaw_rate * dt + slip_rad
-            cl, sl_ = math.cos(tl), math.sin(tl)
-            o[0] += v * dt * cl
-            o[1] += v * dt * sl_
-            o[2] += yaw_rate * dt
-            gl = np.array([[dt * cl, -dt * sl_, -0.5 * v * dt * dt * sl_],
-                           [dt * sl_, dt * cl, 0.5 * v * dt * dt * cl],
-                           [0.0, 0.0, dt]])
-            if gyro and c.smooth_yaw_noise_share != 1.0:
-                q = q.copy()
-                q[2, 2] *= c.smooth_yaw_noise_share ** 2
-            self._odo_cov += gl @ q @ gl.T
+            self.back.add_motion(v, yaw_rate, dt, slip_rad, q, gyro)
 
     # -- observations ----------------------------------------------------------------------
     # -- one frame: FastSLAM 2.0's steps after predict() ------------------------------------
@@ -415,7 +364,7 @@ class FastSlam:
             self._normalise_and_resample()
             self._track_fix(prior, t, self.health.loop_closures > closures, (self.health.new_landmarks - new0) / c.particles)
         if c.smooth:
-            self._record_for_back_end(obs, matched, best, seen_odo, closures)
+            self.back.record(obs, matched, best, seen_odo, closures)
 
     def _observations(self, xy, cov, colour, t):
         """The frame's usable observations (xy, cov, colour): non-finite ones dropped, at most
@@ -585,29 +534,6 @@ class FastSlam:
         along = math.cos(prior[2]) * (post[0] - prior[0]) + math.sin(prior[2]) * (post[1] - prior[1])
         h.heading_fix_radps += a * (dth / dt - h.heading_fix_radps)
         h.travel_fix_mps += a * (along / dt - h.travel_fix_mps)
-
-    def _record_for_back_end(self, obs, matched, best, seen_odo, closures) -> None:
-        """Whether this frame closes a loop, and the frame into the back end's history."""
-        c = self.cfg
-        xy, cov, colour = obs
-        # back on old ground: a loop closure moved a prior, or the best particle matched landmarks it
-        # last saw more than loop_closure_after_m ago (the drift was small enough to gate them)
-        old = 0
-        if matched is not None and c.loop_closure_after_m > 0:
-            k = matched[:, best]
-            old = int((self.odo_m - seen_odo[k[k >= 0]] > c.loop_closure_after_m).sum())
-        # old landmarks matched over the last smooth_after_m driven (they come into view one or two a frame)
-        if old:
-            self._old_hits.append((self.odo_m, old))
-        while self._old_hits and self.odo_m - self._old_hits[0][0] > c.smooth_after_m:
-            self._old_hits.popleft()
-        closed = self.health.loop_closures > closures or sum(h[1] for h in self._old_hits) >= c.loop_closure_min_obs
-        # a loop is closed when the car comes back after exploring: not while it drives on ground it
-        # keeps re-observing (lap 2 on: every cone ahead was last seen a lap ago)
-        back = closed and self.odo_m - self._revisit_odo > c.smooth_min_gap_m
-        if closed:
-            self._revisit_odo = self.odo_m
-        self._back_end(xy, cov, colour, back, self.odo_m - self._revisit_odo > c.smooth_min_gap_m)
 
     def _merge_twins_reference(self, rows, best, cand, d2, slots, avail, merged) -> np.ndarray:
         """The kernel's twin merge for the numpy path: for the particles `rows` whose best candidate
@@ -804,221 +730,36 @@ class FastSlam:
         cumulative[-1] = 1.0
         return np.searchsorted(cumulative, positions)
 
-    # -- the back end (edge/slam/pose_graph.py) ------------------------------------------------
-    def _back_end(self, xy, cov, colour, closed: bool, exploring: bool) -> None:
-        """Record the frame; after a loop closure, and while exploring every smooth_every_m, submit
-        a smoothing of the whole history; apply a submitted one when its frame comes."""
-        c = self.cfg
-        n = len(self._hist_obs)
-        if self._pending is None and n >= c.smooth_max_frames + max(1, c.smooth_max_frames // 4):
-            drop = n - c.smooth_max_frames + 1  # forget the oldest (never while a job holds the history)
-            for h in (self._hist_pose, self._hist_odo, self._hist_odo_cov):
-                h[: n - drop] = h[drop:n]
-            del self._hist_obs[:drop]
-            n -= drop
-        if n == len(self._hist_pose):
-            grow = max(64, n)
-            self._hist_pose = np.concatenate([self._hist_pose, np.zeros((grow, 3))])
-            self._hist_odo = np.concatenate([self._hist_odo, np.zeros((grow, 3))])
-            self._hist_odo_cov = np.concatenate([self._hist_odo_cov, np.zeros((grow, 3, 3))])
-        self._hist_pose[n] = self.estimate()[0]
-        self._hist_odo[n] = self._odo
-        self._hist_odo_cov[n] = self._odo_cov
-        self._hist_obs.append((xy, cov, colour))
-        self._odo, self._odo_cov = [0.0, 0.0, 0.0], np.zeros((3, 3))
-        self._frames += 1
-        if self._pending is not None and self._due(self._pending):
-            self._apply_smoothing(self._pending)
-            self._pending = None
-        if self._finish_asked and self._pending is None:
-            self._finish_asked = False
-            self._submit_smoothing()
-            return
-        if closed and self._smooth_trigger is None:
-            self._smooth_trigger = self.odo_m
-        if self._pending is not None:
-            return
-        # the whole (bounded) history each time: a window held at its first pose lets the landmarks
-        # seen before it slide, and a path jump near its end (a loop closure's) is undone
-        if self._smooth_trigger is not None and self.odo_m >= self._smooth_trigger + c.smooth_after_m:
-            self._smooth_trigger = None
-            self._submit_smoothing()
-        elif exploring and c.smooth_every_m > 0 and self.odo_m - self._smooth_odo >= c.smooth_every_m:
-            self._submit_smoothing()
-
+    # -- the back end (edge/slam/back_end.py) --------------------------------------------------
     def finish(self, wait: bool = False) -> bool:
-        """The drive is over: one more solve of the whole history, so the map the car ends with (and
-        logs) has every observation of the drive behind it, not only those up to the last loop
-        closure. It is applied like any other (a later frame, or refused by the same tests); one in
-        flight is applied first. wait=True (offline tools) applies it now. Returns False where there
-        is nothing to smooth (smooth off, no frames)."""
-        if not self.cfg.smooth or not self._hist_obs:
-            return False
-        if self._pending is None:
-            self._submit_smoothing()
-        else:
-            self._finish_asked = True
-        if wait:
-            self.settle()
-        return True
+        """The drive is over: one more solve of the whole history (BackEnd.finish)."""
+        return self.back.finish(wait)
 
     def settle(self) -> None:
-        """Wait for the smoothing in flight (and a finish asked behind it) and apply it now: at the
-        end of a drive, so nothing is left running in the process's one worker for the next drive
-        to wait behind (a lock-step HIL would count that wait as the AI not answering)."""
-        while self._pending is not None:
-            p, self._pending = self._pending, None
-            self._apply_smoothing(p)
-            if self._finish_asked:
-                self._finish_asked = False
-                self._submit_smoothing()
-
-    def _due(self, p: dict) -> bool:
-        """The pending solve is to be applied at this frame."""
-        if self.cfg.smooth_apply == "ready":
-            return p["ready"] and self._frames > p["submitted_at"]
-        return self._frames >= p["apply_at"]
+        """Wait for the solve in flight (and a finish behind it) and apply it now (BackEnd.settle)."""
+        self.back.settle()
 
     def pending_job(self) -> int | None:
         """The id of the solve in flight, or None."""
-        return None if self._pending is None else self._pending["id"]
+        return self.back.pending_job()
 
     def poll_ready(self) -> int | None:
-        """The adapter's question, never blocking: the id of a solve in flight that has finished and is
-        not yet reported (then report it with mark_ready), else None."""
-        p = self._pending
-        if p is None or p["ready"] or not p["job"].done():
-            return None
-        return p["id"]
+        """The id of a finished solve not yet reported, never blocking (BackEnd.poll_ready)."""
+        return self.back.poll_ready()
 
     def mark_ready(self, job: int) -> bool:
-        """The adapter saw solve `job` finish: in "ready" mode it is applied at the next frame. False
-        when no such solve is in flight (a stale report, counted by the caller)."""
-        p = self._pending
-        if p is None or p["id"] != job:
-            return False
-        p["ready"] = True
-        return True
+        """The adapter saw solve `job` finish (BackEnd.mark_ready)."""
+        return self.back.mark_ready(job)
 
     def wait_due(self) -> None:
-        """For a harness whose world waits (lock-step, replay, the deterministic loop): before handing
-        the next frame, wait until a solve that frame will apply has finished, so that the wait is the
-        harness's and the frame's own step does not block."""
-        p = self._pending
-        if p is None:
-            return
-        if self.cfg.smooth_apply == "ready" and not p["ready"]:
-            return
-        if self.cfg.smooth_apply == "frames" and self._frames + 1 < p["apply_at"]:
-            return
-        try:
-            p["job"].result()
-        except Exception:  # noqa: BLE001 - a failed solve is refused when applied
-            pass
+        """For a harness whose world waits: wait for a solve the next frame applies (BackEnd.wait_due)."""
+        self.back.wait_due()
 
-    def _submit_smoothing(self) -> None:
-        """Smooth the history (its first frame held where it is) in the worker."""
-        from edge.slam.pose_graph import SmootherConfig
-
-        c = self.cfg
-        n = len(self._hist_obs)
-        self._smooth_odo = self.odo_m
-        i = int(np.argmax(self.logw))
-        slots = np.flatnonzero(self.active[i])
-        lm = self.lm[i, slots].copy()
-        # copies of everything the job reads (the frames' observation arrays are never written again)
-        args = (self._hist_pose[:n].copy(), self._hist_odo[:n].copy(), self._hist_odo_cov[:n].copy(),
-                list(self._hist_obs), lm, self.lm_cov[i, slots].copy(), self.lm_colour[i, slots].copy(),
-                c.smooth_keyframe_every,
-                SmootherConfig(assoc_radius_m=c.smooth_assoc_radius_m, twin_radius_m=c.smooth_twin_radius_m))
-        if c.smooth_threaded:
-            job = _executor().submit(_smooth_job, *args)
-        else:
-            from concurrent.futures import Future
-
-            job = Future()
-            try:
-                job.set_result(_smooth_job(*args))
-            except Exception as e:  # noqa: BLE001 - as a worker's failure: refused when applied
-                job.set_exception(e)
-        delay = c.smooth_apply_frames + int(c.smooth_apply_per_frame * n)
-        self._jobs += 1
-        self._pending = {"job": job, "apply_at": self._frames + delay, "frames": n, "id": self._jobs,
-                         "submitted_at": self._frames, "ready": False, "est": args[0][-1], "slots": slots, "lm": lm}
-
-    def _apply_smoothing(self, p: dict) -> None:
-        """Move the map and the particles onto the smoothed solution. The car has driven on since
-        the job's last frame; what changed since rides along rigidly."""
-        c = self.cfg
-        try:
-            frame_poses, res = p["job"].result()
-        except Exception:  # noqa: BLE001 - a failed solve leaves the filter as it is
-            self.health.smoothings_refused += 1
-            return
-        new_k, est_k = frame_poses[-1], p["est"]
-        # the rigid correction at the job's last frame: filter estimate -> smoothed pose
-        dth = float((new_k[2] - est_k[2] + np.pi) % (2 * np.pi) - np.pi)
-        cr, sr = math.cos(dth), math.sin(dth)
-        rot = np.array([[cr, -sr], [sr, cr]])
-        shift = new_k[:2] - rot @ est_k[:2]
-        ok = (np.all(np.isfinite(frame_poses)) and np.all(np.isfinite(res.landmarks)) and res.cost_after < res.cost_before
-              # never a correction of the car beyond twice what the closure search lets drift explain
-              and math.hypot(*(new_k[:2] - est_k[:2])) <= 2.0 * c.drift_max_pos_m
-              and abs(dth) <= 2.0 * c.drift_max_heading_rad)
-        if not ok:
-            self.health.smoothings_refused += 1
-            return
-        i = int(np.argmax(self.logw))
-        new_lm = self.lm[i] @ rot.T + shift  # landmarks new since the job ride along with the car
-        slots, old = p["slots"], p["lm"]
-        same = self.active[i, slots] & (np.hypot(*(self.lm[i, slots] - old).T) < c.smooth_assoc_radius_m)
-        new_lm[slots[same]] = self.lm[i, slots[same]]  # the job's landmarks that nothing constrained stay put
-        keep = same & res.observed
-        s = slots[keep]
-        new_lm[s] = res.landmarks[keep] + (self.lm[i, s] - old[keep])  # the smoothed place, plus any update since
-        # a twin (one cone mapped twice, its observations given to the other in the graph) goes; the
-        # landmark it joined takes its count and its last sighting
-        twin = same & (res.merged_into >= 0) & same[res.merged_into.clip(0)]  # both still as the job saw them
-        gone, into = slots[twin], slots[res.merged_into[twin]]
-        seen, last, odo = self.lm_seen[i].copy(), self.lm_last[i].copy(), self.lm_odo[i].copy()
-        np.add.at(seen, into, seen[gone])
-        np.maximum.at(last, into, last[gone])
-        np.maximum.at(odo, into, odo[gone])
-        active = self.active[i].copy()
-        active[gone] = False
-        lm_cov = rot @ self.lm_cov[i] @ rot.T
-        # every particle takes the smoothed map (into its own storage) and the rigid correction of its pose
-        for arr, val in ((self.lm, new_lm), (self.lm_cov, lm_cov), (self.lm_colour, self.lm_colour[i].copy()),
-                         (self.lm_seen, seen), (self.lm_exist, self.lm_exist[i].copy()),
-                         (self.active, active), (self.lm_last, last), (self.lm_odo, odo)):
-            arr[:] = val
-        self.pose[:, :2] = self.pose[:, :2] @ rot.T + shift
-        self.pose[:, 2] = (self.pose[:, 2] + dth + np.pi) % (2 * np.pi) - np.pi
-        self.logw = np.zeros(c.particles)
-        # the history follows the smoothed path (the frames since by the same rigid correction)
-        n, h = p["frames"], self._hist_pose
-        h[:n] = frame_poses
-        m = len(self._hist_obs)
-        h[n:m, :2] = h[n:m, :2] @ rot.T + shift
-        h[n:m, 2] = (h[n:m, 2] + dth + np.pi) % (2 * np.pi) - np.pi
-        self.health.smoothings += 1
-        self.health.merged_landmarks += int(len(gone))
+    def history(self) -> dict:
+        """The back end's record of the drive (BackEnd.history)."""
+        return self.back.history()
 
     # -- outputs ---------------------------------------------------------------------------
-    def history(self) -> dict:
-        """The back end's record of the drive (copies): per applied frame its pose (as last smoothed),
-        the odometry since the frame before with its covariance (`odo[0]`: since the start), and the
-        observations it used (xy, cov, colour); `forgotten`: frames dropped off its front
-        (`smooth_max_frames`). Only kept with `smooth` on."""
-        if not self.cfg.smooth:
-            from edge.errors import ConeracerError
-
-            raise ConeracerError("FastSlam.history: the history is kept only with smooth=True")
-        n = len(self._hist_obs)
-        return {"poses": self._hist_pose[:n].copy(), "odo": self._hist_odo[:n].copy(), "odo_cov": self._hist_odo_cov[:n].copy(),
-                "obs": [(xy.copy(), cov.copy(), col.copy()) for xy, cov, col in self._hist_obs],
-                "forgotten": self._frames - n}
-
     def weights(self) -> np.ndarray:
         """The particles' normalised weights."""
         w = np.exp(self.logw - self.logw.max())
