@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.profile import load_profile
+from edge.slam.fastslam import SlamConfig
 from hil.demo import run_demo
 from hil.trackio import load_track
 from hil.tracks import DEFAULT_TRACK
@@ -146,6 +147,8 @@ def main() -> None:
     ap.add_argument("--policy", choices=("onnx", "pure-pursuit"), help="default: the demo's (the shipped model)")
     ap.add_argument("--sample-s", type=float, default=60.0, help="sim seconds between memory samples")
     ap.add_argument("--log-dir", help="where the drive log goes (default: a temporary directory, removed)")
+    ap.add_argument("--slam", metavar="KEY=VALUE", action="append", default=[],
+                    help="a SlamConfig setting for the car, e.g. map_freeze_laps=1 (map, then localise)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     sim_s = a.sim_hours * 3600.0
@@ -156,7 +159,7 @@ def main() -> None:
         log_dir = a.log_dir or tmp
         t0 = time.perf_counter()
         res = run_demo(track, prof, a.profile, laps=1000, log_dir=log_dir, max_time_s=sim_s, policy=a.policy,
-                       on_daemon=probe.attach, path_every=100)
+                       on_daemon=probe.attach, path_every=100, slam=SlamConfig.parse_overrides(a.slam))
         wall = time.perf_counter() - t0
         log_mb = sum(p.stat().st_size for p in Path(log_dir).rglob("*.mcap")) / 2**20
     laps = res["edge_lap_times_s"]
@@ -170,7 +173,7 @@ def main() -> None:
     last = probe.last[keep]
     out = {
         "sim_s": res["sim_time_s"], "wall_s": round(wall, 1), "profile": a.profile, "track": track.name,
-        "policy": res["policy"],
+        "policy": res["policy"], "slam": SlamConfig.parse_overrides(a.slam),
         "laps": len(laps), "rss_mb_first_lap": rss0, "rss_growth_pct": rss_g, "rss_growth_pct_after_10min": rss_late,
         "heap_mb_first_lap": heap0, "heap_growth_pct": heap_g,
         "heap_peak_growth_pct_second_half": heap_leak, "window_s": probe.window,

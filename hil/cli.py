@@ -479,6 +479,8 @@ def register_demo(sub) -> None:
                    help="inject a fault, as `hil run --fault` (KIND:key=value:..., e.g. steering_saturation:limit_rad=0:start=12)")
     p.add_argument("--faults", metavar="FILE", help="a fault plan: TOML [[fault]] tables or a JSON list (hil/faults.py)")
     p.add_argument("--max-time", type=seconds(1.0, 1e5), default=None, metavar="S", help="DNF after this many simulated seconds")
+    p.add_argument("--slam", metavar="KEY=VALUE", action="append", default=[],
+                   help="a SlamConfig setting for the car, as its [slam] section takes it, e.g. map_freeze_laps=1")
     p.add_argument("--log-dir", default="out/logs", help="drive log folder ('' for none)")
     p.add_argument("--plot", default="out/demo.png", help="PNG of the drive ('' for none)")
     p.add_argument("--json", action="store_true")
@@ -504,7 +506,7 @@ def cmd_demo(args) -> int:
     plan.faults.extend(parse_spec(spec) for spec in args.fault)
     res = run_demo(track, profile, args.profile, laps=args.laps, policy=policy, model=args.model,
                    log_dir=args.log_dir or None, seed=args.seed, envelope=args.envelope, faults=plan,
-                   max_time_s=args.max_time)
+                   max_time_s=args.max_time, slam=_slam_settings(args))
     if args.plot:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         plot_demo(track, res, args.plot)

@@ -58,8 +58,9 @@ def default_policy(profile_name: str, policy: str | None = None) -> tuple[str, s
 def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | None = None, model: str | None = None,
              log_dir: str | None = "out/logs", seed: int = 0, faults=None, max_time_s: float | None = None,
              particles: int = 100, res_at_s: float | None = None, envelope: str = "model", on_daemon=None,
-             path_every: int = 1) -> dict:
-    """The HIL in lock-step with the edge daemon on a virtual bus and loopback zenoh; the drive's result."""
+             path_every: int = 1, slam: dict | None = None) -> dict:
+    """The HIL in lock-step with the edge daemon on a virtual bus and loopback zenoh; the drive's result.
+    `slam`: SlamConfig settings for the car (its `[slam]` section)."""
     from edge.runtime.daemon import EdgeDaemon
     from hil.lockstep import run_lockstep
 
@@ -70,7 +71,8 @@ def run_demo(track, profile, profile_arg: str, *, laps: int = 2, policy: str | N
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     channel = f"coneracer-demo-{os.getpid()}-{threading.get_ident()}"
     cfg = replace(EdgeConfig(), profile=profile_arg, policy=policy, model=model, envelope=envelope, laps=laps, particles=particles,
-                  seed=seed, log_dir=log_dir, clock="vcu", zenoh=ZenohConfig(car="sim", connect=(endpoint,)))
+                  seed=seed, log_dir=log_dir, clock="vcu", zenoh=ZenohConfig(car="sim", connect=(endpoint,)),
+                  slam=dict(slam or {}))
     daemon = EdgeDaemon(cfg, can_spec=f"virtual:{channel}")  # loads and checks the policy before the HIL starts
     if on_daemon is not None:
         on_daemon(daemon)  # a bench's probe, before the drive starts

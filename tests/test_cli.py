@@ -246,6 +246,10 @@ BAD_FLAGS = [
     (["demo", "--laps", "0"], "argument --laps: 0 is outside 1..1000"),
     (["demo", "--log-dir", "{tmp}/afile"], "--log-dir: {tmp}/afile exists and is not a folder"),
     (["sim", "--seed", "-1"], "argument --seed: -1 is outside"),
+    (["demo", "--slam", "no_such=1"], "SLAM setting 'no_such' does not exist"),
+    (["demo", "--slam", "map_freeze_laps=one"], "SLAM setting map_freeze_laps"),
+    (["eval", "--model", "m.onnx", "--jobs", "0"], "argument --jobs: 0 is outside 1..256"),
+    (["slam", "eval", "--oracle", "-1"], "argument --oracle: -1 is outside"),
 ]
 
 

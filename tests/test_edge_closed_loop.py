@@ -292,3 +292,16 @@ def test_a_lock_step_demo_drive_is_the_same_on_an_idle_and_a_saturated_machine(t
     assert quiet["completed"] and quiet["edge"]["slam"]["smoothings"] >= 1  # the back end ran during the drive
     assert json.dumps(quiet, sort_keys=True, default=str) == json.dumps(loaded, sort_keys=True, default=str)
     assert quiet_digest == loaded_digest
+
+
+def test_the_demo_hands_its_slam_settings_to_the_car_and_its_log(tmp_path):
+    """`coneracer demo --slam KEY=VALUE` (run_demo's `slam`): the car's SLAM runs with it, and the
+    drive log's meta carries it, so a replay builds the same SLAM."""
+    prof = load_profile("rc-1-10")
+    track = load_track(DEFAULT_TRACK).scaled(prof.track.scale)
+    got = []
+    res = run_demo(track, prof, "rc-1-10", laps=1, policy="pure-pursuit", log_dir=str(tmp_path), max_time_s=3.0,
+                   slam={"map_freeze_laps": 1}, on_daemon=lambda d: got.append(d.core.slam.cfg.map_freeze_laps))
+    assert got == [1]
+    meta = read_log(Path(res["log"]))["/meta/drive"][0]
+    assert json.dumps(meta).count('"map_freeze_laps": 1') >= 1, meta.keys()

@@ -290,3 +290,26 @@ def test_the_core_measures_how_far_outside_its_mapped_boundary_a_pose_is(setup):
     run_edge_direct(track, prof, PurePursuitPolicy(prof), laps=1, stop_when=stop_when)
     assert got["on"] == 0.0
     assert got["out"] > 2 * got["limit"], got
+
+
+def test_the_core_freezes_the_map_after_the_laps_its_slam_setting_names(setup, monkeypatch):
+    """`map_freeze_laps = 1` (map, then localise): at the end of lap 1 the core asks SLAM to
+    freeze its map, which it does once the solve of the whole lap is applied; the car drives on."""
+    from edge.slam.fastslam import FastSlam
+
+    asked = []
+    orig = FastSlam.freeze_map
+
+    def spy(self):
+        asked.append(self.health.updates)
+        return orig(self)
+
+    monkeypatch.setattr(FastSlam, "freeze_map", spy)
+    prof, track = setup
+    run = run_edge_direct(track, prof, PurePursuitPolicy(prof), laps=2,
+                          core_cfg=CoreConfig(laps=2, seed=0, slam={"map_freeze_laps": 1}),
+                          stop_when=lambda w, c, v: c.slam.frozen and c.laps.laps >= 1 and w.t > 30.0)
+    core = run.core
+    assert len(asked) == 1 and core.laps.laps == 1 and core.slam.frozen
+    assert core.slam.health.map_frozen and core.sup.fault is None
+    assert core.slam.health.updates > asked[0], "frozen once its solve was applied, a few frames later"

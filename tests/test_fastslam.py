@@ -23,14 +23,23 @@ def ring(radius, spacing=3.0):
     return np.vstack([inner, outer]), np.array([BLUE] * len(a) + [YELLOW] * len(a), np.int8)
 
 
-def drive_circle(profile, radius, speed, particles=30, seed=0, odo_bias=0.0, laps=1, **config):
+def drive_circle(profile, radius, speed, particles=30, seed=0, odo_bias=0.0, laps=1, freeze_at_lap=None, after_freeze=None,
+                 **config):
+    """Drive `laps` round a ring of cones; with `freeze_at_lap`, freeze_map() there, and once the
+    map is frozen `after_freeze(slam, cones, col)` (called once) may change the world's cones."""
     rig, tri = StereoRig(profile, np.random.default_rng(seed)), StereoTriangulator(profile)
     cones, col = ring(radius)
     slam = FastSlam(SlamConfig.for_profile(profile, particles=particles, seed=seed, **config))
     slam.predict(0.0, 0.0, 0.0)
     w, t, errs, dr_err = speed / radius, 0.0, [], []
     dr = np.zeros(3)
-    for _ in range(int(laps * 2 * np.pi * radius / speed / 0.04)):
+    frames_per_lap = 2 * np.pi * radius / speed / 0.04
+    for k in range(int(laps * frames_per_lap)):
+        if freeze_at_lap is not None and k == int(freeze_at_lap * frames_per_lap):
+            slam.freeze_map()
+        if after_freeze is not None and slam.frozen:
+            cones, col = after_freeze(slam, cones, col)
+            after_freeze = None
         for _ in range(4):
             t += 0.01
             slam.predict(speed, w + odo_bias, t)
@@ -43,6 +52,47 @@ def drive_circle(profile, radius, speed, particles=30, seed=0, odo_bias=0.0, lap
         errs.append(math.hypot(*(est - pose)[:2]))
         dr_err.append(math.hypot(*(dr - pose)[:2]))
     return slam, np.array(errs), np.array(dr_err), cones
+
+
+@pytest.mark.parametrize("use_numba", [True, pytest.param(False, marks=pytest.mark.slow)])
+def test_a_frozen_map_stays_as_it_is_and_the_filter_localises_on_it(ads_dv, use_numba, monkeypatch):
+    """Map, then localise (map_freeze_laps): freeze_map after a lap asks for one more solve of the
+    whole drive and freezes the map once it is applied, keeping the landmarks seen twice or more.
+    Half a lap more, with three false cones put beside the track after the freeze: the map's
+    landmarks are the ones it froze with, where they were (none added, moved or deleted), what the
+    false cones show is counted as unmapped, the pose stays on the map, the back end gets nothing
+    more, and finish has nothing to solve."""
+    from edge.slam import back_end
+
+    seen, radii = {}, []
+    solve = back_end._smooth_job
+
+    def spy(*args):
+        radii.append(args[-1].twin_radius_m)
+        return solve(*args)
+
+    monkeypatch.setattr(back_end, "_smooth_job", spy)
+
+    def add_false_cones(slam, cones, col):
+        m = slam.best_map()
+        seen.update(xy=m["xy"].copy(), n=len(m["xy"]), smoothings=slam.health.smoothings, frames=slam.back._frames)
+        fake = np.array([[3.0, 6.0], [-3.0, 9.0], [0.0, 18.5]])
+        return np.vstack([cones, fake]), np.concatenate([col, np.array([BLUE, YELLOW, BLUE], np.int8)])
+
+    slam, errs, _, cones = drive_circle(ads_dv, 12.0, 6.0, particles=20, laps=1.6, freeze_at_lap=1.05,
+                                        after_freeze=add_false_cones, use_numba=use_numba)
+    assert slam.frozen and slam.health.map_frozen and seen, "frozen once the solve of the whole drive was applied"
+    assert seen["smoothings"] >= 1
+    assert radii[-1] == ads_dv.track.scale and set(radii[:-1]) == {0.0}, "the freeze's solve alone merges twins"
+    m = slam.best_map()
+    assert len(m["xy"]) == seen["n"] and np.array_equal(m["xy"], seen["xy"]), "not a landmark added, moved or deleted"
+    assert m["seen"].min() >= 2
+    assert slam.health.unmapped_observations > 10, "the false cones are seen and not mapped"
+    assert slam.back._frames == seen["frames"], "the back end gets nothing after the freeze"
+    assert np.sqrt(np.mean(errs[-50:] ** 2)) < 0.15
+    assert slam.finish() is False
+    plain, *_ = drive_circle(ads_dv, 12.0, 6.0, particles=20, laps=1.6, use_numba=use_numba)
+    assert not plain.frozen and plain.health.unmapped_observations == 0
 
 
 def test_a_lap_of_a_ring_maps_every_cone_and_keeps_the_pose(ads_dv):

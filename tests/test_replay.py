@@ -326,3 +326,23 @@ def test_the_table_names_every_record_the_core_makes():
     made = {n.value for n in ast.walk(ast.parse(src)) if isinstance(n, ast.Constant) and isinstance(n.value, str)
             and n.value.split("/")[0] in ("state", "health", "control") and n.value.count("/") == 1}
     assert len(made) >= 8 and {"/" + m for m in made} - set(BY_NAME) == set()
+
+
+@pytest.mark.slow
+def test_a_drive_that_freezes_its_map_replays_exactly(tmp_path):
+    """map_freeze_laps = 1: the freeze lands at a frame a replay reproduces (the solve before it is
+    applied as any other), so the drive replays exactly; replayed without the freeze it differs
+    only after lap 1."""
+    prof = load_profile("rc-1-10")
+    track = load_track(DEFAULT_TRACK).scaled(prof.track.scale)
+    res = run_demo(track, prof, "rc-1-10", laps=2, policy="pure-pursuit", log_dir=str(tmp_path), max_time_s=36.0,
+                   slam={"map_freeze_laps": 1})
+    log = read_log(res["log"])
+    health = [r.doc for r in log.records if r.channel == "/state/health"]
+    assert health[-1]["slam"]["map_frozen"] and health[-1]["laps"] == 1
+    frozen_at = next(h["t"] for h in health if h["slam"]["map_frozen"])
+    rep = replay(res["log"])
+    assert rep.mismatches == 0, rep.first_mismatch
+    slam = dict(log.records[0].doc["core"]["slam"], map_freeze_laps=0)
+    ab = replay(res["log"], overrides={"model": None, "core": {"slam": slam}})
+    assert ab.mismatches > 0 and ab.first_mismatch["t"] >= frozen_at - 1.0, (ab.first_mismatch, frozen_at)

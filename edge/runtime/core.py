@@ -334,6 +334,8 @@ class EdgeCore:
         lap_done = False
         if driving:
             lap_done = self.laps.update(t, pose[:2])
+            if lap_done and 0 < self.slam.cfg.map_freeze_laps <= self.laps.laps:
+                self.slam.freeze_map()  # map, then localise: the map is fixed once its solve lands
             if self.laps.laps >= self.cfg.laps and self.finish_travel is None:
                 self.finish_travel = self.laps.travel
             if (self.finish_travel is not None and not self.mission_done

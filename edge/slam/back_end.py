@@ -63,6 +63,12 @@ class BackEnd:
         self._pending: dict | None = None  # a submitted smoothing: its job and what to apply it against
         self._jobs = 0  # smoothings submitted so far (the id of the last one)
         self._finish_asked = False  # finish() came while a smoothing was in flight: submit once it is applied
+        self._twin_radius: float | None = None  # the next solve merges twins this near (finish's setting)
+
+    @property
+    def finishing(self) -> bool:
+        """A finish asked while a solve was in flight: its solve is still to be submitted."""
+        return self._finish_asked
 
     def add_motion(self, v: float, yaw_rate: float, dt: float, slip_rad: float, q: np.ndarray, gyro: bool) -> None:
         """The filter's motion step, in the last frame's coordinates with its covariance; a gyro's
@@ -150,14 +156,17 @@ class BackEnd:
         elif exploring and c.smooth_every_m > 0 and f.odo_m - self._smooth_odo >= c.smooth_every_m:
             self._submit()
 
-    def finish(self, wait: bool = False) -> bool:
+    def finish(self, wait: bool = False, twin_radius_m: float | None = None) -> bool:
         """The drive is over: one more solve of the whole history, so the map the car ends with (and
         logs) has every observation of the drive behind it, not only those up to the last loop
         closure. It is applied like any other (a later frame, or refused by the same tests); one in
         flight is applied first. wait=True (offline tools) applies it now. Returns False where there
-        is nothing to smooth (smooth off, no frames)."""
+        is nothing to smooth (smooth off, no frames). `twin_radius_m`: that solve merges the twins
+        this near (pose_graph.merge_twins), whatever `smooth_twin_radius_m` is."""
         if not self.cfg.smooth or not self._hist_obs:
             return False
+        if twin_radius_m is not None:
+            self._twin_radius = twin_radius_m
         if self._pending is None:
             self._submit()
         else:
@@ -222,11 +231,12 @@ class BackEnd:
 
     def _submit(self) -> None:
         """Smooth the history (its first frame held where it is) in the worker."""
-        f = self.slam
         from edge.slam.pose_graph import SmootherConfig
 
+        f = self.slam
         c = self.cfg
         n = len(self._hist_obs)
+        twin_r, self._twin_radius = (c.smooth_twin_radius_m if self._twin_radius is None else self._twin_radius), None
         self._smooth_odo = f.odo_m
         i = int(np.argmax(f.logw))
         slots = np.flatnonzero(f.active[i])
@@ -235,7 +245,7 @@ class BackEnd:
         args = (self._hist_pose[:n].copy(), self._hist_odo[:n].copy(), self._hist_odo_cov[:n].copy(),
                 list(self._hist_obs), lm, f.lm_cov[i, slots].copy(), f.lm_colour[i, slots].copy(),
                 c.smooth_keyframe_every,
-                SmootherConfig(assoc_radius_m=c.smooth_assoc_radius_m, twin_radius_m=c.smooth_twin_radius_m))
+                SmootherConfig(assoc_radius_m=c.smooth_assoc_radius_m, twin_radius_m=twin_r))
         if c.smooth_threaded:
             job = _executor().submit(_smooth_job, *args)
         else:

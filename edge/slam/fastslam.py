@@ -38,8 +38,15 @@ import numpy as np
 
 from edge.sensors.detections import COLOUR_CODE
 from edge.slam.back_end import BackEnd
-from edge.slam.kernels import (Landmarks, Settings, associate, closure_correction_py, existence, near_slots,
-                               update_landmarks)
+from edge.slam.kernels import (
+    Landmarks,
+    Settings,
+    associate,
+    closure_correction_py,
+    existence,
+    near_slots,
+    update_landmarks,
+)
 
 UNKNOWN = COLOUR_CODE["unknown"]
 
@@ -118,6 +125,13 @@ class SlamConfig:
     # docs/edge-daemon.md) or "ready" (on the car: at the first frame after the adapter reported it
     # finished with mark_ready(); the report is a logged input, so replay applies it at the same frame)
     smooth_apply: str = "frames"
+    # map, then localise (docs/slam.md): once the car has done this many laps (0: never) the core
+    # asks for the map to be frozen: one more solve of the whole drive, merging the twins nearer than
+    # map_freeze_twin_radius_m (pose_graph.merge_twins; 1.0 x track scale for a profile), keeping the
+    # landmarks seen map_freeze_min_seen times; from then on no landmark is added, moved or deleted
+    map_freeze_laps: int = 0
+    map_freeze_twin_radius_m: float = 0.0
+    map_freeze_min_seen: int = 2
     seed: int = 0
     use_numba: bool = True  # the compiled association (edge/slam/kernels.py); False: the numpy reference
 
@@ -136,7 +150,8 @@ class SlamConfig:
                    # the back end's distances in the same units
                    smooth_after_m=0.5 * s.max_range_m, smooth_min_gap_m=2.0 * s.max_range_m,
                    smooth_every_m=1.0 * s.max_range_m,
-                   smooth_assoc_radius_m=1.0 * profile.track.scale)
+                   smooth_assoc_radius_m=1.0 * profile.track.scale,
+                   map_freeze_twin_radius_m=1.0 * profile.track.scale)
         cfg.update(over)
         return cls(**cfg)
 
@@ -197,6 +212,8 @@ class Health:
     smoothings: int = 0  # pose-graph smoothings applied to the map and the particles
     smoothings_refused: int = 0  # solved but not applied (no gain, or a correction beyond the bounds)
     map_full_frames: int = 0  # frames whose new landmarks found no room (max_landmarks): unhealthy
+    map_frozen: bool = False  # the map is fixed (map_freeze_laps): SLAM localises on it
+    unmapped_observations: int = 0  # since the freeze: observations no landmark of the map explains
     last_ess: float = 0.0
     healthy: bool = True
 
@@ -246,6 +263,8 @@ class FastSlam:
         self._last_odo: tuple[float, float, float] | None = None  # the odometry reading before (trapezoid)
         self._map_full = False  # this update dropped new landmarks for want of room
         self.back = BackEnd(self)  # the history and the pose-graph solves (edge/slam/back_end.py)
+        self.frozen = False  # map_freeze_laps: the map is fixed, the filter only localises on it
+        self._freeze_asked = False  # freeze once the solve of the whole drive is applied
         if config.smooth:
             import edge.slam.pose_graph  # noqa: F401  (now, not in the step of the first smoothing: scipy takes 0.1 s)
         if config.smooth_apply not in ("frames", "ready"):
@@ -359,12 +378,42 @@ class FastSlam:
             prior = self.estimate()[0]
             obs, slots, mu, sig, matched, used = self._associate(*obs)
             self._sample_poses(mu, sig)
-            self._update_landmarks(*obs, matched, used, slots)
+            if self.frozen:
+                self._mark_seen(matched, used)
+            else:
+                self._update_landmarks(*obs, matched, used, slots)
             self.last_matched = matched  # (K, N): landmark per observation and particle, -1 none, -2 new
             self._normalise_and_resample()
             self._track_fix(prior, t, self.health.loop_closures > closures, (self.health.new_landmarks - new0) / c.particles)
-        if c.smooth:
+        if c.smooth and not self.frozen:
             self.back.record(obs, matched, best, seen_odo, closures)
+        if self._freeze_asked and not self.frozen and self.back.pending_job() is None and not self.back.finishing:
+            self._freeze_now()
+
+    # -- map, then localise ----------------------------------------------------------------
+    def freeze_map(self) -> None:
+        """Fix the map (map_freeze_laps): one more solve of the whole drive (as `finish`, merging
+        twins), and from the frame it is applied on, the particles localise on the map as it then
+        is: no landmark added, moved, merged or deleted, nothing more for the back end. The
+        loop-closure search stays: it is what brings a pose that lost the map back onto it."""
+        if self.frozen or self._freeze_asked:
+            return
+        self._freeze_asked = True
+        if not self.back.finish(twin_radius_m=self.cfg.map_freeze_twin_radius_m):
+            self._freeze_now()  # nothing to solve (smooth off, or no frames yet)
+
+    def _freeze_now(self) -> None:
+        self.frozen = self.health.map_frozen = True
+        self.active &= self.lm_seen >= self.cfg.map_freeze_min_seen
+        self.settings = self.settings._replace(merge_chi2=0.0)  # a fixed map: no landmark merged away
+
+    def _mark_seen(self, matched, used) -> None:
+        """On a frozen map: the landmarks matched this frame were seen now (the policy's view takes
+        recently seen ones); what no landmark explains is counted, not mapped."""
+        if self.t is not None:
+            self.lm_last[used] = self.t
+        self.lm_odo[used] = self.odo_m
+        self.health.unmapped_observations += int((matched[:, int(np.argmax(self.logw))] == -2).sum())
 
     def _observations(self, xy, cov, colour, t):
         """The frame's usable observations (xy, cov, colour): non-finite ones dropped, at most
@@ -542,7 +591,7 @@ class FastSlam:
         Returns the winning candidate column per row."""
         c = self.cfg
         win = best.copy()
-        if c.merge_chi2 <= 0.0:
+        if self.settings.merge_chi2 <= 0.0:
             return win
         r = np.arange(len(rows))
         for a in range(cand.shape[1]):
@@ -554,7 +603,7 @@ class FastSlam:
             p_inv, _ = _inv2(self.lm_cov[rows, ws] + self.lm_cov[rows, bs])
             md2 = (d[:, None, :] @ p_inv @ d[:, :, None])[:, 0, 0]
             cw, cb = self.lm_colour[rows, ws], self.lm_colour[rows, bs]
-            m = ok & (md2 < c.merge_chi2) & ((cw == cb) | (cw == UNKNOWN) | (cb == UNKNOWN))
+            m = ok & (md2 < self.settings.merge_chi2) & ((cw == cb) | (cw == UNKNOWN) | (cb == UNKNOWN))
             if not m.any():
                 continue
             b_wins = m & (self.lm_seen[rows, bs] > self.lm_seen[rows, ws])
@@ -572,10 +621,10 @@ class FastSlam:
         (`edge.slam.kernels._closure_correction` run as Python), for the particles that have a
         landmark near the car last seen more than `loop_closure_after_m` ago. This is the reference
         path's one loop over particles; the compiled path is the one the car runs."""
-        c = self.cfg
-        if c.loop_closure_after_m <= 0.0 or kk == 0 or len(slots) == 0:
+        after_m = self.settings.loop_closure_after_m
+        if after_m <= 0.0 or kk == 0 or len(slots) == 0:
             return
-        old = (self.active[:, slots] & (self.odo_m - self.lm_odo[:, slots] > c.loop_closure_after_m)).any(axis=1)
+        old = (self.active[:, slots] & (self.odo_m - self.lm_odo[:, slots] > after_m)).any(axis=1)
         if not old.any():
             return
         fn = closure_correction_py
@@ -584,7 +633,7 @@ class FastSlam:
         sg, hz, hl, hc, corr = np.empty((3, 3)), np.empty((nobs, 2)), np.empty((nobs, 2)), np.empty(nobs, np.int64), np.zeros(3)
         col8 = colour.astype(np.int8)
         for i in np.flatnonzero(old):
-            act = self.active[i, slots] & (self.odo_m - self.lm_odo[i, slots] > c.loop_closure_after_m)
+            act = self.active[i, slots] & (self.odo_m - self.lm_odo[i, slots] > after_m)
             osl = slots[act].astype(np.int64)
             ncol = self.lm_colour[i, osl].astype(np.int64)
             if fn(i, mu, sig, self.landmarks, osl, ncol, xy, cov, col8, min(kk, len(osl)), self.odo_m, self.settings,
@@ -732,8 +781,9 @@ class FastSlam:
 
     # -- the back end (edge/slam/back_end.py) --------------------------------------------------
     def finish(self, wait: bool = False) -> bool:
-        """The drive is over: one more solve of the whole history (BackEnd.finish)."""
-        return self.back.finish(wait)
+        """The drive is over: one more solve of the whole history (BackEnd.finish); none on a
+        frozen map (it was solved when it froze)."""
+        return False if self.frozen else self.back.finish(wait)
 
     def settle(self) -> None:
         """Wait for the solve in flight (and a finish behind it) and apply it now (BackEnd.settle)."""
