@@ -22,10 +22,13 @@ tick is timed (perf_counter) in the first and in the last ten minutes the drive 
 ended); the lap times (the car's own, from the edge core) give a trend (least-squares slope in
 seconds per lap, first and last ten laps).
 
-    python bench/soak.py [--sim-hours 1] [--profile rc-1-10] [--track FSG] [--policy onnx|pure-pursuit] [--json]
+    python bench/soak.py [--sim-hours 1] [--profile rc-1-10] [--track FSG] [--policy onnx|pure-pursuit]
+                         [--slam KEY=VALUE] [--json]
 
 The drive ends early at a DNF (`dnf_reason`, `dnf_at_s`): a soak of the runtime needs a driver
-that keeps lapping (`--policy pure-pursuit`; docs/results/reliability.md says why).
+that keeps lapping. With the map mapped on and on, neither driver laps FSG for an hour (the map's
+twins, docs/results/reliability.md); `--slam map_freeze_laps=1` (map, then localise after lap 1,
+docs/slam.md) is the set-up that does.
 
 --json prints {"sim_s", "wall_s", "laps", "rss_mb_first_lap", "rss_growth_pct", "rss_growth_pct_after_10min", "heap_mb_first_lap",
 "heap_growth_pct", "heap_peak_growth_pct_second_half", "tick_p50_ms_first10", "tick_p99_ms_first10", "tick_p50_ms_last10",
