@@ -27,8 +27,8 @@ seconds per lap, first and last ten laps).
 
 The drive ends early at a DNF (`dnf_reason`, `dnf_at_s`): a soak of the runtime needs a driver
 that keeps lapping. With the map mapped on and on, neither driver laps FSG for an hour (the map's
-twins, docs/results/reliability.md); `--slam map_freeze_laps=1` (map, then localise after lap 1,
-docs/slam.md) is the set-up that does.
+twins, docs/results/reliability.md), so the soak's car maps, then localises: `map_freeze_laps=1`
+(docs/slam.md) unless `--slam map_freeze_laps=0` says otherwise.
 
 --json prints {"sim_s", "wall_s", "laps", "rss_mb_first_lap", "rss_growth_pct", "rss_growth_pct_after_10min", "heap_mb_first_lap",
 "heap_growth_pct", "heap_peak_growth_pct_second_half", "tick_p50_ms_first10", "tick_p99_ms_first10", "tick_p50_ms_last10",
@@ -151,9 +151,10 @@ def main() -> None:
     ap.add_argument("--sample-s", type=float, default=60.0, help="sim seconds between memory samples")
     ap.add_argument("--log-dir", help="where the drive log goes (default: a temporary directory, removed)")
     ap.add_argument("--slam", metavar="KEY=VALUE", action="append", default=[],
-                    help="a SlamConfig setting for the car, e.g. map_freeze_laps=1 (map, then localise)")
+                    help="a SlamConfig setting for the car (default: map_freeze_laps=1, map then localise)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
+    slam = {"map_freeze_laps": 1, **SlamConfig.parse_overrides(a.slam)}
     sim_s = a.sim_hours * 3600.0
     prof = load_profile(a.profile)
     track = load_track(a.track).scaled(prof.track.scale)
@@ -162,7 +163,7 @@ def main() -> None:
         log_dir = a.log_dir or tmp
         t0 = time.perf_counter()
         res = run_demo(track, prof, a.profile, laps=1000, log_dir=log_dir, max_time_s=sim_s, policy=a.policy,
-                       on_daemon=probe.attach, path_every=100, slam=SlamConfig.parse_overrides(a.slam))
+                       on_daemon=probe.attach, path_every=100, slam=slam)
         wall = time.perf_counter() - t0
         log_mb = sum(p.stat().st_size for p in Path(log_dir).rglob("*.mcap")) / 2**20
     laps = res["edge_lap_times_s"]
@@ -176,7 +177,7 @@ def main() -> None:
     last = probe.last[keep]
     out = {
         "sim_s": res["sim_time_s"], "wall_s": round(wall, 1), "profile": a.profile, "track": track.name,
-        "policy": res["policy"], "slam": SlamConfig.parse_overrides(a.slam),
+        "policy": res["policy"], "slam": slam,
         "laps": len(laps), "rss_mb_first_lap": rss0, "rss_growth_pct": rss_g, "rss_growth_pct_after_10min": rss_late,
         "heap_mb_first_lap": heap0, "heap_growth_pct": heap_g,
         "heap_peak_growth_pct_second_half": heap_leak, "window_s": probe.window,

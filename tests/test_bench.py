@@ -40,6 +40,7 @@ def test_soak_bench_json():
     out = json.loads(p.stdout)
     assert (p.returncode == 0) == (out["rss_growth_pct_after_10min"] < 5.0 and out["heap_peak_growth_pct_second_half"] < 5.0)
     assert out["sim_s"] >= 60.0 and out["laps"] >= 2 and out["policy"] == "pure-pursuit"
+    assert out["slam"] == {"map_freeze_laps": 1}, "the soak maps, then localises, unless told otherwise"
     assert out["ticks_first10"] > 1000 and out["ticks_last10"] > 1000
     assert out["tick_p99_ms_first10"] > 0 and out["tick_p99_ms_last10"] > 0
     assert len(out["samples"]) >= 6 and out["rss_growth_pct_after_10min"] is not None
