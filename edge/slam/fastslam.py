@@ -350,7 +350,7 @@ class FastSlam:
                        [0.0, 0.0, dt]])
         q = np.diag([sv * sv, sl * sl, sw * sw])
         self.pose_cov += gu @ q @ gu.T
-        if c.smooth:  # the same motion in the last frame's coordinates, for the back end
+        if c.smooth and not self.frozen:  # the same motion in the last frame's coordinates, for the back end
             self.back.add_motion(v, yaw_rate, dt, slip_rad, q, gyro)
 
     # -- observations ----------------------------------------------------------------------
@@ -407,12 +407,16 @@ class FastSlam:
         self.active &= self.lm_seen >= self.cfg.map_freeze_min_seen
         self.settings = self.settings._replace(merge_chi2=0.0)  # a fixed map: no landmark merged away
 
-    def _mark_seen(self, matched, used) -> None:
-        """On a frozen map: the landmarks matched this frame were seen now (the policy's view takes
-        recently seen ones); what no landmark explains is counted, not mapped."""
+    def _stamp_seen(self, used) -> None:
+        """The landmarks matched this frame were last seen now, at this odometer reading."""
         if self.t is not None:
             self.lm_last[used] = self.t
         self.lm_odo[used] = self.odo_m
+
+    def _mark_seen(self, matched, used) -> None:
+        """On a frozen map: the landmarks matched this frame were seen now (the policy's view takes
+        recently seen ones); what no landmark explains is counted, not mapped."""
+        self._stamp_seen(used)
         self.health.unmapped_observations += int((matched[:, int(np.argmax(self.logw))] == -2).sum())
 
     def _observations(self, xy, cov, colour, t):
@@ -683,9 +687,7 @@ class FastSlam:
         in_view = act & (rng_m < 0.9 * c.max_range_m) & (rng_m > c.min_range_m) & \
             (np.abs(np.arctan2(left, fwd)) < c.half_fov_rad)
         missed = in_view & ~used[:, slots]
-        if self.t is not None:
-            self.lm_last[used] = self.t
-        self.lm_odo[used] = self.odo_m
+        self._stamp_seen(used)
         ex = self.lm_exist[:, slots]
         ex[missed] -= c.existence_missed
         self.lm_exist[:, slots] = ex
